@@ -1,0 +1,179 @@
+"""Detection benchmark on the shared dev meshes.
+
+For each clean dev mesh (no non-manifold or inconsistent edges, no duplicate faces) it makes a
+reference (subdivided clean mesh) and five jittered copies: clean, a single flipped face, a
+flipped region of 2-10 faces, a single-face hole and a hole of 2-30 faces.  It runs Alg. 1+2
+and prints recall by defect kind and size, the fraction of clean meshes flagged, spurious
+clusters on damaged meshes, and the median seconds per mesh split into rendering, ray casting
+and clustering, with the coverage test on and off (the off figures recluster the back-face
+points of the same run, which is exactly what coverage=False computes).
+
+    python -m bench.detection_bench --data ../shared/data --limit 180 --workers 2 --out bench_out/detection.jsonl
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+VARIANTS = [("clean", 0), ("flip", 1), ("flip", "2-10"), ("hole", 1), ("hole", "2-30")]
+
+
+def dev_meshes(data: Path, limit: int | None, max_faces: int = 3000) -> list[str]:
+    rows = [r for r in csv.DictReader(open(data / "manifest.csv"))
+            if r["split"] == "dev" and r["nonmanifold_edges"] == "0" and r["inconsistent_edges"] == "0"
+            and r["dup_faces"] == "0" and int(r["faces"]) <= max_faces]
+    rows.sort(key=lambda r: r["out_file"])
+    return [str(data / "meshes" / r["out_file"]) for r in rows[:limit]]
+
+
+def _init_worker(core: int | None):
+    if core is not None:
+        os.environ["LP_NUM_THREADS"] = "1"  # llvmpipe renders on the calling thread only
+        try:
+            os.sched_setaffinity(0, {core % os.cpu_count()})
+        except (AttributeError, OSError):
+            pass
+
+
+def run_mesh(args):
+    index, path, sigma, configs = args
+    from bench.inject import jitter, make_damaged, subdivide_reference, visible_faces
+    from configs import DetectConfig, RegionConfig
+    from detection.cluster import cluster_points
+    from detection.detect import BACKFACE, detect
+    from detection.regions import extract_regions
+    from polymesh import load
+
+    rng = np.random.default_rng(1000 + index)
+    clean = load(path)
+    ref = subdivide_reference(clean)
+    vis = visible_faces(clean)
+    out = []
+    for kind, size in VARIANTS:
+        if isinstance(size, str):
+            lo, hi = map(int, size.split("-"))
+            n = int(rng.integers(lo, hi + 1))
+        else:
+            n = size
+        if kind == "clean":
+            mesh, defect = jitter(clean, sigma, rng), None
+        else:
+            made = make_damaged(clean, kind, n, rng, vis, sigma)
+            if made is None:
+                continue
+            mesh, defect = made
+        for name, overrides in configs.items():
+            cfg = DetectConfig().override(**overrides)
+            det = detect(mesh, ref, cfg)
+            variants = {name: det.clusters}
+            if cfg.coverage:
+                bf = det.source == BACKFACE
+                variants[name + "+nocov"] = cluster_points(det.points[bf], cfg.eps_cls, cfg.tau_bp,
+                                                           cfg.dedupe_voxel, det.view[bf], cfg.min_views)
+            for vname, clusters in variants.items():
+                groups = [extract_regions(det.mesh_unit, [c.points], RegionConfig()) for c in clusters]
+                hits = [defect is not None and any(np.isin(defect.gt_faces, g.target).any() for g in gs)
+                        for gs in groups]
+                out.append({"mesh": Path(path).name, "faces": clean.n_faces, "kind": kind, "size": n,
+                            "config": vname, "flagged": bool(clusters), "detected": bool(any(hits)),
+                            "spurious": int(len(hits) - sum(hits)),
+                            "timings": det.timings if vname == name else None})
+    return out
+
+
+def size_bin(kind: str, n: int) -> str:
+    if n <= 1:
+        return "1"
+    if n <= 5:
+        return "2-5"
+    if n <= 10:
+        return "6-10"
+    return "11-30"
+
+
+def report(rows: list[dict]) -> str:
+    lines = []
+    for cfg in sorted({r["config"] for r in rows}):
+        rs = [r for r in rows if r["config"] == cfg]
+        dmg = [r for r in rs if r["kind"] != "clean"]
+        clean = [r for r in rs if r["kind"] == "clean"]
+        rec = np.mean([r["detected"] for r in dmg]) if dmg else float("nan")
+        fa = np.mean([r["flagged"] for r in clean]) if clean else float("nan")
+        sp = np.mean([r["spurious"] > 0 for r in dmg]) if dmg else float("nan")
+        lines.append(f"\n== {cfg}: recall {rec:.1%} over {len(dmg)} defects; clean flagged {fa:.1%} "
+                     f"of {len(clean)}; damaged meshes with a spurious cluster {sp:.1%}")
+        lines.append(f"  {'kind':<5} {'size':>6} {'n':>5} {'recall':>8}")
+        for kind in ("flip", "hole"):
+            for b in ("1", "2-5", "6-10", "11-30"):
+                sel = [r["detected"] for r in dmg if r["kind"] == kind and size_bin(kind, r["size"]) == b]
+                if sel:
+                    lines.append(f"  {kind:<5} {b:>6} {len(sel):>5} {np.mean(sel):>8.1%}")
+        t = [r["timings"] for r in rs if r["timings"]]
+        if t:
+            med = {k: float(np.median([x[k] for x in t])) for k in t[0]}
+            other = med["total"] - med["render"] - med["raycast"] - med["cluster"]
+            lines.append(f"  median s/mesh: total {med['total']:.3f} = render {med['render']:.3f} + raycast "
+                         f"{med['raycast']:.3f} + cluster {med['cluster']:.3f} + other {other:.3f}; "
+                         f"p90 total {np.percentile([x['total'] for x in t], 90):.3f}")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", default="../shared/data")
+    ap.add_argument("--limit", type=int, default=None)
+    ap.add_argument("--workers", type=int, default=2, help="processes, each pinned to one core")
+    ap.add_argument("--sigma", type=float, default=1e-3, help="vertex jitter, fraction of the bounding radius")
+    ap.add_argument("--config", action="append", default=[], metavar="NAME:k=v,k=v",
+                    help="extra detection configurations to compare (default: the shipped defaults)")
+    ap.add_argument("--out", default="bench_out/detection.jsonl")
+    args = ap.parse_args(argv)
+    configs = {"default": {}}
+    for spec in args.config:
+        name, _, kv = spec.partition(":")
+        configs[name] = {k: (v.lower() == "true" if v.lower() in ("true", "false") else float(v) if "." in v or "e" in v else int(v))
+                         for k, v in (x.split("=") for x in kv.split(",") if x)}
+    paths = dev_meshes(Path(args.data), args.limit)
+    jobs = [(i, p, args.sigma, configs) for i, p in enumerate(paths)]
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    from pipeline.progress import Progress  # bench may use the pipeline's progress bar
+
+    bar = Progress(len(jobs), "detection bench")
+    rows = []
+    t0 = time.time()
+    with open(args.out, "w") as fh:
+        if args.workers > 1:
+            ctx = get_context("spawn")
+            pools = [ProcessPoolExecutor(1, mp_context=ctx, initializer=_init_worker, initargs=(c,))
+                     for c in range(args.workers)]
+            futs = [pools[i % len(pools)].submit(run_mesh, j) for i, j in enumerate(jobs)]
+            for f in futs:
+                res = f.result()
+                rows.extend(res)
+                fh.write("".join(json.dumps(r) + "\n" for r in res))
+                bar.update(1)
+            for p in pools:
+                p.shutdown()
+        else:
+            _init_worker(0)
+            for j in jobs:
+                res = run_mesh(j)
+                rows.extend(res)
+                fh.write("".join(json.dumps(r) + "\n" for r in res))
+                bar.update(1)
+    print(f"{len(paths)} dev meshes, jitter sigma {args.sigma} of the bounding radius, "
+          f"{time.time() - t0:.0f} s wall on {args.workers} worker(s), one core each")
+    print(report(rows))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

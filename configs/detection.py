@@ -1,0 +1,50 @@
+"""Defaults of Alg. 1 (broken-point detection) and Alg. 2 (damage-region extraction)."""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+
+
+@dataclass(frozen=True)
+class DetectConfig:
+    # --- Alg. 1, the paper's defaults ---------------------------------------------------
+    N_v: int = 48              # viewpoints on a Fibonacci sphere
+    H: int = 640               # rasterization resolution (H x H)
+    eps_dot: float = 1e-4      # back-face test: candidate when n . d > -eps_dot
+    eps_cls: float = 0.05      # DBSCAN radius (unit-sphere frame)
+    tau_bp: int = 10           # clusters with fewer points are discarded
+    # --- ours (the paper leaves them open) -----------------------------------------------
+    view_distance: float = 3.0   # camera distance from the center of the unit sphere
+    fov_margin: float = 1.05     # field of view covers the unit sphere times this margin
+    # A confirmed reference hit must face the camera by at least this much
+    # (n_ref . d < -ref_facing).  eps_dot is the paper's choice; see the README's benchmark.
+    ref_facing: float = 1e-4
+    # Two-sided-sheet guard (ours): no confirmation where the reference has a surface facing
+    # away within this distance behind the first hit (0 disables; see the README benchmark).
+    sheet_gap: float = 0.01
+    # Opening (3x3, this many times) of each view's confirmed pixels (ours): removes the
+    # 1-2 pixel bands where a jittered mesh and its reference disagree at rims and silhouettes.
+    confirm_open: int = 1
+    # A cluster must be seen from this many distinct views (ours; 1 = the paper).
+    min_views: int = 4
+    # Coverage test (beyond the paper): the reference is seen at a pixel where the mesh shows
+    # nothing, or shows a surface more than `coverage_gap` farther than the reference.
+    coverage: bool = True
+    coverage_gap: float = 0.02
+    coverage_erode: int = 1      # pixels eroded off coverage masks (silhouette jitter)
+    # Cast rays only for candidates where the reference's raster (or a neighbouring pixel)
+    # shows a camera-facing reference surface; Embree still decides each one.
+    raster_prefilter: bool = True
+    dedupe_voxel: float = 0.005  # voxel size for the weighted DBSCAN dedupe
+
+    def override(self, **kw) -> "DetectConfig":
+        names = {f.name for f in fields(self)}
+        bad = set(kw) - names
+        if bad:
+            raise KeyError(f"unknown detection setting(s): {', '.join(sorted(bad))}")
+        return replace(self, **kw)
+
+
+@dataclass(frozen=True)
+class RegionConfig:
+    w_B: int = 3     # target grown by this many BFS rings around the seed faces
+    w_ctx: int = 1   # context: BFS rings around the target's boundary

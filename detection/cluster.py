@@ -1,0 +1,56 @@
+"""Alg. 1, line 9: DBSCAN of the confirmed broken points; small clusters are dropped.
+
+Beyond the paper, a cluster must be seen from `min_views` distinct views: a real defect is
+a surface seen from many directions, while the disagreements of a mesh that is not exactly
+its reference (grazing rims and silhouettes) show in one to three views.
+
+Tens of thousands of points fall on a few defects, so points are first deduplicated onto a
+fine voxel grid and DBSCAN runs on the voxel means weighted by their point counts
+(`sample_weight`), which gives the same clusters as on the raw points up to the voxel size.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from sklearn.cluster import DBSCAN
+
+
+@dataclass
+class Cluster:
+    size: int              # number of broken points (pixels) in the cluster
+    center: np.ndarray     # mean point (unit-sphere frame)
+    points: np.ndarray     # (n, 3) voxel-mean points, for region extraction
+    weights: np.ndarray    # (n,) raw points per voxel point
+    members: np.ndarray    # indices of the raw input points in this cluster
+
+
+def cluster_points(points: np.ndarray, eps: float, tau_bp: int, voxel: float,
+                   view: np.ndarray | None = None, min_views: int = 1) -> list[Cluster]:
+    """DBSCAN clusters of at least `tau_bp` points, each seen from at least `min_views`
+    distinct views (`view` gives the view of each point)."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(points) < tau_bp:
+        return []
+    keys = np.floor(points / voxel).astype(np.int64)
+    _, inv, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    reps = np.zeros((len(counts), 3))
+    np.add.at(reps, inv, points)
+    reps /= counts[:, None]
+    labels = DBSCAN(eps=eps, min_samples=tau_bp).fit(reps, sample_weight=counts).labels_
+    out = []
+    point_label = labels[inv]
+    for lab in np.unique(labels[labels >= 0]):
+        sel = labels == lab
+        w = counts[sel]
+        size = int(w.sum())
+        members = np.flatnonzero(point_label == lab)
+        if size < tau_bp:
+            continue
+        if view is not None and min_views > 1 and len(np.unique(view[members])) < min_views:
+            continue
+        pts = reps[sel]
+        out.append(Cluster(size, (pts * w[:, None]).sum(0) / size, pts, w, members))
+    out.sort(key=lambda c: -c.size)
+    return out

@@ -1,0 +1,67 @@
+"""Alg. 1, line 7: confirm candidates by casting the pixel's ray against the reference with
+Embree; a candidate is confirmed when the first reference hit is a correctly oriented
+(camera-facing) face.  The broken point is recorded where the reference surface is."""
+from __future__ import annotations
+
+import numpy as np
+
+from polymesh import PolyMesh
+from polymesh.triangulate import triangulate
+
+
+class EmbreeUnavailable(RuntimeError):
+    pass
+
+
+class ReferenceSurface:
+    """The reference mesh (unit-sphere frame) behind an Embree BVH."""
+
+    def __init__(self, mesh: PolyMesh):
+        import trimesh
+
+        try:
+            from trimesh.ray.ray_pyembree import RayMeshIntersector
+        except ImportError as exc:  # pragma: no cover - depends on the install
+            raise EmbreeUnavailable("Embree ray casting needs embreex: pip install embreex") from exc
+        tris, self.face_of = triangulate(mesh)
+        self.mesh = mesh
+        self.tris = tris
+        self.tm = trimesh.Trimesh(mesh.vertices, tris, process=False, validate=False)
+        self.intersector = RayMeshIntersector(self.tm, scale_to_box=False)
+        n = np.cross(mesh.vertices[tris[:, 1]] - mesh.vertices[tris[:, 0]],
+                     mesh.vertices[tris[:, 2]] - mesh.vertices[tris[:, 0]])
+        ln = np.linalg.norm(n, axis=1, keepdims=True)
+        self.normals = n / np.where(ln > 0, ln, 1.0)
+
+    def first_hits(self, origins: np.ndarray, dirs: np.ndarray):
+        """For each ray: (hit?, hit location (n, 3), reference triangle or -1)."""
+        n = len(dirs)
+        tri = np.full(n, -1, dtype=np.int64)
+        loc = np.full((n, 3), np.nan)
+        if n == 0:
+            return tri >= 0, loc, tri
+        locations, index_ray, index_tri = self.intersector.intersects_location(
+            origins, dirs, multiple_hits=False)
+        tri[index_ray] = index_tri
+        loc[index_ray] = locations
+        return tri >= 0, loc, tri
+
+    def confirm(self, origins: np.ndarray, dirs: np.ndarray, ref_facing: float, sheet_gap: float = 0.0):
+        """Confirmed mask and reference hit points of candidate rays.
+
+        With `sheet_gap` > 0, a hit is not confirmed when the reference itself has a surface
+        facing away within `sheet_gap` behind it along the ray: a two-sided sheet (or two
+        crossing sheets) whose depth order a little vertex noise in the mesh can swap."""
+        hit, loc, tri = self.first_hits(origins, dirs)
+        facing = np.zeros(len(dirs), dtype=bool)
+        facing[hit] = np.einsum("ij,ij->i", self.normals[tri[hit]], dirs[hit]) < -ref_facing
+        if sheet_gap > 0 and facing.any():
+            idx = np.flatnonzero(facing)
+            step = 1e-6
+            o2 = loc[idx] + dirs[idx] * step
+            hit2, loc2, tri2 = self.first_hits(o2, dirs[idx])
+            gap = np.linalg.norm(loc2 - o2, axis=1) + step
+            away = np.zeros(len(idx), dtype=bool)
+            away[hit2] = np.einsum("ij,ij->i", self.normals[tri2[hit2]], dirs[idx][hit2]) >= -ref_facing
+            facing[idx[hit2 & away & (gap < sheet_gap)]] = False
+        return facing, loc

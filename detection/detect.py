@@ -1,0 +1,144 @@
+"""Alg. 1, broken-point detection, end to end.
+
+Normalize mesh and reference to the unit sphere; rasterize the mesh from N_v Fibonacci
+views; pixels whose face is seen from behind are candidates (and, beyond the paper, pixels
+where the reference is seen but the mesh shows nothing or a surface much farther away);
+each candidate's ray is cast against the reference and confirmed when it first hits a
+camera-facing reference face, at which point the broken point is recorded; the confirmed
+points are clustered with DBSCAN.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy import ndimage
+
+from configs import DetectConfig
+from polymesh import PolyMesh, Similarity
+from polymesh.transform import used_vertices
+
+from .cluster import Cluster, cluster_points
+from .confirm import ReferenceSurface
+from .raster import rasterizer
+from .views import cameras
+
+BACKFACE, COVERAGE = 0, 1
+
+
+@dataclass
+class Detection:
+    transform: Similarity            # input coordinates -> unit-sphere frame
+    mesh_unit: PolyMesh              # the mesh in the unit-sphere frame
+    points: np.ndarray               # (N, 3) confirmed broken points, unit-sphere frame
+    source: np.ndarray               # (N,) BACKFACE or COVERAGE
+    view: np.ndarray                 # (N,) index of the view that saw each point
+    clusters: list[Cluster]
+    candidates: int                  # candidate pixels before confirmation
+    timings: dict = field(default_factory=dict)
+
+    @property
+    def n_broken(self) -> int:
+        return int(sum(c.size for c in self.clusters))
+
+
+def _erode(mask: np.ndarray, size: int, iterations: int) -> np.ndarray:
+    if iterations <= 0:
+        return mask
+    img = mask.reshape(size, size)
+    return ndimage.binary_erosion(img, iterations=iterations).reshape(-1)
+
+
+def _open_per_view(ok: np.ndarray, pix: np.ndarray, key: np.ndarray, size: int, it: int) -> np.ndarray:
+    """Morphological opening (3x3, `it` times) of the confirmed-pixel mask of each view and
+    candidate source (`key`): bands one or two pixels wide, where a mesh that is not exactly
+    its reference differs from it at silhouettes and open rims, vanish; any defect at least
+    3x3 pixels wide in a view stays."""
+    out = np.zeros_like(ok)
+    order = np.argsort(key, kind="stable")
+    k = key[order]
+    starts = np.r_[0, np.flatnonzero(np.diff(k)) + 1, len(k)]
+    for a, b in zip(starts[:-1], starts[1:]):
+        idx = order[a:b]
+        sel = ok[idx]
+        if not sel.any():
+            continue
+        img = np.zeros(size * size, dtype=bool)
+        img[pix[idx][sel]] = True
+        opened = ndimage.binary_opening(img.reshape(size, size), iterations=it).reshape(-1)
+        out[idx] = sel & opened[pix[idx]]
+    return out
+
+
+def _dilate(mask: np.ndarray, size: int) -> np.ndarray:
+    return ndimage.binary_dilation(mask.reshape(size, size)).reshape(-1)
+
+
+def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig(),
+           reference_surface: ReferenceSurface | None = None) -> Detection:
+    """Run Alg. 1 on `mesh` against `reference` (both in input coordinates)."""
+    t0 = time.perf_counter()
+    transform = Similarity.unit_sphere(np.concatenate([used_vertices(reference), used_vertices(mesh)]))
+    mesh_u = transform.apply_mesh(mesh)
+    ref_u = transform.apply_mesh(reference)
+    ref_surface = reference_surface or ReferenceSurface(ref_u)
+    rast = rasterizer(cfg.H)
+    rast.upload_mesh("mesh", mesh_u)
+    use_ref_raster = cfg.coverage or cfg.raster_prefilter
+    if use_ref_raster:
+        rast.upload_mesh("ref", ref_u)
+    cams = cameras(cfg.N_v, cfg.H, cfg.view_distance, cfg.fov_margin)
+    t_setup = time.perf_counter() - t0
+
+    origins, dirs, sources, pixels, views = [], [], [], [], []
+    t_render = 0.0
+    for cam_index, cam in enumerate(cams):
+        t = time.perf_counter()
+        img = rast.render("mesh", cam, cfg.eps_dot)
+        t_render += time.perf_counter() - t
+        ids = img[:, 0]
+        cand = ids < 0
+        src = np.zeros(len(ids), dtype=np.int8)
+        if use_ref_raster:
+            t = time.perf_counter()
+            rimg = rast.render("ref", cam, cfg.eps_dot)
+            t_render += time.perf_counter() - t
+            ref_front = rimg[:, 0] > 0
+            if cfg.raster_prefilter:
+                # The reference's own raster already says where its first surface faces away
+                # (or is absent); only rays it sees front-facing are worth casting.
+                cand &= ref_front | _dilate(ref_front, cfg.H)
+        if cfg.coverage:
+            uncovered = ref_front & ((ids == 0) | (img[:, 1] > rimg[:, 1] + cfg.coverage_gap))
+            uncovered = _erode(uncovered, cfg.H, cfg.coverage_erode) & ~cand
+            src[uncovered] = COVERAGE
+            cand |= uncovered
+        pix = np.flatnonzero(cand)
+        if len(pix):
+            d = cam.pixel_rays(pix)
+            dirs.append(d)
+            origins.append(np.broadcast_to(cam.eye, d.shape))
+            sources.append(src[pix])
+            pixels.append(pix)
+            views.append(np.full(len(pix), cam_index))
+    t = time.perf_counter()
+    if dirs:
+        dirs_a = np.concatenate(dirs)
+        orig_a = np.ascontiguousarray(np.concatenate(origins))
+        src_a = np.concatenate(sources)
+        ok, loc = ref_surface.confirm(orig_a, dirs_a, cfg.ref_facing, cfg.sheet_gap)
+        if cfg.confirm_open > 0:
+            ok = _open_per_view(ok, np.concatenate(pixels), np.concatenate(views) * 2 + src_a,
+                                cfg.H, cfg.confirm_open)
+        points, source, view = loc[ok], src_a[ok], np.concatenate(views)[ok]
+        n_cand = len(dirs_a)
+    else:
+        points, source, view, n_cand = np.zeros((0, 3)), np.zeros(0, dtype=np.int8), np.zeros(0, dtype=np.int64), 0
+    t_ray = time.perf_counter() - t
+    t = time.perf_counter()
+    clusters = cluster_points(points, cfg.eps_cls, cfg.tau_bp, cfg.dedupe_voxel, view, cfg.min_views)
+    t_cluster = time.perf_counter() - t
+    timings = {"setup": t_setup, "render": t_render, "raycast": t_ray, "cluster": t_cluster,
+               "total": time.perf_counter() - t0}
+    return Detection(transform, mesh_u, points, source, view, clusters, n_cand, timings)

@@ -1,0 +1,151 @@
+"""Alg. 2, damage-region extraction: broken-point clusters -> (target, context) face groups.
+
+Each cluster's points are mapped to their nearest faces (the seeds); seeds that are not
+face-connected are linked by shortest paths on the face-adjacency graph; the target is the
+seeds grown by w_B rings and the context the w_ctx rings around it.  Groups whose target or
+context overlap are merged (union-find) and re-linked, so every output target is one
+connected patch and the groups are pairwise disjoint.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from configs import RegionConfig
+from polymesh import PolyMesh
+from polymesh import graph
+from polymesh.triangulate import triangulate
+
+
+@dataclass
+class DamageGroup:
+    target: np.ndarray    # sorted face ids, one connected patch
+    context: np.ndarray   # sorted face ids, w_ctx rings around the target
+
+    def to_json(self) -> dict:
+        return {"target_faces": self.target.tolist(), "context_faces": self.context.tolist()}
+
+
+def closest_points_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray):
+    """Closest point of each triangle (a, b, c) to p, all arrays (n, 3) (Ericson, 5.1.5)."""
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = np.einsum("ij,ij->i", ab, ap), np.einsum("ij,ij->i", ac, ap)
+    bp = p - b
+    d3, d4 = np.einsum("ij,ij->i", ab, bp), np.einsum("ij,ij->i", ac, bp)
+    cp = p - c
+    d5, d6 = np.einsum("ij,ij->i", ab, cp), np.einsum("ij,ij->i", ac, cp)
+    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        denom = va + vb + vc
+        v = np.where(denom != 0, vb / denom, 0.0)
+        w = np.where(denom != 0, vc / denom, 0.0)
+        res = a + ab * v[:, None] + ac * w[:, None]          # interior
+        # edges
+        t_ab = np.where(d1 - d3 != 0, d1 / (d1 - d3), 0.0)
+        t_ac = np.where(d2 - d6 != 0, d2 / (d2 - d6), 0.0)
+        t_bc = np.where((d4 - d3) + (d5 - d6) != 0, (d4 - d3) / ((d4 - d3) + (d5 - d6)), 0.0)
+    e_bc = (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0)
+    res = np.where(e_bc[:, None], b + (c - b) * t_bc[:, None], res)
+    e_ac = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+    res = np.where(e_ac[:, None], a + ac * t_ac[:, None], res)
+    e_ab = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+    res = np.where(e_ab[:, None], a + ab * t_ab[:, None], res)
+    # vertices
+    res = np.where(((d6 >= 0) & (d5 <= d6))[:, None], c, res)
+    res = np.where(((d3 >= 0) & (d4 <= d3))[:, None], b, res)
+    res = np.where(((d1 <= 0) & (d2 <= 0))[:, None], a, res)
+    return res
+
+
+def nearest_faces(mesh: PolyMesh, points: np.ndarray, k: int = 16) -> np.ndarray:
+    """The polygon face nearest to each point: exact point-triangle distances over the k
+    triangles with the nearest centroids."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    tris, face_of = triangulate(mesh)
+    v = mesh.vertices
+    tree = mesh.cached("centroid_tree", lambda: cKDTree(v[tris].mean(axis=1)))
+    k = min(k, len(tris))
+    _, cand = tree.query(points, k=k)
+    cand = cand.reshape(len(points), k)
+    flat = cand.reshape(-1)
+    rep = np.repeat(points, k, axis=0)
+    cp = closest_points_on_triangles(rep, v[tris[flat, 0]], v[tris[flat, 1]], v[tris[flat, 2]])
+    dist = np.linalg.norm(cp - rep, axis=1).reshape(len(points), k)
+    best = cand[np.arange(len(points)), np.argmin(dist, axis=1)]
+    return face_of[best]
+
+
+def link_seeds(mesh: PolyMesh, seeds: np.ndarray) -> list[np.ndarray]:
+    """Join seed components by shortest face paths; seeds in different mesh components
+    cannot be joined and come back as separate connected sets."""
+    comps = graph.connected_components(mesh, seeds)
+    linked = []
+    while comps:
+        cur = comps.pop(0)
+        while comps:
+            others = np.concatenate(comps)
+            path = graph.shortest_path(mesh, cur, others)
+            if path is None:
+                break
+            end = path[-1]
+            j = next(i for i, c in enumerate(comps) if end in c)
+            cur = np.union1d(np.union1d(cur, path), comps.pop(j))
+        linked.append(np.sort(cur))
+        # components unreachable from `cur` stay in `comps` and start their own set
+    return linked
+
+
+def _context(mesh: PolyMesh, target: np.ndarray, w_ctx: int) -> np.ndarray:
+    return np.setdiff1d(graph.grow(mesh, target, w_ctx), target)
+
+
+class _UnionFind:
+    def __init__(self, n):
+        self.parent = list(range(n))
+
+    def find(self, i):
+        while self.parent[i] != i:
+            self.parent[i] = self.parent[self.parent[i]]
+            i = self.parent[i]
+        return i
+
+    def union(self, i, j):
+        self.parent[self.find(i)] = self.find(j)
+
+
+def merge_groups(mesh: PolyMesh, targets: list[np.ndarray], cfg: RegionConfig) -> list[DamageGroup]:
+    """Merge groups whose target or context overlap until all are disjoint and connected."""
+    n_faces = mesh.n_faces
+    while True:
+        groups = [DamageGroup(t, _context(mesh, t, cfg.w_ctx)) for t in targets]
+        owner = np.full(n_faces, -1, dtype=np.int64)
+        uf = _UnionFind(len(groups))
+        for i, g in enumerate(groups):
+            faces = np.concatenate([g.target, g.context])
+            for j in np.unique(owner[faces][owner[faces] >= 0]):
+                uf.union(i, int(j))
+            owner[faces] = i
+        roots = {}
+        for i in range(len(groups)):
+            roots.setdefault(uf.find(i), []).append(i)
+        if len(roots) == len(groups):
+            return sorted(groups, key=lambda g: int(g.target[0]))
+        merged = []
+        for members in roots.values():
+            t = np.unique(np.concatenate([targets[i] for i in members]))
+            merged.extend(link_seeds(mesh, t))
+        targets = merged
+
+
+def extract_regions(mesh: PolyMesh, clusters, cfg: RegionConfig = RegionConfig()) -> list[DamageGroup]:
+    """Alg. 2.  `clusters` are point sets (n, 3) in the same frame as `mesh`."""
+    targets = []
+    for pts in clusters:
+        seeds = np.unique(nearest_faces(mesh, pts))
+        for linked in link_seeds(mesh, seeds):
+            targets.append(graph.grow(mesh, linked, cfg.w_B))
+    if not targets:
+        return []
+    return merge_groups(mesh, targets, cfg)

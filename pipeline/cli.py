@@ -1,0 +1,82 @@
+"""The `meshfim` command."""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+def _parse_set(items: list[str]) -> dict:
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise SystemExit(f"--set expects NAME=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        low = v.lower()
+        if low in ("true", "false"):
+            out[k] = low == "true"
+        else:
+            try:
+                out[k] = int(v)
+            except ValueError:
+                out[k] = float(v)
+    return out
+
+
+def cmd_check(args) -> int:
+    from configs import DetectConfig, RegionConfig
+    from .check import exit_code, junit_xml, run_check, summary, write_report
+    from polymesh.io import atomic_write_bytes
+
+    meshes = Path(args.meshes)
+    if meshes.is_dir() and args.ref is not None:
+        print("meshfim check: --ref is for a single mesh file; use --ref-dir for a folder", file=sys.stderr)
+        return 2
+    if args.ref_dir is None and args.ref is None:
+        print("meshfim check: give --ref-dir REFS (or --ref FILE for one mesh)", file=sys.stderr)
+        return 2
+    if not meshes.exists():
+        print(f"meshfim check: no such file or folder: {meshes}", file=sys.stderr)
+        return 2
+    try:
+        det_cfg = DetectConfig().override(**_parse_set(args.set))
+    except KeyError as exc:
+        print(f"meshfim check: {exc.args[0]}", file=sys.stderr)
+        return 2
+    results = run_check(meshes, ref_dir=args.ref_dir, ref=args.ref, workers=args.workers,
+                        det_cfg=det_cfg, reg_cfg=RegionConfig(), progress=not args.quiet)
+    if not results:
+        print(f"meshfim check: no meshes found under {meshes}", file=sys.stderr)
+        return 2
+    write_report(results, Path(args.report), det_cfg)
+    if args.junit:
+        atomic_write_bytes(Path(args.junit), junit_xml(results).encode())
+    print(summary(results), file=sys.stderr)
+    print(f"report: {args.report}", file=sys.stderr)
+    return exit_code(results)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="meshfim", description="Local low-poly mesh repair with MeshFIM.")
+    sub = p.add_subparsers(dest="command", required=True)
+    c = sub.add_parser("check", help="detect defects (Alg. 1 + 2) for CI; exit 0 clean, 1 defective, 2 error")
+    c.add_argument("meshes", help="a folder of meshes (searched recursively) or one mesh file")
+    c.add_argument("--ref-dir", help="folder of references: REFS/<name>.<any supported extension>")
+    c.add_argument("--ref", help="the reference of a single mesh file")
+    c.add_argument("--report", default="report.json", help="machine-readable report (JSON)")
+    c.add_argument("--junit", help="also write a JUnit XML file (one test case per mesh)")
+    c.add_argument("--workers", type=int, default=1, help="processes checking meshes in parallel")
+    c.add_argument("--set", action="append", metavar="NAME=VALUE",
+                   help="override a detection setting of configs/detection.py, e.g. --set coverage=false")
+    c.add_argument("--quiet", action="store_true", help="no progress bar")
+    c.set_defaults(func=cmd_check)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

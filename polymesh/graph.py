@@ -1,0 +1,202 @@
+"""The face graph of a polygon mesh: edges, face adjacency, BFS rings, boundaries,
+components and shortest paths.  Everything vectorized; results cached on the mesh."""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse import csgraph
+
+from .mesh import PolyMesh, _next_corner_index
+
+
+def directed_edges(mesh: PolyMesh) -> tuple[np.ndarray, np.ndarray]:
+    """All half-edges (E, 2) as (from, to) in winding order, and the face of each."""
+
+    def build():
+        f = mesh.faces
+        valid = f >= 0
+        nxt = np.take_along_axis(f, _next_corner_index(f), axis=1)
+        edges = np.stack([f[valid], nxt[valid]], axis=1)
+        face_of = np.nonzero(valid)[0]
+        return edges, face_of
+
+    return mesh.cached("directed_edges", build)
+
+
+def edge_groups(mesh: PolyMesh):
+    """Undirected edges: (unique (U, 2) sorted vertex pairs, inverse map half-edge -> U,
+    count of half-edges per undirected edge)."""
+
+    def build():
+        he, _ = directed_edges(mesh)
+        key = np.sort(he, axis=1)
+        uniq, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+        return uniq, inv.reshape(-1), counts
+
+    return mesh.cached("edge_groups", build)
+
+
+def face_adjacency(mesh: PolyMesh) -> sp.csr_matrix:
+    """Symmetric (F, F) boolean CSR: faces that share an edge.  On a non-manifold edge every
+    pair of its faces is adjacent."""
+
+    def build():
+        he, face_of = directed_edges(mesh)
+        _, inv, counts = edge_groups(mesh)
+        order = np.argsort(inv, kind="stable")
+        g = inv[order]
+        fo = face_of[order]
+        starts = np.r_[0, np.flatnonzero(np.diff(g)) + 1]
+        sizes = np.diff(np.r_[starts, len(g)])
+        rows, cols = [], []
+        two = starts[sizes == 2]
+        rows.append(fo[two])
+        cols.append(fo[two + 1])
+        for s, n in zip(starts[sizes > 2], sizes[sizes > 2]):  # non-manifold edges are rare
+            idx = fo[s : s + n]
+            a, b = np.triu_indices(n, 1)
+            rows.append(idx[a])
+            cols.append(idx[b])
+        r = np.concatenate(rows)
+        c = np.concatenate(cols)
+        keep = r != c
+        r, c = r[keep], c[keep]
+        n = mesh.n_faces
+        m = sp.coo_matrix((np.ones(2 * len(r), dtype=bool), (np.r_[r, c], np.r_[c, r])), shape=(n, n))
+        m = m.tocsr()
+        m.sum_duplicates()
+        m.data[:] = True
+        return m
+
+    return mesh.cached("face_adjacency", build)
+
+
+def _mask(n: int, faces) -> np.ndarray:
+    m = np.zeros(n, dtype=bool)
+    m[np.asarray(faces, dtype=np.int64)] = True
+    return m
+
+
+def neighbors(mesh: PolyMesh, faces) -> np.ndarray:
+    """Faces adjacent to any face of `faces`, excluding `faces` themselves."""
+    adj = face_adjacency(mesh)
+    faces = np.asarray(faces, dtype=np.int64)
+    hit = np.unique(adj[faces].indices)
+    return hit[~_mask(mesh.n_faces, faces)[hit]]
+
+
+def bfs_rings(mesh: PolyMesh, seeds, rings: int, within=None) -> list[np.ndarray]:
+    """Ring 0 is the seed set; ring r holds the faces at graph distance exactly r.
+    `within` (a boolean mask) restricts growth to those faces."""
+    seen = _mask(mesh.n_faces, seeds)
+    out = [np.flatnonzero(seen)]
+    adj = face_adjacency(mesh)
+    frontier = out[0]
+    for _ in range(rings):
+        if len(frontier) == 0:
+            break
+        cand = np.unique(adj[frontier].indices)
+        cand = cand[~seen[cand]]
+        if within is not None:
+            cand = cand[within[cand]]
+        seen[cand] = True
+        out.append(cand)
+        frontier = cand
+    return out
+
+
+def grow(mesh: PolyMesh, seeds, rings: int, within=None) -> np.ndarray:
+    """Seeds plus every face within `rings` BFS rings of them (sorted face ids)."""
+    return np.sort(np.concatenate(bfs_rings(mesh, seeds, rings, within)))
+
+
+def connected_components(mesh: PolyMesh, faces=None) -> list[np.ndarray]:
+    """Connected components over shared edges, of the whole mesh or of the subset `faces`,
+    largest first."""
+    adj = face_adjacency(mesh)
+    if faces is None:
+        faces = np.arange(mesh.n_faces)
+    faces = np.asarray(faces, dtype=np.int64)
+    if len(faces) == 0:
+        return []
+    sub = adj[faces][:, faces]
+    n, labels = csgraph.connected_components(sub, directed=False)
+    order = np.argsort(labels, kind="stable")
+    groups = np.split(faces[order], np.flatnonzero(np.diff(labels[order])) + 1)
+    return sorted(groups, key=len, reverse=True)
+
+
+def is_connected(mesh: PolyMesh, faces) -> bool:
+    return len(connected_components(mesh, faces)) == 1
+
+
+def shortest_path(mesh: PolyMesh, sources, targets) -> np.ndarray | None:
+    """A shortest face path (BFS on the face graph) from any face of `sources` to any face of
+    `targets`, endpoints included; None when they lie in different components."""
+    adj = face_adjacency(mesh).astype(np.float32)
+    sources = np.asarray(sources, dtype=np.int64)
+    dist, pred, src = csgraph.dijkstra(adj, directed=False, indices=sources, unweighted=True,
+                                       min_only=True, return_predecessors=True)
+    targets = np.asarray(targets, dtype=np.int64)
+    d = dist[targets]
+    if not np.isfinite(d).any():
+        return None
+    node = int(targets[np.argmin(d)])
+    path = [node]
+    while pred[node] >= 0:
+        node = int(pred[node])
+        path.append(node)
+    return np.array(path[::-1], dtype=np.int64)
+
+
+def boundary_edges(mesh: PolyMesh) -> np.ndarray:
+    """Half-edges (from, to) whose undirected edge is used by exactly one face, in the
+    winding of that face."""
+    he, _ = directed_edges(mesh)
+    _, inv, counts = edge_groups(mesh)
+    return he[counts[inv] == 1]
+
+
+def nonmanifold_edges(mesh: PolyMesh) -> np.ndarray:
+    uniq, _, counts = edge_groups(mesh)
+    return uniq[counts > 2]
+
+
+def boundary_loops(mesh: PolyMesh) -> list[np.ndarray]:
+    """Boundary edges chained into vertex loops, following face winding.  Where a boundary
+    vertex has several outgoing boundary edges (a pinch), loops are split there."""
+    be = boundary_edges(mesh)
+    if len(be) == 0:
+        return []
+    order = np.argsort(be[:, 0], kind="stable")
+    be = be[order]
+    used = np.zeros(len(be), dtype=bool)
+    start_of = {}
+    for i, v in enumerate(be[:, 0]):
+        start_of.setdefault(int(v), []).append(i)
+    loops = []
+    for i in range(len(be)):
+        if used[i]:
+            continue
+        loop = []
+        j = i
+        while j is not None and not used[j]:
+            used[j] = True
+            loop.append(int(be[j, 0]))
+            nxt = [k for k in start_of.get(int(be[j, 1]), []) if not used[k]]
+            j = nxt[0] if nxt else None
+        loops.append(np.array(loop, dtype=np.int64))
+    return loops
+
+
+def region_boundary_vertices(mesh: PolyMesh, region) -> np.ndarray:
+    """Vertices on the edges between `region` and the rest of the mesh (the exposed
+    boundary once the region is removed)."""
+    he, face_of = directed_edges(mesh)
+    _, inv, _ = edge_groups(mesh)
+    inside = _mask(mesh.n_faces, region)[face_of]
+    n_edges = inv.max() + 1
+    in_count = np.bincount(inv[inside], minlength=n_edges)
+    out_count = np.bincount(inv[~inside], minlength=n_edges)
+    shared = (in_count > 0) & (out_count > 0)
+    return np.unique(he[shared[inv]])

@@ -1,0 +1,41 @@
+"""Triangulation for rendering, ray casting and sampling, with a map back to polygon faces."""
+from __future__ import annotations
+
+import numpy as np
+
+from .mesh import PolyMesh
+
+
+def triangulate(mesh: PolyMesh) -> tuple[np.ndarray, np.ndarray]:
+    """Fan-triangulate every polygon, keeping winding.
+
+    Returns (triangles (T, 3) vertex ids, face_of (T,) polygon face of each triangle); the
+    triangles of face i are contiguous and in face order.
+    """
+
+    def build():
+        f = mesh.faces
+        sizes = mesh.face_sizes
+        k = f.shape[1]
+        tris, owners = [], []
+        for j in range(1, k - 1):  # fan (0, j, j+1) exists where the face has > j+1 corners
+            has = sizes > j + 1
+            ids = np.flatnonzero(has)
+            tris.append(np.stack([f[ids, 0], f[ids, j], f[ids, j + 1]], axis=1))
+            owners.append(ids)
+        tris = np.concatenate(tris)
+        owners = np.concatenate(owners)
+        order = np.argsort(owners, kind="stable")
+        return tris[order], owners[order]
+
+    return mesh.cached("triangulate", build)
+
+
+def triangle_areas(vertices: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    a, b, c = (vertices[tris[:, i]] for i in range(3))
+    return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+
+
+def face_areas(mesh: PolyMesh) -> np.ndarray:
+    tris, face_of = triangulate(mesh)
+    return np.bincount(face_of, weights=triangle_areas(mesh.vertices, tris), minlength=mesh.n_faces)

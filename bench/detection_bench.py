@@ -44,20 +44,15 @@ def _init_worker(core: int | None):
             pass
 
 
-def run_mesh(args):
-    index, path, sigma, configs = args
+def variants(index: int, path: str, sigma: float):
+    """The reference and the five jittered copies of dev mesh `index` (deterministic)."""
     from bench.inject import jitter, make_damaged, subdivide_reference, visible_faces
-    from configs import DetectConfig, RegionConfig
-    from detection.cluster import cluster_points
-    from detection.detect import BACKFACE, detect
-    from detection.regions import extract_regions
     from polymesh import load
 
     rng = np.random.default_rng(1000 + index)
     clean = load(path)
     ref = subdivide_reference(clean)
     vis = visible_faces(clean)
-    out = []
     for kind, size in VARIANTS:
         if isinstance(size, str):
             lo, hi = map(int, size.split("-"))
@@ -65,27 +60,49 @@ def run_mesh(args):
         else:
             n = size
         if kind == "clean":
-            mesh, defect = jitter(clean, sigma, rng), None
-        else:
-            made = make_damaged(clean, kind, n, rng, vis, sigma)
-            if made is None:
-                continue
-            mesh, defect = made
+            yield kind, n, clean, ref, jitter(clean, sigma, rng), None
+            continue
+        made = make_damaged(clean, kind, n, rng, vis, sigma)
+        if made is not None:
+            yield (kind, n, clean, ref) + made
+
+
+def hits(det, clusters, defect) -> list[bool]:
+    """For each cluster: does its Alg. 2 region reach the defect's ground-truth faces?"""
+    from configs import RegionConfig
+    from detection.regions import extract_regions
+
+    out = []
+    for c in clusters:
+        groups = extract_regions(det.mesh_unit, [c.points], RegionConfig())
+        out.append(defect is not None and any(np.isin(defect.gt_faces, g.target).any() for g in groups))
+    return out
+
+
+def run_mesh(args):
+    index, path, sigma, configs = args
+    from configs import DetectConfig
+    from detection.cluster import cluster_points
+    from detection.detect import BACKFACE, detect
+
+    out = []
+    for kind, n, clean, ref, mesh, defect in variants(index, path, sigma):
         for name, overrides in configs.items():
             cfg = DetectConfig().override(**overrides)
             det = detect(mesh, ref, cfg)
-            variants = {name: det.clusters}
+            results = {name: det.clusters}
             if cfg.coverage:
                 bf = det.source == BACKFACE
-                variants[name + "+nocov"] = cluster_points(det.points[bf], cfg.eps_cls, cfg.tau_bp,
-                                                           cfg.dedupe_voxel, det.view[bf], cfg.min_views)
-            for vname, clusters in variants.items():
-                groups = [extract_regions(det.mesh_unit, [c.points], RegionConfig()) for c in clusters]
-                hits = [defect is not None and any(np.isin(defect.gt_faces, g.target).any() for g in gs)
-                        for gs in groups]
+                results[name + "+nocov"] = cluster_points(det.points[bf], cfg.eps_cls, cfg.tau_bp,
+                                                          cfg.dedupe_voxel, det.view[bf], cfg.min_views)
+            for vname, clusters in results.items():
+                h = hits(det, clusters, defect)
                 out.append({"mesh": Path(path).name, "faces": clean.n_faces, "kind": kind, "size": n,
-                            "config": vname, "flagged": bool(clusters), "detected": bool(any(hits)),
-                            "spurious": int(len(hits) - sum(hits)),
+                            "config": vname, "flagged": bool(clusters), "detected": bool(any(h)),
+                            "spurious": int(len(h) - sum(h)),
+                            # per cluster: points, distinct views, reaches the defect
+                            "clusters": [[int(c.size), int(len(np.unique(det.view[c.members]))), bool(x)]
+                                         for c, x in zip(clusters, h)],
                             "timings": det.timings if vname == name else None})
     return out
 

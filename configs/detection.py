@@ -30,6 +30,7 @@ class DetectConfig:
     # nothing, or shows a surface more than `coverage_gap` farther than the reference.
     coverage: bool = True
     coverage_gap: float = 0.02
+    coverage_facing: float = 0.2  # the reference must face the camera: n_ref . d < -this
     coverage_erode: int = 1      # pixels eroded off coverage masks (silhouette jitter)
     # Cast rays only for candidates where the reference's raster (or a neighbouring pixel)
     # shows a camera-facing reference surface; Embree still decides each one.

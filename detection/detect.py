@@ -111,6 +111,13 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
                 cand &= ref_front | _dilate(ref_front, cfg.H)
         if cfg.coverage:
             uncovered = ref_front & ((ids == 0) | (img[:, 1] > rimg[:, 1] + cfg.coverage_gap))
+            # Only where the reference faces the camera squarely: at grazing angles a vertex
+            # offset far below a pixel moves the silhouette or the depth by a lot.
+            upix = np.flatnonzero(uncovered)
+            if len(upix):
+                tri = rimg[upix, 0].astype(np.int64) - 1
+                nd = np.einsum("ij,ij->i", ref_surface.normals[tri], cam.pixel_rays(upix))
+                uncovered[upix[nd >= -cfg.coverage_facing]] = False
             uncovered = _erode(uncovered, cfg.H, cfg.coverage_erode) & ~cand
             src[uncovered] = COVERAGE
             cand |= uncovered

@@ -1,0 +1,82 @@
+"""Shared fixtures: small meshes whose answers are known."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from polymesh import PolyMesh
+
+ROOT = Path(__file__).resolve().parents[1]
+SAMPLES = ROOT / "samples"
+SHARED_DATA = ROOT.parent / "shared" / "data"
+
+
+def cube_sphere(n: int = 6, radius: float = 1.0) -> PolyMesh:
+    """A closed, outward-oriented all-quad sphere: a cube with n x n quads per side, projected."""
+    verts, faces = [], []
+    index = {}
+
+    def vid(p):
+        key = tuple(np.round(p, 9))
+        if key not in index:
+            index[key] = len(verts)
+            verts.append(p)
+        return index[key]
+
+    t = np.linspace(-1, 1, n + 1)
+    for axis in range(3):
+        for sign in (-1, 1):
+            u_ax, v_ax = [a for a in range(3) if a != axis]
+            for i in range(n):
+                for j in range(n):
+                    quad = []
+                    for di, dj in ((0, 0), (1, 0), (1, 1), (0, 1)):
+                        p = np.zeros(3)
+                        p[axis] = sign
+                        p[u_ax] = t[i + di]
+                        p[v_ax] = t[j + dj]
+                        quad.append(vid(p))
+                    a, b, c = (np.array(verts[k]) for k in quad[:3])
+                    if np.dot(np.cross(b - a, c - a), a) < 0:
+                        quad = quad[::-1]
+                    faces.append(quad)
+    v = np.array(verts, dtype=np.float64)
+    v = v / np.linalg.norm(v, axis=1, keepdims=True) * radius
+    return PolyMesh(v, np.array(faces))
+
+
+def grid_plane(n: int = 8) -> PolyMesh:
+    """An open n x n quad sheet in the z = 0 plane, facing +z."""
+    xs = np.linspace(-0.8, 0.8, n + 1)
+    X, Y = np.meshgrid(xs, xs, indexing="ij")
+    v = np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], axis=1)
+    idx = np.arange((n + 1) ** 2).reshape(n + 1, n + 1)
+    f = np.stack([idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()], axis=1)
+    return PolyMesh(v, f)
+
+
+@pytest.fixture
+def sphere():
+    return cube_sphere(6)
+
+
+@pytest.fixture
+def plane():
+    return grid_plane(8)
+
+
+def remove_faces(mesh: PolyMesh, faces) -> PolyMesh:
+    keep = np.ones(mesh.n_faces, dtype=bool)
+    keep[np.asarray(faces)] = False
+    return PolyMesh(mesh.vertices, mesh.faces[keep])
+
+
+def flip_faces(mesh: PolyMesh, faces) -> PolyMesh:
+    f = mesh.faces.copy()
+    for i in np.atleast_1d(faces):
+        k = int((f[i] >= 0).sum())
+        f[i, :k] = f[i, :k][::-1]
+    return PolyMesh(mesh.vertices, f)

@@ -1,0 +1,158 @@
+"""`meshfim check`: exit codes, report fields, JUnit, and a one-line error per bad input."""
+import json
+import os
+import shutil
+import subprocess
+import sys
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pytest
+
+from polymesh import PolyMesh, save
+
+from conftest import ROOT, SAMPLES
+
+TRUTH = json.loads((SAMPLES / "truth.json").read_text())
+
+
+def meshfim(*args, cwd=None):
+    cmd = [sys.executable, "-m", "pipeline.cli", *map(str, args)]
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    return subprocess.run(cmd, capture_output=True, text=True, cwd=cwd or ROOT, env=env, timeout=600)
+
+
+@pytest.fixture(scope="module")
+def sample_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("check")
+    proc = meshfim("check", SAMPLES / "meshes", "--ref-dir", SAMPLES / "refs",
+                   "--report", out / "report.json", "--junit", out / "junit.xml")
+    return proc, json.loads((out / "report.json").read_text()), ET.parse(out / "junit.xml")
+
+
+def test_samples_exit_1_and_report_finds_each_injected_defect(sample_run):
+    proc, report, _ = sample_run
+    assert proc.returncode == 1, proc.stderr
+    by = {m["mesh"]: m for m in report["meshes"]}
+    assert set(by) == set(TRUTH)
+    for name, truth in TRUTH.items():
+        m = by[name]
+        assert set(m) >= {"mesh", "status", "clusters", "groups", "seconds"}
+        assert isinstance(m["seconds"], float) and m["seconds"] > 0
+        if truth["kind"] == "clean":
+            assert m["status"] == "clean" and m["clusters"] == [] and m["groups"] == []
+            continue
+        assert m["status"] == "defective"
+        assert len(m["clusters"]) == 1
+        c = m["clusters"][0]
+        assert c["size"] >= 10 and len(c["center"]) == 3
+        (g,) = m["groups"]
+        assert set(truth["gt_faces"]) <= set(g["target_faces"])
+        assert not set(g["target_faces"]) & set(g["context_faces"])
+        assert all(0 <= f < truth["faces"] for f in g["target_faces"] + g["context_faces"])
+    assert report["exit_code"] == 1
+
+
+def test_cluster_centers_are_in_input_coordinates(sample_run):
+    from polymesh import load
+
+    _, report, _ = sample_run
+    m = next(x for x in report["meshes"] if x["mesh"] == "rock_flipped.obj")
+    mesh = load(SAMPLES / "meshes" / "rock_flipped.obj")
+    face = TRUTH["rock_flipped.obj"]["gt_faces"][0]
+    dist = np.linalg.norm(np.array(m["clusters"][0]["center"]) - mesh.face_centroids()[face])
+    radius = np.linalg.norm(mesh.vertices - mesh.vertices.mean(0), axis=1).max()
+    assert dist < 0.05 * radius
+
+
+def test_junit_has_one_case_per_mesh(sample_run):
+    _, _, tree = sample_run
+    suite = tree.getroot().find("testsuite")
+    assert suite.get("tests") == "3" and suite.get("failures") == "2" and suite.get("errors") == "0"
+    cases = {c.get("name"): c for c in suite.findall("testcase")}
+    assert cases["well_clean.obj"].find("failure") is None
+    assert cases["rock_flipped.obj"].find("failure") is not None
+
+
+def test_summary_and_progress_on_stderr(sample_run):
+    proc, _, _ = sample_run
+    assert "3 meshes: 1 clean, 2 defective, 0 could not be checked" in proc.stderr
+    assert "ETA" in proc.stderr
+
+
+def test_clean_folder_exits_0(tmp_path):
+    (tmp_path / "m").mkdir()
+    shutil.copy(SAMPLES / "meshes" / "well_clean.obj", tmp_path / "m")
+    proc = meshfim("check", tmp_path / "m", "--ref-dir", SAMPLES / "refs", "--report", tmp_path / "r.json", "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads((tmp_path / "r.json").read_text())["meshes"][0]["status"] == "clean"
+
+
+def test_single_file_with_ref(tmp_path):
+    proc = meshfim("check", SAMPLES / "meshes" / "rock_flipped.obj", "--ref", SAMPLES / "refs" / "rock_flipped.ply",
+                   "--report", tmp_path / "r.json", "--quiet")
+    assert proc.returncode == 1
+    (m,) = json.loads((tmp_path / "r.json").read_text())["meshes"]
+    assert m["mesh"] == "rock_flipped.obj" and m["status"] == "defective"
+
+
+def test_bad_inputs_each_get_one_line_and_the_rest_is_checked(tmp_path):
+    meshes, refs = tmp_path / "meshes", tmp_path / "refs"
+    meshes.mkdir()
+    refs.mkdir()
+    shutil.copy(SAMPLES / "meshes" / "well_clean.obj", meshes / "good.obj")
+    shutil.copy(SAMPLES / "refs" / "well_clean.ply", refs / "good.ply")
+    (meshes / "garbage.ply").write_bytes(b"\x00\x01\x02 not a mesh")
+    (meshes / "empty.obj").write_text("# nothing here\n")
+    (meshes / "nan.obj").write_text("v 0 0 0\nv nan 1 0\nv 0 1 0\nf 1 2 3\n")
+    (meshes / "orphan.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    (meshes / "badref.obj").write_text("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 2 3\n")
+    for name in ("garbage", "empty", "nan"):
+        shutil.copy(SAMPLES / "refs" / "well_clean.ply", refs / f"{name}.ply")
+    (refs / "badref.obj").write_text("v 0 0 0\nf 1 2 3\n")
+    proc = meshfim("check", meshes, "--ref-dir", refs, "--report", tmp_path / "r.json", "--junit", tmp_path / "j.xml")
+    assert proc.returncode == 2, proc.stderr
+    by = {m["mesh"]: m for m in json.loads((tmp_path / "r.json").read_text())["meshes"]}
+    assert by["good.obj"]["status"] == "clean"
+    expect = {"garbage.ply": "not a PLY", "empty.obj": "empty mesh", "nan.obj": "NaN",
+              "orphan.obj": "no reference", "badref.obj": "reference badref.obj"}
+    for name, text in expect.items():
+        assert by[name]["status"] == "error"
+        assert text in by[name]["error"] and "\n" not in by[name]["error"]
+        assert f"ERROR  {name}" in proc.stderr
+    suite = ET.parse(tmp_path / "j.xml").getroot().find("testsuite")
+    assert suite.get("errors") == "5"
+
+
+def test_non_manifold_mesh_is_checked_with_a_warning(tmp_path):
+    from conftest import cube_sphere
+
+    s = cube_sphere(4)
+    # a fin: an extra quad on an existing edge makes that edge non-manifold
+    a, b = s.faces[0, 0], s.faces[0, 1]
+    v = np.vstack([s.vertices, s.vertices[[a, b]] * 1.3])
+    n = len(s.vertices)
+    fin = np.array([[a, b, n + 1, n]])
+    mesh = PolyMesh(v, np.vstack([s.faces, fin]))
+    save(mesh, tmp_path / "fin.obj")
+    save(mesh, tmp_path / "fin_ref.obj")
+    proc = meshfim("check", tmp_path / "fin.obj", "--ref", tmp_path / "fin_ref.obj", "--report", tmp_path / "r.json", "--quiet")
+    (m,) = json.loads((tmp_path / "r.json").read_text())["meshes"]
+    assert proc.returncode == 0 and m["status"] == "clean"
+    assert "non-manifold" in m["warnings"][0]
+
+
+def test_usage_errors_exit_2(tmp_path):
+    assert meshfim("check", tmp_path / "nope", "--ref-dir", tmp_path).returncode == 2
+    assert meshfim("check", SAMPLES / "meshes").returncode == 2
+    assert meshfim("check", SAMPLES / "meshes", "--ref-dir", SAMPLES / "refs", "--set", "bogus=1").returncode == 2
+
+
+def test_parallel_workers_match_serial(tmp_path):
+    proc = meshfim("check", SAMPLES / "meshes", "--ref-dir", SAMPLES / "refs", "--report", tmp_path / "r.json",
+                   "--workers", "2", "--quiet")
+    assert proc.returncode == 1
+    par = {m["mesh"]: (m["status"], m["groups"]) for m in json.loads((tmp_path / "r.json").read_text())["meshes"]}
+    proc = meshfim("check", SAMPLES / "meshes", "--ref-dir", SAMPLES / "refs", "--report", tmp_path / "s.json", "--quiet")
+    ser = {m["mesh"]: (m["status"], m["groups"]) for m in json.loads((tmp_path / "s.json").read_text())["meshes"]}
+    assert par == ser

@@ -1,0 +1,85 @@
+import numpy as np
+import pytest
+
+from bench.inject import jitter, subdivide_reference
+from configs import DetectConfig
+from detection.detect import COVERAGE, detect
+from detection.regions import extract_regions
+from polymesh import graph, load
+
+from conftest import SAMPLES, cube_sphere, flip_faces, grid_plane, remove_faces
+
+
+def groups_of(det):
+    return extract_regions(det.mesh_unit, [c.points for c in det.clusters])
+
+
+def test_clean_mesh_against_itself_has_no_defect(sphere):
+    assert detect(sphere, sphere).clusters == []
+
+
+def test_open_sheet_against_itself_has_no_defect(plane):
+    # seen from behind, an open sheet shows back faces; the reference agrees, so nothing
+    assert detect(plane, plane).clusters == []
+    # without the raster pre-filter every back-face pixel reaches Embree, which rejects it
+    det = detect(plane, plane, DetectConfig(raster_prefilter=False))
+    assert det.candidates > 1000 and det.points.shape == (0, 3)
+
+
+def test_jittered_clean_mesh_against_denser_reference_has_no_defect(sphere):
+    noisy = jitter(sphere, 1e-3, np.random.default_rng(0))
+    assert detect(noisy, subdivide_reference(sphere)).clusters == []
+
+
+def test_real_clean_sample_has_no_defect():
+    mesh = load(SAMPLES / "meshes" / "well_clean.obj")
+    ref = load(SAMPLES / "refs" / "well_clean.ply")
+    assert detect(mesh, ref).clusters == []
+
+
+def test_flipped_face_found_at_the_right_face_ids(sphere):
+    bad = flip_faces(sphere, 40)
+    det = detect(bad, subdivide_reference(sphere))
+    assert len(det.clusters) == 1
+    groups = groups_of(det)
+    assert len(groups) == 1
+    # the seeds are exactly the flipped face, so the target is its 3-ring, the context 1 more
+    assert np.array_equal(groups[0].target, graph.grow(bad, [40], 3))
+    assert np.array_equal(groups[0].context, np.setdiff1d(graph.grow(bad, [40], 4), groups[0].target))
+    center = det.transform.invert(det.clusters[0].center)
+    assert np.linalg.norm(center - sphere.face_centroids()[40]) < 0.05
+
+
+def test_hole_is_found_where_the_reference_surface_is(sphere):
+    holed = remove_faces(sphere, [40])
+    rim_old = graph.neighbors(sphere, [40])
+    rim_new = rim_old - (rim_old > 40)
+    det = detect(holed, subdivide_reference(sphere))
+    assert len(det.clusters) == 1
+    # the broken points lie on the missing face (where the reference is), not on the far wall
+    center = det.transform.invert(det.clusters[0].center)
+    assert np.linalg.norm(center - sphere.face_centroids()[40]) < 0.05
+    (g,) = groups_of(det)
+    assert set(rim_new) <= set(g.target)
+
+
+def test_coverage_test_finds_hole_in_open_sheet_that_back_faces_cannot(plane):
+    holed = remove_faces(plane, [27, 28])
+    off = detect(holed, plane, DetectConfig(coverage=False))
+    assert off.clusters == []
+    on = detect(holed, plane)
+    assert len(on.clusters) == 1 and np.all(on.source == COVERAGE)
+    center = on.transform.invert(on.clusters[0].center)
+    assert np.linalg.norm(center - plane.face_centroids()[[27, 28]].mean(0)) < 0.05
+
+
+def test_rejects_nothing_silently_when_configured_like_the_paper(sphere):
+    paper = DetectConfig(coverage=False, confirm_open=0, min_views=1, sheet_gap=0.0)
+    det = detect(flip_faces(sphere, 7), sphere, paper)
+    (g,) = groups_of(det)
+    assert 7 in g.target
+
+
+def test_unknown_setting_is_refused():
+    with pytest.raises(KeyError):
+        DetectConfig().override(no_such_thing=1)

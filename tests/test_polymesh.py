@@ -1,0 +1,185 @@
+import numpy as np
+import pytest
+
+from polymesh import MeshError, PolyMesh, Similarity, load, save
+from polymesh import graph
+from polymesh.io import ply_bytes
+from polymesh.sampling import sample_surface
+from polymesh.triangulate import face_areas, triangulate
+
+from conftest import SAMPLES, cube_sphere, grid_plane, remove_faces
+
+
+def mixed_mesh():
+    """Two quads and a triangle, sharing edges, plus a pentagon."""
+    v = np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0], [0, 1, 0], [1, 1, 0], [2, 1, 0], [1, 2, 0],
+                  [3, 0, 0], [3.5, 1, 0], [3, 2, 0]], dtype=float) + 0.1234567890123
+    f = [[0, 1, 4, 3], [1, 2, 5, 4], [3, 4, 6], [2, 7, 8, 9, 5]]
+    out = np.full((4, 5), -1)
+    for i, r in enumerate(f):
+        out[i, : len(r)] = r
+    return PolyMesh(v, out)
+
+
+@pytest.mark.parametrize("ext", [".obj", ".ply"])
+def test_roundtrip_keeps_quads_order_and_exact_coordinates(tmp_path, ext):
+    m = mixed_mesh()
+    m.vertices[0] = [np.pi, -1 / 3, 1e-17]
+    save(m, tmp_path / f"m{ext}")
+    back = load(tmp_path / f"m{ext}")
+    assert np.array_equal(back.vertices, m.vertices)  # bit-exact
+    assert np.array_equal(back.faces, m.faces)        # same order, quads and n-gons kept
+    assert list(back.face_sizes) == [4, 4, 3, 5]
+
+
+def test_ascii_ply_with_extra_properties(tmp_path):
+    text = """ply
+format ascii 1.0
+element vertex 4
+property float x
+property float y
+property float z
+property uchar red
+element face 2
+property list uchar int vertex_indices
+property uchar flags
+end_header
+0 0 0 255
+1 0 0 255
+1 1 0 255
+0 1 0 255
+4 0 1 2 3 7
+3 0 2 3 1
+"""
+    (tmp_path / "a.ply").write_text(text)
+    m = load(tmp_path / "a.ply")
+    assert m.faces.tolist() == [[0, 1, 2, 3], [0, 2, 3, -1]]
+    assert np.array_equal(m.vertices[2], [1, 1, 0])
+
+
+def test_binary_ply_mixed_sizes(tmp_path):
+    m = mixed_mesh()
+    (tmp_path / "b.ply").write_bytes(ply_bytes(m))
+    assert np.array_equal(load(tmp_path / "b.ply").faces, m.faces)
+
+
+def test_obj_negative_indices_and_slashes(tmp_path):
+    (tmp_path / "n.obj").write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nvt 0 0\nf -4/1 -3/1 -2/1 -1/1\n")
+    assert load(tmp_path / "n.obj").faces.tolist() == [[0, 1, 2, 3]]
+
+
+def test_stl_and_glb_read_via_trimesh(tmp_path):
+    import trimesh
+
+    box = trimesh.creation.box()
+    for ext in ("stl", "glb"):
+        box.export(tmp_path / f"box.{ext}")
+        m = load(tmp_path / f"box.{ext}")
+        assert m.n_faces == 12 and m.n_vertices == 8  # welded back to the box's 8 corners
+        assert len(graph.boundary_edges(m)) == 0
+
+
+@pytest.mark.parametrize("content, message", [
+    ("", "empty mesh"),
+    ("v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n", "NaN"),
+    ("v 0 0 0\nv 1 0 0\nf 1 2 9\n", "past the end"),
+    ("v 0 0 x\n", "bad vertex"),
+])
+def test_bad_files_give_one_line_errors(tmp_path, content, message):
+    p = tmp_path / "bad.obj"
+    p.write_text(content)
+    with pytest.raises(MeshError) as e:
+        load(p)
+    assert message in str(e.value) and "\n" not in str(e.value)
+
+
+def test_unreadable_binary_and_unknown_format(tmp_path):
+    (tmp_path / "x.ply").write_bytes(b"\x00\x01garbage")
+    with pytest.raises(MeshError, match="not a PLY"):
+        load(tmp_path / "x.ply")
+    (tmp_path / "x.fbx").write_text("?")
+    with pytest.raises(MeshError, match="unsupported"):
+        load(tmp_path / "x.fbx")
+    with pytest.raises(MeshError, match="no such file"):
+        load(tmp_path / "missing.obj")
+
+
+def test_atomic_write_leaves_no_temporary(tmp_path):
+    save(mixed_mesh(), tmp_path / "out.obj")
+    assert [p.name for p in tmp_path.iterdir()] == ["out.obj"]
+
+
+def test_quad_sphere_adjacency_and_closedness(sphere):
+    adj = graph.face_adjacency(sphere)
+    assert sphere.n_faces == 6 * 36
+    assert np.all(np.asarray(adj.sum(axis=1)).ravel() == 4)  # every quad has 4 edge neighbors
+    assert (adj != adj.T).nnz == 0
+    assert len(graph.boundary_edges(sphere)) == 0
+    assert len(graph.connected_components(sphere)) == 1
+
+
+def test_bfs_rings_on_grid(plane):
+    center = 3 * 8 + 3  # face (3, 3) of the 8 x 8 sheet
+    rings = graph.bfs_rings(plane, [center], 2)
+    # rings on a quad grid with edge adjacency are L1 diamonds: 1, 4, 8 faces
+    assert [len(r) for r in rings] == [1, 4, 8]
+    i, j = np.divmod(rings[2], 8)
+    assert np.all(np.abs(i - 3) + np.abs(j - 3) == 2)
+
+
+def test_boundary_loops_of_sheet_and_hole(plane):
+    loops = graph.boundary_loops(plane)
+    assert len(loops) == 1 and len(loops[0]) == 32
+    holed = remove_faces(plane, [3 * 8 + 3])
+    loops = sorted(graph.boundary_loops(holed), key=len)
+    assert [len(l) for l in loops] == [4, 32]
+    assert set(loops[0]) == set(plane.faces[27].tolist())
+
+
+def test_components_and_shortest_path(plane):
+    # cut the sheet into two halves by removing column 4
+    cut = remove_faces(plane, np.arange(4 * 8, 5 * 8))
+    comps = graph.connected_components(cut)
+    assert [len(c) for c in comps] == [32, 24]
+    assert graph.shortest_path(cut, comps[0][:1], comps[1][:1]) is None
+    path = graph.shortest_path(plane, [0], [63])
+    assert len(path) == 15 and path[0] == 0 and path[-1] == 63
+    adj = graph.face_adjacency(plane)
+    assert all(adj[a, b] for a, b in zip(path[:-1], path[1:]))
+
+
+def test_region_boundary_vertices(plane):
+    region = graph.grow(plane, [27], 1)
+    bv = graph.region_boundary_vertices(plane, region)
+    holed = remove_faces(plane, region)
+    hole_loop = min(graph.boundary_loops(holed), key=len)
+    assert set(bv.tolist()) == set(hole_loop.tolist())
+
+
+def test_normalization_round_trip():
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(100, 3)) * 7 + 3
+    t = Similarity.unit_sphere(pts)
+    u = t.apply(pts)
+    assert np.isclose(np.linalg.norm(u, axis=1).max(), 1.0)
+    assert np.allclose(t.invert(u), pts)
+
+
+def test_triangulation_map_and_areas():
+    m = mixed_mesh()
+    tris, face_of = triangulate(m)
+    assert face_of.tolist() == [0, 0, 1, 1, 2, 3, 3, 3]
+    assert np.allclose(face_areas(m), [1, 1, 0.5, 2.0])
+
+
+def test_sampling_is_area_weighted_and_on_the_surface():
+    m = mixed_mesh()
+    pts, face = sample_surface(m, 40000, rng=0)
+    assert np.allclose(pts[:, 2], m.vertices[0, 2])
+    frac = np.bincount(face, minlength=4) / len(face)
+    assert np.allclose(frac, face_areas(m) / face_areas(m).sum(), atol=0.01)
+
+
+def test_samples_load_with_quads():
+    m = load(SAMPLES / "meshes" / "terrace_hole.obj")
+    assert (m.face_sizes == 4).sum() > 100

@@ -74,7 +74,7 @@ def hits(det, clusters, defect) -> list[bool]:
 
     out = []
     for c in clusters:
-        groups = extract_regions(det.mesh_unit, [c.points], RegionConfig())
+        groups = extract_regions(det.mesh_unit, [c], RegionConfig())
         out.append(defect is not None and any(np.isin(defect.gt_faces, g.target).any() for g in groups))
     return out
 
@@ -144,6 +144,27 @@ def report(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def threshold_table(rows: list[dict], views=(1, 2, 3, 4, 5, 6, 8), sizes=(10, 30, 100)) -> str:
+    """Recall and clean-flag rate if clusters needed >= v views and >= s points (offline,
+    from runs made with min_views=1: the DBSCAN clusters themselves do not change)."""
+    lines = []
+    for cfg in sorted({r["config"] for r in rows}):
+        rs = [r for r in rows if r["config"] == cfg and "clusters" in r]
+        if not rs:
+            continue
+        lines.append(f"\n-- {cfg}: recall / clean flagged, by minimum views (columns) and points (rows)")
+        lines.append("  points " + "".join(f"{'v>=' + str(v):>16}" for v in views))
+        for s in sizes:
+            cells = []
+            for v in views:
+                keep = lambda c: c[0] >= s and c[1] >= v
+                rec = np.mean([any(keep(c) and c[2] for c in r["clusters"]) for r in rs if r["kind"] != "clean"])
+                fa = np.mean([any(keep(c) for c in r["clusters"]) for r in rs if r["kind"] == "clean"])
+                cells.append(f"{rec:7.1%} /{fa:6.1%}")
+            lines.append(f"  {s:>6} " + "".join(f"{c:>16}" for c in cells))
+    return "\n".join(lines)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default="../shared/data")
@@ -153,7 +174,13 @@ def main(argv=None):
     ap.add_argument("--config", action="append", default=[], metavar="NAME:k=v,k=v",
                     help="extra detection configurations to compare (default: the shipped defaults)")
     ap.add_argument("--out", default="bench_out/detection.jsonl")
+    ap.add_argument("--from-jsonl", help="only print the tables of an earlier run's JSONL")
     args = ap.parse_args(argv)
+    if args.from_jsonl:
+        rows = [json.loads(line) for line in open(args.from_jsonl)]
+        print(report(rows))
+        print(threshold_table(rows))
+        return
     configs = {"default": {}}
     for spec in args.config:
         name, _, kv = spec.partition(":")
@@ -190,6 +217,7 @@ def main(argv=None):
     print(f"{len(paths)} dev meshes, jitter sigma {args.sigma} of the bounding radius, "
           f"{time.time() - t0:.0f} s wall on {args.workers} worker(s), one core each")
     print(report(rows))
+    print(threshold_table(rows))
 
 
 if __name__ == "__main__":

@@ -117,8 +117,11 @@ def make_damaged(clean: PolyMesh, kind: str, size: int, rng: np.random.Generator
     """A jittered damaged copy of `clean` and its Defect, or None if no region fits."""
     if visible is None:
         visible = visible_faces(clean)
-    region = grow_region(clean, size, rng, visible)
-    if region is None:
-        return None
-    damaged, defect = (inject_hole if kind == "hole" else inject_flip)(clean, region)
-    return jitter(damaged, sigma_unit, rng), defect
+    for _ in range(10):  # a hole must leave a rim: deleting a whole component is not a hole
+        region = grow_region(clean, size, rng, visible)
+        if region is None:
+            continue
+        damaged, defect = (inject_hole if kind == "hole" else inject_flip)(clean, region)
+        if len(defect.gt_faces):
+            return jitter(damaged, sigma_unit, rng), defect
+    return None

@@ -17,15 +17,19 @@ class DetectConfig:
     fov_margin: float = 1.05     # field of view covers the unit sphere times this margin
     # A confirmed reference hit must face the camera by at least this much
     # (n_ref . d < -ref_facing).  eps_dot is the paper's choice; see the README's benchmark.
-    ref_facing: float = 1e-4
+    ref_facing: float = 0.2
     # Two-sided-sheet guard (ours): no confirmation where the reference has a surface facing
     # away within this distance behind the first hit (0 disables; see the README benchmark).
     sheet_gap: float = 0.01
+    # Agreement margin (ours): drop candidates within `agree_radius` pixels of a pixel where
+    # mesh and reference both show a front face less than `agree_gap` apart in depth.
+    agree_radius: int = 2
+    agree_gap: float = 0.01
     # Opening (3x3, this many times) of each view's confirmed pixels (ours): removes the
     # 1-2 pixel bands where a jittered mesh and its reference disagree at rims and silhouettes.
-    confirm_open: int = 1
+    confirm_open: int = 0
     # A cluster must be seen from this many distinct views (ours; 1 = the paper).
-    min_views: int = 4
+    min_views: int = 1
     # Coverage test (beyond the paper): the reference is seen at a pixel where the mesh shows
     # nothing, or shows a surface more than `coverage_gap` farther than the reference.
     coverage: bool = True

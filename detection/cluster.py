@@ -23,10 +23,13 @@ class Cluster:
     points: np.ndarray     # (n, 3) voxel-mean points, for region extraction
     weights: np.ndarray    # (n,) raw points per voxel point
     members: np.ndarray    # indices of the raw input points in this cluster
+    normals: np.ndarray | None = None  # (n, 3) mean reference normal per voxel point
+    hole: np.ndarray | None = None     # (n,) voxel point lies where the mesh surface is missing
 
 
 def cluster_points(points: np.ndarray, eps: float, tau_bp: int, voxel: float,
-                   view: np.ndarray | None = None, min_views: int = 1) -> list[Cluster]:
+                   view: np.ndarray | None = None, min_views: int = 1,
+                   normal: np.ndarray | None = None, hole: np.ndarray | None = None) -> list[Cluster]:
     """DBSCAN clusters of at least `tau_bp` points, each seen from at least `min_views`
     distinct views (`view` gives the view of each point)."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
@@ -38,6 +41,14 @@ def cluster_points(points: np.ndarray, eps: float, tau_bp: int, voxel: float,
     reps = np.zeros((len(counts), 3))
     np.add.at(reps, inv, points)
     reps /= counts[:, None]
+    vox_normal = vox_hole = None
+    if normal is not None:
+        vox_normal = np.zeros((len(counts), 3))
+        np.add.at(vox_normal, inv, normal)
+        ln = np.linalg.norm(vox_normal, axis=1, keepdims=True)
+        vox_normal /= np.where(ln > 0, ln, 1.0)
+    if hole is not None:
+        vox_hole = np.bincount(inv, weights=hole.astype(float), minlength=len(counts)) > counts / 2
     labels = DBSCAN(eps=eps, min_samples=tau_bp).fit(reps, sample_weight=counts).labels_
     out = []
     point_label = labels[inv]
@@ -51,6 +62,8 @@ def cluster_points(points: np.ndarray, eps: float, tau_bp: int, voxel: float,
         if view is not None and min_views > 1 and len(np.unique(view[members])) < min_views:
             continue
         pts = reps[sel]
-        out.append(Cluster(size, (pts * w[:, None]).sum(0) / size, pts, w, members))
+        out.append(Cluster(size, (pts * w[:, None]).sum(0) / size, pts, w, members,
+                           None if vox_normal is None else vox_normal[sel],
+                           None if vox_hole is None else vox_hole[sel]))
     out.sort(key=lambda c: -c.size)
     return out

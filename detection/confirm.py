@@ -47,7 +47,7 @@ class ReferenceSurface:
         return tri >= 0, loc, tri
 
     def confirm(self, origins: np.ndarray, dirs: np.ndarray, ref_facing: float, sheet_gap: float = 0.0):
-        """Confirmed mask and reference hit points of candidate rays.
+        """Confirmed mask, reference hit points and reference triangles of candidate rays.
 
         With `sheet_gap` > 0, a hit is not confirmed when the reference itself has a surface
         facing away within `sheet_gap` behind it along the ray: a two-sided sheet (or two
@@ -64,4 +64,4 @@ class ReferenceSurface:
             away = np.zeros(len(idx), dtype=bool)
             away[hit2] = np.einsum("ij,ij->i", self.normals[tri2[hit2]], dirs[idx][hit2]) >= -ref_facing
             facing[idx[hit2 & away & (gap < sheet_gap)]] = False
-        return facing, loc
+        return facing, loc, tri

@@ -13,7 +13,6 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy import ndimage
 
 from configs import DetectConfig
 from polymesh import PolyMesh, Similarity
@@ -34,6 +33,8 @@ class Detection:
     points: np.ndarray               # (N, 3) confirmed broken points, unit-sphere frame
     source: np.ndarray               # (N,) BACKFACE or COVERAGE
     view: np.ndarray                 # (N,) index of the view that saw each point
+    normal: np.ndarray               # (N, 3) reference normal at each point
+    hole: np.ndarray                 # (N,) True where the mesh surface is missing there
     clusters: list[Cluster]
     candidates: int                  # candidate pixels before confirmation
     timings: dict = field(default_factory=dict)
@@ -43,36 +44,72 @@ class Detection:
         return int(sum(c.size for c in self.clusters))
 
 
+def _cross(pix: np.ndarray, size: int):
+    """The 4-neighbours of flat pixel indices, and whether each lies inside the image."""
+    row, col = np.divmod(pix, size)
+    nbr = np.stack([pix - 1, pix + 1, pix - size, pix + size])
+    inside = np.stack([col > 0, col < size - 1, row > 0, row < size - 1])
+    return np.where(inside, nbr, 0), inside
+
+
+def _dilated_at(mask: np.ndarray, pix: np.ndarray, size: int) -> np.ndarray:
+    """binary_dilation(mask) (3x3 cross) evaluated at `pix` only."""
+    nbr, inside = _cross(pix, size)
+    return mask[pix] | (mask[nbr] & inside).any(axis=0)
+
+
+def _eroded_at(mask: np.ndarray, pix: np.ndarray, size: int) -> np.ndarray:
+    """binary_erosion(mask) (3x3 cross, outside the image counts as False) at `pix` only."""
+    nbr, inside = _cross(pix, size)
+    return mask[pix] & (mask[nbr] & inside).all(axis=0)
+
+
+def _near(mask: np.ndarray, pix: np.ndarray, size: int, radius: int) -> np.ndarray:
+    """For each flat pixel index: is any pixel of `mask` within `radius` (Chebyshev)?"""
+    row, col = np.divmod(pix, size)
+    out = np.zeros(len(pix), dtype=bool)
+    for dy in range(-radius, radius + 1):
+        for dx in range(-radius, radius + 1):
+            r, c = row + dy, col + dx
+            inside = (r >= 0) & (r < size) & (c >= 0) & (c < size)
+            out |= inside & mask[np.where(inside, r * size + c, 0)]
+    return out
+
+
 def _erode(mask: np.ndarray, size: int, iterations: int) -> np.ndarray:
-    if iterations <= 0:
-        return mask
-    img = mask.reshape(size, size)
-    return ndimage.binary_erosion(img, iterations=iterations).reshape(-1)
+    pix = np.flatnonzero(mask)
+    for _ in range(iterations):
+        keep = _eroded_at(mask, pix, size)
+        mask = np.zeros_like(mask)
+        pix = pix[keep]
+        mask[pix] = True
+    return mask
 
 
 def _open_per_view(ok: np.ndarray, pix: np.ndarray, key: np.ndarray, size: int, it: int) -> np.ndarray:
-    """Morphological opening (3x3, `it` times) of the confirmed-pixel mask of each view and
-    candidate source (`key`): bands one or two pixels wide, where a mesh that is not exactly
-    its reference differs from it at silhouettes and open rims, vanish; any defect at least
-    3x3 pixels wide in a view stays."""
+    """Morphological opening (3x3 cross, `it` times) of the confirmed-pixel mask of each view
+    and candidate source (`key`): bands one or two pixels wide, where a mesh that is not
+    exactly its reference differs from it at silhouettes and open rims, vanish; any defect at
+    least 3x3 pixels wide in a view stays."""
     out = np.zeros_like(ok)
     order = np.argsort(key, kind="stable")
     k = key[order]
     starts = np.r_[0, np.flatnonzero(np.diff(k)) + 1, len(k)]
+    img = np.zeros(size * size, dtype=bool)
     for a, b in zip(starts[:-1], starts[1:]):
-        idx = order[a:b]
-        sel = ok[idx]
-        if not sel.any():
+        idx = order[a:b][ok[order[a:b]]]
+        if len(idx) == 0:
             continue
-        img = np.zeros(size * size, dtype=bool)
-        img[pix[idx][sel]] = True
-        opened = ndimage.binary_opening(img.reshape(size, size), iterations=it).reshape(-1)
-        out[idx] = sel & opened[pix[idx]]
+        p = pix[idx]
+        img[p] = True
+        eroded = _erode(img, size, it)
+        for _ in range(it):  # dilation within the original set (exact opening for it == 1)
+            kept_mask = _dilated_at(eroded, p, size)
+            eroded = np.zeros_like(img)
+            eroded[p[kept_mask]] = True
+        out[idx] = eroded[p]
+        img[p] = False
     return out
-
-
-def _dilate(mask: np.ndarray, size: int) -> np.ndarray:
-    return ndimage.binary_dilation(mask.reshape(size, size)).reshape(-1)
 
 
 def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig(),
@@ -91,7 +128,7 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
     cams = cameras(cfg.N_v, cfg.H, cfg.view_distance, cfg.fov_margin)
     t_setup = time.perf_counter() - t0
 
-    origins, dirs, sources, pixels, views = [], [], [], [], []
+    origins, dirs, sources, pixels, views, mesh_dist = [], [], [], [], [], []
     t_render = 0.0
     for cam_index, cam in enumerate(cams):
         t = time.perf_counter()
@@ -108,7 +145,8 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
             if cfg.raster_prefilter:
                 # The reference's own raster already says where its first surface faces away
                 # (or is absent); only rays it sees front-facing are worth casting.
-                cand &= ref_front | _dilate(ref_front, cfg.H)
+                cpix = np.flatnonzero(cand)
+                cand[cpix[~_dilated_at(ref_front, cpix, cfg.H)]] = False
         if cfg.coverage:
             uncovered = ref_front & ((ids == 0) | (img[:, 1] > rimg[:, 1] + cfg.coverage_gap))
             # Only where the reference faces the camera squarely: at grazing angles a vertex
@@ -121,6 +159,13 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
             uncovered = _erode(uncovered, cfg.H, cfg.coverage_erode) & ~cand
             src[uncovered] = COVERAGE
             cand |= uncovered
+        if use_ref_raster and cfg.agree_radius > 0:
+            # Where mesh and reference show the same front-facing surface at the same depth
+            # they agree; a candidate within a pixel or two of agreement is the seam of a
+            # mesh that is not exactly its reference (open rims, silhouettes), not a defect.
+            agree = (ids > 0) & (rimg[:, 0] > 0) & (np.abs(img[:, 1] - rimg[:, 1]) < cfg.agree_gap)
+            cpix = np.flatnonzero(cand)
+            cand[cpix[_near(agree, cpix, cfg.H, cfg.agree_radius)]] = False
         pix = np.flatnonzero(cand)
         if len(pix):
             d = cam.pixel_rays(pix)
@@ -128,24 +173,32 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
             origins.append(np.broadcast_to(cam.eye, d.shape))
             sources.append(src[pix])
             pixels.append(pix)
+            mesh_dist.append(np.where(ids[pix] != 0, img[pix, 1], np.inf))
             views.append(np.full(len(pix), cam_index))
     t = time.perf_counter()
     if dirs:
         dirs_a = np.concatenate(dirs)
         orig_a = np.ascontiguousarray(np.concatenate(origins))
         src_a = np.concatenate(sources)
-        ok, loc = ref_surface.confirm(orig_a, dirs_a, cfg.ref_facing, cfg.sheet_gap)
+        ok, loc, tri = ref_surface.confirm(orig_a, dirs_a, cfg.ref_facing, cfg.sheet_gap)
         if cfg.confirm_open > 0:
             ok = _open_per_view(ok, np.concatenate(pixels), np.concatenate(views) * 2 + src_a,
                                 cfg.H, cfg.confirm_open)
         points, source, view = loc[ok], src_a[ok], np.concatenate(views)[ok]
+        normal = ref_surface.normals[tri[ok]]
+        # Where the mesh shows a surface at the reference's depth, the mesh is there but faces
+        # the wrong way (a flip); elsewhere the surface is missing (a hole).
+        ref_dist = np.linalg.norm(points - orig_a[ok], axis=1)
+        hole = np.concatenate(mesh_dist)[ok] > ref_dist + cfg.agree_gap
         n_cand = len(dirs_a)
     else:
         points, source, view, n_cand = np.zeros((0, 3)), np.zeros(0, dtype=np.int8), np.zeros(0, dtype=np.int64), 0
+        normal, hole = np.zeros((0, 3)), np.zeros(0, dtype=bool)
     t_ray = time.perf_counter() - t
     t = time.perf_counter()
-    clusters = cluster_points(points, cfg.eps_cls, cfg.tau_bp, cfg.dedupe_voxel, view, cfg.min_views)
+    clusters = cluster_points(points, cfg.eps_cls, cfg.tau_bp, cfg.dedupe_voxel, view, cfg.min_views,
+                              normal, hole)
     t_cluster = time.perf_counter() - t
     timings = {"setup": t_setup, "render": t_render, "raycast": t_ray, "cluster": t_cluster,
                "total": time.perf_counter() - t0}
-    return Detection(transform, mesh_u, points, source, view, clusters, n_cand, timings)
+    return Detection(transform, mesh_u, points, source, view, normal, hole, clusters, n_cand, timings)

@@ -59,9 +59,12 @@ def closest_points_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: 
     return res
 
 
-def nearest_faces(mesh: PolyMesh, points: np.ndarray, k: int = 16) -> np.ndarray:
+def nearest_faces(mesh: PolyMesh, points: np.ndarray, k: int = 16, normals: np.ndarray | None = None,
+                  same_side: np.ndarray | None = None) -> np.ndarray:
     """The polygon face nearest to each point: exact point-triangle distances over the k
-    triangles with the nearest centroids."""
+    triangles with the nearest centroids.  Where `same_side` is set, only faces whose normal
+    agrees with the point's (reference) normal count, when there is one among the k: a point
+    on a hole in a thin plate belongs to the hole's rim, not to the plate's other side."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     tris, face_of = triangulate(mesh)
     v = mesh.vertices
@@ -73,8 +76,19 @@ def nearest_faces(mesh: PolyMesh, points: np.ndarray, k: int = 16) -> np.ndarray
     rep = np.repeat(points, k, axis=0)
     cp = closest_points_on_triangles(rep, v[tris[flat, 0]], v[tris[flat, 1]], v[tris[flat, 2]])
     dist = np.linalg.norm(cp - rep, axis=1).reshape(len(points), k)
+    if normals is not None and same_side is not None and same_side.any():
+        tri_n = mesh.cached("tri_normals", lambda: _unit(np.cross(v[tris[:, 1]] - v[tris[:, 0]],
+                                                                   v[tris[:, 2]] - v[tris[:, 0]])))
+        agree = np.einsum("ikj,ij->ik", tri_n[cand], normals) > 0
+        use = same_side & agree.any(axis=1)
+        dist = np.where(use[:, None] & ~agree, np.inf, dist)
     best = cand[np.arange(len(points)), np.argmin(dist, axis=1)]
     return face_of[best]
+
+
+def _unit(n: np.ndarray) -> np.ndarray:
+    ln = np.linalg.norm(n, axis=1, keepdims=True)
+    return n / np.where(ln > 0, ln, 1.0)
 
 
 def link_seeds(mesh: PolyMesh, seeds: np.ndarray) -> list[np.ndarray]:
@@ -140,11 +154,15 @@ def merge_groups(mesh: PolyMesh, targets: list[np.ndarray], cfg: RegionConfig) -
 
 
 def extract_regions(mesh: PolyMesh, clusters, cfg: RegionConfig = RegionConfig()) -> list[DamageGroup]:
-    """Alg. 2.  `clusters` are point sets (n, 3) in the same frame as `mesh`."""
+    """Alg. 2.  `clusters` are detection Clusters, or plain point sets (n, 3), in the frame
+    of `mesh`."""
     targets = []
-    for pts in clusters:
-        seeds = np.unique(nearest_faces(mesh, pts))
-        for linked in link_seeds(mesh, seeds):
+    for c in clusters:
+        if isinstance(c, np.ndarray):
+            seeds = nearest_faces(mesh, c)
+        else:
+            seeds = nearest_faces(mesh, c.points, normals=c.normals, same_side=c.hole)
+        for linked in link_seeds(mesh, np.unique(seeds)):
             targets.append(graph.grow(mesh, linked, cfg.w_B))
     if not targets:
         return []

@@ -88,7 +88,7 @@ def check_one(mesh_path: Path, ref_path: Path | None, rel: str,
         if nm:
             warnings.append(f"{nm} non-manifold edges (checked anyway)")
         det = detect(mesh, ref, det_cfg)
-        groups = extract_regions(det.mesh_unit, [c.points for c in det.clusters], reg_cfg)
+        groups = extract_regions(det.mesh_unit, det.clusters, reg_cfg)
         clusters = [{"size": int(c.size), "center": det.transform.invert(c.center).tolist()}
                     for c in det.clusters]
         status = "defective" if det.clusters else "clean"

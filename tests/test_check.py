@@ -46,10 +46,12 @@ def test_samples_exit_1_and_report_finds_each_injected_defect(sample_run):
         assert len(m["clusters"]) == 1
         c = m["clusters"][0]
         assert c["size"] >= 10 and len(c["center"]) == 3
-        (g,) = m["groups"]
-        assert set(truth["gt_faces"]) <= set(g["target_faces"])
-        assert not set(g["target_faces"]) & set(g["context_faces"])
-        assert all(0 <= f < truth["faces"] for f in g["target_faces"] + g["context_faces"])
+        # one cluster; its seeds may fall on more than one mesh component (a group each)
+        targets = set().union(*(g["target_faces"] for g in m["groups"]))
+        assert set(truth["gt_faces"]) <= targets
+        for g in m["groups"]:
+            assert not set(g["target_faces"]) & set(g["context_faces"])
+            assert all(0 <= f < truth["faces"] for f in g["target_faces"] + g["context_faces"])
     assert report["exit_code"] == 1
 
 

@@ -11,7 +11,7 @@ from conftest import SAMPLES, cube_sphere, flip_faces, grid_plane, remove_faces
 
 
 def groups_of(det):
-    return extract_regions(det.mesh_unit, [c.points for c in det.clusters])
+    return extract_regions(det.mesh_unit, det.clusters)
 
 
 def test_clean_mesh_against_itself_has_no_defect(sphere):
@@ -38,15 +38,21 @@ def test_real_clean_sample_has_no_defect():
 
 
 def test_flipped_face_found_at_the_right_face_ids(sphere):
+    from detection.regions import nearest_faces
+
     bad = flip_faces(sphere, 40)
     det = detect(bad, subdivide_reference(sphere))
     assert len(det.clusters) == 1
+    c = det.clusters[0]
+    assert not c.hole.any()  # the mesh is there, facing the wrong way: a flip, not a hole
+    seeds = nearest_faces(det.mesh_unit, c.points, normals=c.normals, same_side=c.hole)
+    assert np.average(seeds == 40, weights=c.weights) > 0.99  # (a voxel on its edge may fall next door)
+    assert set(seeds) <= set(graph.grow(bad, [40], 1))
     groups = groups_of(det)
     assert len(groups) == 1
-    # the seeds are exactly the flipped face, so the target is its 3-ring, the context 1 more
-    assert np.array_equal(groups[0].target, graph.grow(bad, [40], 3))
-    assert np.array_equal(groups[0].context, np.setdiff1d(graph.grow(bad, [40], 4), groups[0].target))
-    center = det.transform.invert(det.clusters[0].center)
+    assert set(graph.grow(bad, [40], 3)) <= set(groups[0].target) <= set(graph.grow(bad, [40], 4))
+    assert np.array_equal(groups[0].context, np.setdiff1d(graph.grow(bad, groups[0].target, 1), groups[0].target))
+    center = det.transform.invert(c.center)
     assert np.linalg.norm(center - sphere.face_centroids()[40]) < 0.05
 
 
@@ -56,6 +62,7 @@ def test_hole_is_found_where_the_reference_surface_is(sphere):
     rim_new = rim_old - (rim_old > 40)
     det = detect(holed, subdivide_reference(sphere))
     assert len(det.clusters) == 1
+    assert det.clusters[0].hole.mean() > 0.9  # the surface is missing there
     # the broken points lie on the missing face (where the reference is), not on the far wall
     center = det.transform.invert(det.clusters[0].center)
     assert np.linalg.norm(center - sphere.face_centroids()[40]) < 0.05
@@ -83,3 +90,22 @@ def test_rejects_nothing_silently_when_configured_like_the_paper(sphere):
 def test_unknown_setting_is_refused():
     with pytest.raises(KeyError):
         DetectConfig().override(no_such_thing=1)
+
+
+def test_sparse_morphology_equals_scipy():
+    from scipy import ndimage
+
+    from detection.detect import _dilated_at, _erode, _open_per_view
+
+    rng = np.random.default_rng(0)
+    size = 64
+    mask = ndimage.binary_dilation(rng.random((size, size)) > 0.93, iterations=2)
+    mask |= rng.random((size, size)) > 0.97
+    flat = mask.reshape(-1)
+    pix = np.arange(size * size)
+    assert np.array_equal(_dilated_at(flat, pix, size), ndimage.binary_dilation(mask).reshape(-1))
+    assert np.array_equal(_erode(flat, size, 1), ndimage.binary_erosion(mask).reshape(-1))
+    assert np.array_equal(_erode(flat, size, 2), ndimage.binary_erosion(mask, iterations=2).reshape(-1))
+    on = np.flatnonzero(flat)
+    opened = _open_per_view(np.ones(len(on), bool), on, np.zeros(len(on), int), size, 1)
+    assert np.array_equal(on[opened], np.flatnonzero(ndimage.binary_opening(mask)))

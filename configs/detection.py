@@ -15,15 +15,21 @@ class DetectConfig:
     # --- ours (the paper leaves them open) -----------------------------------------------
     view_distance: float = 3.0   # camera distance from the center of the unit sphere
     fov_margin: float = 1.05     # field of view covers the unit sphere times this margin
+    # Back-face margin (ours): a back-face candidate needs n . d > back_facing; -eps_dot is
+    # the paper's test.
+    back_facing: float = 0.05
     # A confirmed reference hit must face the camera by at least this much
     # (n_ref . d < -ref_facing).  eps_dot is the paper's choice; see the README's benchmark.
     ref_facing: float = 0.2
     # Two-sided-sheet guard (ours): no confirmation where the reference has a surface facing
     # away within this distance behind the first hit (0 disables; see the README benchmark).
     sheet_gap: float = 0.01
+    # Rim margin (ours): broken points closer than this to an open edge of the reference
+    # are dropped (a jittered or approximate mesh ends a little short of the reference's rims).
+    rim_gap: float = 0.01
     # Agreement margin (ours): drop candidates within `agree_radius` pixels of a pixel where
     # mesh and reference both show a front face less than `agree_gap` apart in depth.
-    agree_radius: int = 2
+    agree_radius: int = 0
     agree_gap: float = 0.01
     # Opening (3x3, this many times) of each view's confirmed pixels (ours): removes the
     # 1-2 pixel bands where a jittered mesh and its reference disagree at rims and silhouettes.

@@ -33,6 +33,29 @@ class ReferenceSurface:
         ln = np.linalg.norm(n, axis=1, keepdims=True)
         self.normals = n / np.where(ln > 0, ln, 1.0)
 
+    def rim_distance(self, points: np.ndarray, spacing: float) -> np.ndarray:
+        """Distance (to within spacing / 2) from each point to the reference's open edges."""
+        from scipy.spatial import cKDTree
+
+        from polymesh import graph
+
+        key = ("rim_tree", spacing)
+        if key not in self.__dict__:
+            be = graph.boundary_edges(self.mesh)
+            if len(be) == 0:
+                self.__dict__[key] = None
+            else:
+                a, b = self.mesh.vertices[be[:, 0]], self.mesh.vertices[be[:, 1]]
+                n = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / spacing)).astype(int)
+                seg = np.repeat(np.arange(len(be)), n + 1)
+                t = np.concatenate([np.linspace(0, 1, k + 1) for k in n])
+                pts = a[seg] + (b[seg] - a[seg]) * t[:, None]
+                self.__dict__[key] = cKDTree(pts)
+        tree = self.__dict__[key]
+        if tree is None or len(points) == 0:
+            return np.full(len(points), np.inf)
+        return tree.query(points)[0]
+
     def first_hits(self, origins: np.ndarray, dirs: np.ndarray):
         """For each ray: (hit?, hit location (n, 3), reference triangle or -1)."""
         n = len(dirs)

@@ -44,6 +44,16 @@ class Detection:
         return int(sum(c.size for c in self.clusters))
 
 
+def _triangle_normals(mesh: PolyMesh) -> np.ndarray:
+    from polymesh.triangulate import triangulate
+
+    tris, _ = triangulate(mesh)
+    v = mesh.vertices
+    n = np.cross(v[tris[:, 1]] - v[tris[:, 0]], v[tris[:, 2]] - v[tris[:, 0]])
+    ln = np.linalg.norm(n, axis=1, keepdims=True)
+    return n / np.where(ln > 0, ln, 1.0)
+
+
 def _cross(pix: np.ndarray, size: int):
     """The 4-neighbours of flat pixel indices, and whether each lies inside the image."""
     row, col = np.divmod(pix, size)
@@ -122,6 +132,7 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
     ref_surface = reference_surface or ReferenceSurface(ref_u)
     rast = rasterizer(cfg.H)
     rast.upload_mesh("mesh", mesh_u)
+    mesh_normals = _triangle_normals(mesh_u)
     use_ref_raster = cfg.coverage or cfg.raster_prefilter
     if use_ref_raster:
         rast.upload_mesh("ref", ref_u)
@@ -167,6 +178,15 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
             cpix = np.flatnonzero(cand)
             cand[cpix[_near(agree, cpix, cfg.H, cfg.agree_radius)]] = False
         pix = np.flatnonzero(cand)
+        if len(pix) and cfg.back_facing > -cfg.eps_dot:
+            # The back-face test with a margin (ours): a face seen almost edge-on flips
+            # sides under a vertex offset far below a pixel.
+            back = (src[pix] == BACKFACE)
+            tri = (-ids[pix[back]]).astype(np.int64) - 1
+            nd = np.einsum("ij,ij->i", mesh_normals[tri], cam.pixel_rays(pix[back]))
+            drop = np.flatnonzero(back)[nd <= cfg.back_facing]
+            cand[pix[drop]] = False
+            pix = np.delete(pix, drop)
         if len(pix):
             d = cam.pixel_rays(pix)
             dirs.append(d)
@@ -190,6 +210,17 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
         # the wrong way (a flip); elsewhere the surface is missing (a hole).
         ref_dist = np.linalg.norm(points - orig_a[ok], axis=1)
         hole = np.concatenate(mesh_dist)[ok] > ref_dist + cfg.agree_gap
+        if cfg.rim_gap > 0 and len(points):
+            # A mesh that is not exactly its reference ends a little short of (or beyond)
+            # the reference's open rims: a pixel that sees past a rim on one of them and not
+            # on the other is no defect.  Both the reference hit and the mesh surface seen at
+            # the pixel are checked against the reference's open edges.
+            md = np.concatenate(mesh_dist)[ok]
+            seen = np.isfinite(md)
+            mesh_pt = orig_a[ok][seen] + dirs_a[ok][seen] * md[seen, None]
+            far = ref_surface.rim_distance(points, cfg.rim_gap / 4) >= cfg.rim_gap
+            far[np.flatnonzero(seen)] &= ref_surface.rim_distance(mesh_pt, cfg.rim_gap / 4) >= cfg.rim_gap
+            points, source, view, normal, hole = points[far], source[far], view[far], normal[far], hole[far]
         n_cand = len(dirs_a)
     else:
         points, source, view, n_cand = np.zeros((0, 3)), np.zeros(0, dtype=np.int8), np.zeros(0, dtype=np.int64), 0

@@ -109,3 +109,16 @@ def test_sparse_morphology_equals_scipy():
     on = np.flatnonzero(flat)
     opened = _open_per_view(np.ones(len(on), bool), on, np.zeros(len(on), int), size, 1)
     assert np.array_equal(on[opened], np.flatnonzero(ndimage.binary_opening(mask)))
+
+
+def test_jittered_open_sheet_has_no_defect_at_its_rim(plane):
+    noisy = jitter(plane, 1e-3, np.random.default_rng(3))
+    assert detect(noisy, subdivide_reference(plane)).clusters == []
+
+
+def test_paper_defaults_live_in_configs():
+    from configs import RegionConfig
+
+    c, r = DetectConfig(), RegionConfig()
+    assert (c.N_v, c.H, c.eps_dot, c.eps_cls, c.tau_bp) == (48, 640, 1e-4, 0.05, 10)
+    assert (r.w_B, r.w_ctx) == (3, 1)

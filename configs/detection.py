@@ -21,9 +21,11 @@ class DetectConfig:
     # A confirmed reference hit must face the camera by at least this much
     # (n_ref . d < -ref_facing).  eps_dot is the paper's choice; see the README's benchmark.
     ref_facing: float = 0.2
-    # Two-sided-sheet guard (ours): no confirmation where the reference has a surface facing
-    # away within this distance behind the first hit (0 disables; see the README benchmark).
+    # Sheet guards (ours; 0 disables, see the README benchmark): no confirmation where the
+    # reference has a surface facing away less than sheet_gap behind its first hit, or where
+    # the mesh has a camera-facing surface less than mesh_sheet_gap behind the back face seen.
     sheet_gap: float = 0.01
+    mesh_sheet_gap: float = 0.01
     # Rim margin (ours): broken points closer than this to an open edge of the reference
     # are dropped (a jittered or approximate mesh ends a little short of the reference's rims).
     rim_gap: float = 0.01

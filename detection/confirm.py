@@ -14,7 +14,8 @@ class EmbreeUnavailable(RuntimeError):
 
 
 class ReferenceSurface:
-    """The reference mesh (unit-sphere frame) behind an Embree BVH."""
+    """A mesh (unit-sphere frame) behind an Embree BVH: the reference, for confirmation, or
+    the mesh under test, for the sheet guard."""
 
     def __init__(self, mesh: PolyMesh):
         import trimesh
@@ -68,6 +69,19 @@ class ReferenceSurface:
         tri[index_ray] = index_tri
         loc[index_ray] = locations
         return tri >= 0, loc, tri
+
+    def front_behind(self, points: np.ndarray, dirs: np.ndarray, gap: float) -> np.ndarray:
+        """For each ray continuing from a surface point: is there a camera-facing surface less
+        than `gap` behind it?"""
+        step = 1e-6
+        o = points + dirs * step
+        hit, loc, tri = self.first_hits(o, dirs)
+        out = np.zeros(len(points), dtype=bool)
+        if hit.any():
+            near = np.linalg.norm(loc[hit] - o[hit], axis=1) + step < gap
+            facing = np.einsum("ij,ij->i", self.normals[tri[hit]], dirs[hit]) < 0
+            out[np.flatnonzero(hit)[near & facing]] = True
+        return out
 
     def confirm(self, origins: np.ndarray, dirs: np.ndarray, ref_facing: float, sheet_gap: float = 0.0):
         """Confirmed mask, reference hit points and reference triangles of candidate rays.

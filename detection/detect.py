@@ -1,11 +1,21 @@
 """Alg. 1, broken-point detection, end to end.
 
-Normalize mesh and reference to the unit sphere; rasterize the mesh from N_v Fibonacci
-views; pixels whose face is seen from behind are candidates (and, beyond the paper, pixels
-where the reference is seen but the mesh shows nothing or a surface much farther away);
-each candidate's ray is cast against the reference and confirmed when it first hits a
-camera-facing reference face, at which point the broken point is recorded; the confirmed
-points are clustered with DBSCAN.
+The paper: normalize mesh and reference to the unit sphere; rasterize the mesh from N_v
+Fibonacci views; a pixel whose face is seen from behind (n . d > -eps_dot) is a candidate;
+its ray is cast against the reference and confirmed when the first reference hit faces the
+camera, and the broken point is recorded there; confirmed points are clustered with DBSCAN.
+
+Ours, each a switch in configs/detection.py, measured in bench/detection_bench.py:
+- coverage candidates: the reference is seen where the mesh shows nothing or a surface
+  much farther away (holes in open surfaces, where a back-face test sees only background);
+- margins that tell a defect from a mesh that is merely not exactly its reference: the
+  reference must face the camera (ref_facing) and a back face must be seen as such
+  (back_facing), not edge-on; two-sided sheets and folded slivers whose depth order a small
+  offset swapped (sheet guards); rims where one ends a little short of the other (rim_gap);
+- a raster pre-filter that sends to Embree only rays where the reference's own raster shows a
+  camera-facing surface.
+Each confirmed point is also classified: a hole (the mesh surface is missing there) or a flip
+(the mesh is there, facing the wrong way), which Alg. 2 uses to seed a hole on its rim.
 """
 from __future__ import annotations
 
@@ -133,6 +143,12 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
     rast = rasterizer(cfg.H)
     rast.upload_mesh("mesh", mesh_u)
     mesh_normals = _triangle_normals(mesh_u)
+    _mesh_bvh = []
+
+    def mesh_surface() -> ReferenceSurface:  # built only when the sheet guard needs it
+        if not _mesh_bvh:
+            _mesh_bvh.append(ReferenceSurface(mesh_u))
+        return _mesh_bvh[0]
     use_ref_raster = cfg.coverage or cfg.raster_prefilter
     if use_ref_raster:
         rast.upload_mesh("ref", ref_u)
@@ -200,27 +216,36 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
         dirs_a = np.concatenate(dirs)
         orig_a = np.ascontiguousarray(np.concatenate(origins))
         src_a = np.concatenate(sources)
+        view_a = np.concatenate(views)
+        md = np.concatenate(mesh_dist)  # distance to the mesh surface seen (inf: background)
         ok, loc, tri = ref_surface.confirm(orig_a, dirs_a, cfg.ref_facing, cfg.sheet_gap)
         if cfg.confirm_open > 0:
-            ok = _open_per_view(ok, np.concatenate(pixels), np.concatenate(views) * 2 + src_a,
-                                cfg.H, cfg.confirm_open)
-        points, source, view = loc[ok], src_a[ok], np.concatenate(views)[ok]
+            ok = _open_per_view(ok, np.concatenate(pixels), view_a * 2 + src_a, cfg.H, cfg.confirm_open)
+        if cfg.mesh_sheet_gap > 0:
+            # Sheet guard (ours): the mesh shows the back of a surface, but right behind it
+            # (closer than mesh_sheet_gap) the mesh has the camera-facing surface the
+            # reference has: a two-sided sheet or a folded sliver whose depth order a small
+            # offset swapped, not a missing or inverted surface.
+            idx = np.flatnonzero(ok & (src_a == BACKFACE) & np.isfinite(md))
+            if len(idx):
+                seen_pt = orig_a[idx] + dirs_a[idx] * md[idx, None]
+                ok[idx[mesh_surface().front_behind(seen_pt, dirs_a[idx], cfg.mesh_sheet_gap)]] = False
+        if cfg.rim_gap > 0:
+            # Rim margin (ours): a mesh that is not exactly its reference ends a little short
+            # of (or beyond) the reference's open rims, and a pixel that sees past a rim on
+            # one of them and not on the other is no defect.  Both the reference hit and the
+            # mesh surface seen at the pixel are checked against the reference's open edges.
+            idx = np.flatnonzero(ok)
+            near = ref_surface.rim_distance(loc[idx], cfg.rim_gap / 4) < cfg.rim_gap
+            seen = np.flatnonzero(np.isfinite(md[idx]))
+            seen_pt = orig_a[idx[seen]] + dirs_a[idx[seen]] * md[idx[seen], None]
+            near[seen] |= ref_surface.rim_distance(seen_pt, cfg.rim_gap / 4) < cfg.rim_gap
+            ok[idx[near]] = False
+        points, source, view = loc[ok], src_a[ok], view_a[ok]
         normal = ref_surface.normals[tri[ok]]
         # Where the mesh shows a surface at the reference's depth, the mesh is there but faces
         # the wrong way (a flip); elsewhere the surface is missing (a hole).
-        ref_dist = np.linalg.norm(points - orig_a[ok], axis=1)
-        hole = np.concatenate(mesh_dist)[ok] > ref_dist + cfg.agree_gap
-        if cfg.rim_gap > 0 and len(points):
-            # A mesh that is not exactly its reference ends a little short of (or beyond)
-            # the reference's open rims: a pixel that sees past a rim on one of them and not
-            # on the other is no defect.  Both the reference hit and the mesh surface seen at
-            # the pixel are checked against the reference's open edges.
-            md = np.concatenate(mesh_dist)[ok]
-            seen = np.isfinite(md)
-            mesh_pt = orig_a[ok][seen] + dirs_a[ok][seen] * md[seen, None]
-            far = ref_surface.rim_distance(points, cfg.rim_gap / 4) >= cfg.rim_gap
-            far[np.flatnonzero(seen)] &= ref_surface.rim_distance(mesh_pt, cfg.rim_gap / 4) >= cfg.rim_gap
-            points, source, view, normal, hole = points[far], source[far], view[far], normal[far], hole[far]
+        hole = md[ok] > np.linalg.norm(points - orig_a[ok], axis=1) + cfg.agree_gap
         n_cand = len(dirs_a)
     else:
         points, source, view, n_cand = np.zeros((0, 3)), np.zeros(0, dtype=np.int8), np.zeros(0, dtype=np.int64), 0

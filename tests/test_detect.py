@@ -122,3 +122,37 @@ def test_paper_defaults_live_in_configs():
     c, r = DetectConfig(), RegionConfig()
     assert (c.N_v, c.H, c.eps_dot, c.eps_cls, c.tau_bp) == (48, 640, 1e-4, 0.05, 10)
     assert (r.w_B, r.w_ctx) == (3, 1)
+
+
+def two_sided_sheet(gap=0.003):
+    """A sheet facing +z and, `gap` below it, a copy facing -z: the usual two-sided leaf."""
+    from polymesh import PolyMesh
+
+    a = grid_plane(8)
+    b = flip_faces(grid_plane(8), np.arange(64))
+    verts = np.vstack([a.vertices, b.vertices + [0, 0, -gap]])
+    return PolyMesh(verts, np.vstack([a.faces, b.faces + len(a.vertices)]))
+
+
+def test_two_sided_sheet_whose_layers_swap_under_jitter_is_no_defect():
+    two = two_sided_sheet()
+    ref = subdivide_reference(two)
+    noisy = jitter(two, 1e-3, np.random.default_rng(1))
+    assert detect(noisy, ref).clusters == []
+    # without the sheet guards the swapped layers are (wrongly) flagged: the guards matter
+    unguarded = detect(noisy, ref, DetectConfig(sheet_gap=0.0, mesh_sheet_gap=0.0))
+    assert unguarded.clusters and not any(c.hole.any() for c in unguarded.clusters)
+
+
+def test_flip_in_a_two_sided_sheet_needs_only_the_mesh_side_guard():
+    # Flipping a face of the lower (-z facing) layer leaves both layers facing +z there.
+    # Seen from below, the reference's lower layer faces the camera with the upper layer
+    # 0.003 behind it facing away, so the reference-side guard (sheet_gap) rejects most views:
+    # a known cost of that guard.  The mesh-side guard alone finds the flip from many views.
+    two = two_sided_sheet()
+    bad = jitter(flip_faces(two, [64 + 27]), 1e-3, np.random.default_rng(2))
+    det = detect(bad, subdivide_reference(two), DetectConfig(sheet_gap=0.0))
+    best = det.clusters[0]
+    assert len(np.unique(det.view[best.members])) >= 10 and not best.hole.any()
+    g = extract_regions(det.mesh_unit, [best])[0]
+    assert 64 + 27 in g.target

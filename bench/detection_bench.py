@@ -101,7 +101,8 @@ def run_mesh(args):
                             "config": vname, "flagged": bool(clusters), "detected": bool(any(h)),
                             "spurious": int(len(h) - sum(h)),
                             # per cluster: points, distinct views, reaches the defect
-                            "clusters": [[int(c.size), int(len(np.unique(det.view[c.members]))), bool(x)]
+                            "clusters": [[int(c.size), int(len(np.unique(det.view[c.members]))), bool(x),
+                                          round(float(getattr(c, "support", 1.0)), 4)]
                                          for c, x in zip(clusters, h)],
                             "timings": det.timings if vname == name else None})
     return out
@@ -165,6 +166,27 @@ def threshold_table(rows: list[dict], views=(1, 2, 3, 4, 5, 6, 8), sizes=(10, 30
     return "\n".join(lines)
 
 
+def support_table(rows: list[dict], supports=(0.0, 0.01, 0.02, 0.03, 0.05, 0.1), sizes=(10, 30)) -> str:
+    """Recall and clean-flag rate if clusters needed a support (confirmed share of the
+    reference pixels under them) of at least s, offline from runs made with min_support=0."""
+    lines = []
+    for cfg in sorted({r["config"] for r in rows}):
+        rs = [r for r in rows if r["config"] == cfg]
+        if cfg.endswith("+nocov") or any(len(c) < 4 for r in rs for c in r.get("clusters", [])):
+            continue  # reclustered rows carry no support; older runs did not record it
+        lines.append(f"\n-- {cfg}: recall / clean flagged, by minimum support (columns) and points (rows)")
+        lines.append("  points " + "".join(f"{'s>=' + str(x):>16}" for x in supports))
+        for n in sizes:
+            cells = []
+            for x in supports:
+                keep = lambda c: c[0] >= n and c[3] >= x
+                rec = np.mean([any(keep(c) and c[2] for c in r["clusters"]) for r in rs if r["kind"] != "clean"])
+                fa = np.mean([any(keep(c) for c in r["clusters"]) for r in rs if r["kind"] == "clean"])
+                cells.append(f"{rec:7.1%} /{fa:6.1%}")
+            lines.append(f"  {n:>6} " + "".join(f"{c:>16}" for c in cells))
+    return "\n".join(lines)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default="../shared/data")
@@ -180,6 +202,7 @@ def main(argv=None):
         rows = [json.loads(line) for line in open(args.from_jsonl)]
         print(report(rows))
         print(threshold_table(rows))
+        print(support_table(rows))
         return
     configs = {"default": {}}
     for spec in args.config:
@@ -218,6 +241,7 @@ def main(argv=None):
           f"{time.time() - t0:.0f} s wall on {args.workers} worker(s), one core each")
     print(report(rows))
     print(threshold_table(rows))
+    print(support_table(rows))
 
 
 if __name__ == "__main__":

@@ -36,6 +36,9 @@ class DetectConfig:
     # Opening (3x3, this many times) of each view's confirmed pixels (ours): removes the
     # 1-2 pixel bands where a jittered mesh and its reference disagree at rims and silhouettes.
     confirm_open: int = 0
+    # A cluster needs this share of the pixels showing its reference triangles (facing the
+    # camera, over all views) confirmed (ours; 0 = the paper).
+    min_support: float = 0.0
     # A cluster must be seen from this many distinct views (ours; 1 = the paper).
     min_views: int = 1
     # Coverage test (beyond the paper): the reference is seen at a pixel where the mesh shows

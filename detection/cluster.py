@@ -25,6 +25,7 @@ class Cluster:
     members: np.ndarray    # indices of the raw input points in this cluster
     normals: np.ndarray | None = None  # (n, 3) mean reference normal per voxel point
     hole: np.ndarray | None = None     # (n,) voxel point lies where the mesh surface is missing
+    support: float = 1.0               # confirmed share of the reference pixels under it (detect)
 
 
 def cluster_points(points: np.ndarray, eps: float, tau_bp: int, voxel: float,

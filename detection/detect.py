@@ -153,6 +153,7 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
     if use_ref_raster:
         rast.upload_mesh("ref", ref_u)
     cams = cameras(cfg.N_v, cfg.H, cfg.view_distance, cfg.fov_margin)
+    footprint = np.zeros(len(ref_surface.tris), dtype=np.int64)  # front-facing pixels per ref triangle
     t_setup = time.perf_counter() - t0
 
     origins, dirs, sources, pixels, views, mesh_dist = [], [], [], [], [], []
@@ -169,6 +170,7 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
             rimg = rast.render("ref", cam, cfg.eps_dot)
             t_render += time.perf_counter() - t
             ref_front = rimg[:, 0] > 0
+            footprint += np.bincount(rimg[ref_front, 0].astype(np.int64) - 1, minlength=len(footprint))
             if cfg.raster_prefilter:
                 # The reference's own raster already says where its first surface faces away
                 # (or is absent); only rays it sees front-facing are worth casting.
@@ -241,19 +243,27 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
             seen_pt = orig_a[idx[seen]] + dirs_a[idx[seen]] * md[idx[seen], None]
             near[seen] |= ref_surface.rim_distance(seen_pt, cfg.rim_gap / 4) < cfg.rim_gap
             ok[idx[near]] = False
-        points, source, view = loc[ok], src_a[ok], view_a[ok]
-        normal = ref_surface.normals[tri[ok]]
+        points, source, view, ref_tri = loc[ok], src_a[ok], view_a[ok], tri[ok]
+        normal = ref_surface.normals[ref_tri]
         # Where the mesh shows a surface at the reference's depth, the mesh is there but faces
         # the wrong way (a flip); elsewhere the surface is missing (a hole).
         hole = md[ok] > np.linalg.norm(points - orig_a[ok], axis=1) + cfg.agree_gap
         n_cand = len(dirs_a)
     else:
         points, source, view, n_cand = np.zeros((0, 3)), np.zeros(0, dtype=np.int8), np.zeros(0, dtype=np.int64), 0
-        normal, hole = np.zeros((0, 3)), np.zeros(0, dtype=bool)
+        normal, hole, ref_tri = np.zeros((0, 3)), np.zeros(0, dtype=bool), np.zeros(0, dtype=np.int64)
     t_ray = time.perf_counter() - t
     t = time.perf_counter()
     clusters = cluster_points(points, cfg.eps_cls, cfg.tau_bp, cfg.dedupe_voxel, view, cfg.min_views,
                               normal, hole)
+    for c in clusters:
+        # support: the share of the pixels in which the reference triangles under the cluster
+        # are seen facing the camera that confirmed a broken point (a defect is confirmed
+        # wherever it shows; a seam in a thin band of it)
+        seen = footprint[np.unique(ref_tri[c.members])].sum()
+        c.support = float(c.size / seen) if seen else 1.0
+    if cfg.min_support > 0:
+        clusters = [c for c in clusters if c.support >= cfg.min_support]
     t_cluster = time.perf_counter() - t
     timings = {"setup": t_setup, "render": t_render, "raycast": t_ray, "cluster": t_cluster,
                "total": time.perf_counter() - t0}

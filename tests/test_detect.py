@@ -156,3 +156,14 @@ def test_flip_in_a_two_sided_sheet_needs_only_the_mesh_side_guard():
     assert len(np.unique(det.view[best.members])) >= 10 and not best.hole.any()
     g = extract_regions(det.mesh_unit, [best])[0]
     assert 64 + 27 in g.target
+
+
+def test_support_of_a_real_defect_is_high_and_min_support_filters(sphere):
+    bad = flip_faces(sphere, 40)
+    ref = subdivide_reference(sphere)
+    det = detect(bad, ref, DetectConfig(min_support=0.0))
+    (c,) = det.clusters
+    # most pixels showing the reference under a flipped face confirm it (grazing views and
+    # pixels at its edges do not)
+    assert 0.3 < c.support <= 1.0
+    assert detect(bad, ref, DetectConfig(min_support=min(1.0, c.support * 1.01))).clusters == []

@@ -33,6 +33,7 @@ class ReferenceSurface:
                      mesh.vertices[tris[:, 2]] - mesh.vertices[tris[:, 0]])
         ln = np.linalg.norm(n, axis=1, keepdims=True)
         self.normals = n / np.where(ln > 0, ln, 1.0)
+        self._rim_trees: dict = {}  # open-edge samples, by spacing
 
     def rim_distance(self, points: np.ndarray, spacing: float) -> np.ndarray:
         """Distance (to within spacing / 2) from each point to the reference's open edges."""
@@ -40,19 +41,18 @@ class ReferenceSurface:
 
         from polymesh import graph
 
-        key = ("rim_tree", spacing)
-        if key not in self.__dict__:
+        if spacing not in self._rim_trees:
             be = graph.boundary_edges(self.mesh)
-            if len(be) == 0:
-                self.__dict__[key] = None
-            else:
+            tree = None
+            if len(be):
                 a, b = self.mesh.vertices[be[:, 0]], self.mesh.vertices[be[:, 1]]
                 n = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / spacing)).astype(int)
                 seg = np.repeat(np.arange(len(be)), n + 1)
-                t = np.concatenate([np.linspace(0, 1, k + 1) for k in n])
-                pts = a[seg] + (b[seg] - a[seg]) * t[:, None]
-                self.__dict__[key] = cKDTree(pts)
-        tree = self.__dict__[key]
+                start = np.repeat(np.cumsum(n + 1) - (n + 1), n + 1)
+                t = (np.arange(len(seg)) - start) / n[seg]  # 0, 1/n, ..., 1 along each edge
+                tree = cKDTree(a[seg] + (b[seg] - a[seg]) * t[:, None])
+            self._rim_trees[spacing] = tree
+        tree = self._rim_trees[spacing]
         if tree is None or len(points) == 0:
             return np.full(len(points), np.inf)
         return tree.query(points)[0]

@@ -7,7 +7,6 @@ in the fragment shader with the exact view direction d = p - v of the pixel's su
 """
 from __future__ import annotations
 
-import os
 
 import numpy as np
 

@@ -5,7 +5,6 @@ Exit codes: 0 no mesh has a defect, 1 some mesh has one, 2 some input could not 
 from __future__ import annotations
 
 import json
-import os
 import time
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field

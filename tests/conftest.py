@@ -1,7 +1,6 @@
 """Shared fixtures: small meshes whose answers are known."""
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np

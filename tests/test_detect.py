@@ -7,7 +7,7 @@ from detection.detect import COVERAGE, detect
 from detection.regions import extract_regions
 from polymesh import graph, load
 
-from conftest import SAMPLES, cube_sphere, flip_faces, grid_plane, remove_faces
+from conftest import SAMPLES, flip_faces, grid_plane, remove_faces
 
 
 def groups_of(det):

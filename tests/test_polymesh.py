@@ -7,7 +7,7 @@ from polymesh.io import ply_bytes
 from polymesh.sampling import sample_surface
 from polymesh.triangulate import face_areas, triangulate
 
-from conftest import SAMPLES, cube_sphere, grid_plane, remove_faces
+from conftest import SAMPLES, remove_faces
 
 
 def mixed_mesh():

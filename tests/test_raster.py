@@ -2,7 +2,6 @@ import numpy as np
 
 from detection.raster import rasterizer
 from detection.views import Camera
-from polymesh.triangulate import triangulate
 
 from conftest import cube_sphere, flip_faces
 

@@ -2,9 +2,9 @@ import numpy as np
 
 from configs import RegionConfig
 from detection.regions import closest_points_on_triangles, extract_regions, link_seeds, nearest_faces
-from polymesh import PolyMesh, graph
+from polymesh import graph
 
-from conftest import cube_sphere, grid_plane, remove_faces
+from conftest import grid_plane, remove_faces
 
 
 def assert_valid(mesh, groups, cfg=RegionConfig()):

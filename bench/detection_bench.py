@@ -102,7 +102,7 @@ def run_mesh(args):
                             "spurious": int(len(h) - sum(h)),
                             # per cluster: points, distinct views, reaches the defect
                             "clusters": [[int(c.size), int(len(np.unique(det.view[c.members]))), bool(x),
-                                          round(float(getattr(c, "support", 1.0)), 4)]
+                                          round(float(c.support), 4) if vname == name else None]
                                          for c, x in zip(clusters, h)],
                             "timings": det.timings if vname == name else None})
     return out
@@ -145,46 +145,32 @@ def report(rows: list[dict]) -> str:
     return "\n".join(lines)
 
 
-def threshold_table(rows: list[dict], views=(1, 2, 3, 4, 5, 6, 8), sizes=(10, 30, 100)) -> str:
-    """Recall and clean-flag rate if clusters needed >= v views and >= s points (offline,
-    from runs made with min_views=1: the DBSCAN clusters themselves do not change)."""
+def trade_table(rows: list[dict], field: int, name: str, thresholds, sizes=(10, 30, 100)) -> str:
+    """Recall and clean-flag rate if clusters needed at least `sizes` points (rows) and a value
+    of at least each of `thresholds` in per-cluster field `field` (columns).  Both filters act
+    after DBSCAN, so a run made with them off gives the exact figures for every setting."""
     lines = []
     for cfg in sorted({r["config"] for r in rows}):
         rs = [r for r in rows if r["config"] == cfg and "clusters" in r]
-        if not rs:
-            continue
-        lines.append(f"\n-- {cfg}: recall / clean flagged, by minimum views (columns) and points (rows)")
-        lines.append("  points " + "".join(f"{'v>=' + str(v):>16}" for v in views))
-        for s in sizes:
-            cells = []
-            for v in views:
-                keep = lambda c: c[0] >= s and c[1] >= v
-                rec = np.mean([any(keep(c) and c[2] for c in r["clusters"]) for r in rs if r["kind"] != "clean"])
-                fa = np.mean([any(keep(c) for c in r["clusters"]) for r in rs if r["kind"] == "clean"])
-                cells.append(f"{rec:7.1%} /{fa:6.1%}")
-            lines.append(f"  {s:>6} " + "".join(f"{c:>16}" for c in cells))
-    return "\n".join(lines)
-
-
-def support_table(rows: list[dict], supports=(0.0, 0.01, 0.02, 0.03, 0.05, 0.1), sizes=(10, 30)) -> str:
-    """Recall and clean-flag rate if clusters needed a support (confirmed share of the
-    reference pixels under them) of at least s, offline from runs made with min_support=0."""
-    lines = []
-    for cfg in sorted({r["config"] for r in rows}):
-        rs = [r for r in rows if r["config"] == cfg]
-        if cfg.endswith("+nocov") or any(len(c) < 4 for r in rs for c in r.get("clusters", [])):
-            continue  # reclustered rows carry no support; older runs did not record it
-        lines.append(f"\n-- {cfg}: recall / clean flagged, by minimum support (columns) and points (rows)")
-        lines.append("  points " + "".join(f"{'s>=' + str(x):>16}" for x in supports))
+        if not rs or any(len(c) <= field or c[field] is None for r in rs for c in r["clusters"]):
+            continue  # older runs (and the reclustered +nocov rows for support) lack the field
+        lines.append(f"\n-- {cfg}: recall / clean flagged, by minimum {name} (columns) and points (rows)")
+        lines.append("  points " + "".join(f"{name[0] + '>=' + str(x):>16}" for x in thresholds))
         for n in sizes:
             cells = []
-            for x in supports:
-                keep = lambda c: c[0] >= n and c[3] >= x
+            for x in thresholds:
+                keep = lambda c: c[0] >= n and c[field] >= x
                 rec = np.mean([any(keep(c) and c[2] for c in r["clusters"]) for r in rs if r["kind"] != "clean"])
                 fa = np.mean([any(keep(c) for c in r["clusters"]) for r in rs if r["kind"] == "clean"])
                 cells.append(f"{rec:7.1%} /{fa:6.1%}")
             lines.append(f"  {n:>6} " + "".join(f"{c:>16}" for c in cells))
     return "\n".join(lines)
+
+
+def tables(rows: list[dict]) -> str:
+    """The report, then the trade-offs of cluster size against views and against support."""
+    return "\n".join([report(rows), trade_table(rows, 1, "views", (1, 2, 3, 4, 5, 6, 8)),
+                      trade_table(rows, 3, "support", (0.0, 0.01, 0.02, 0.03, 0.05, 0.1))])
 
 
 def main(argv=None):
@@ -200,9 +186,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.from_jsonl:
         rows = [json.loads(line) for line in open(args.from_jsonl)]
-        print(report(rows))
-        print(threshold_table(rows))
-        print(support_table(rows))
+        print(tables(rows))
         return
     configs = {"default": {}}
     for spec in args.config:
@@ -239,9 +223,7 @@ def main(argv=None):
                 bar.update(1)
     print(f"{len(paths)} dev meshes, jitter sigma {args.sigma} of the bounding radius, "
           f"{time.time() - t0:.0f} s wall on {args.workers} worker(s), one core each")
-    print(report(rows))
-    print(threshold_table(rows))
-    print(support_table(rows))
+    print(tables(rows))
 
 
 if __name__ == "__main__":

@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from polymesh import PolyMesh
-from polymesh.triangulate import triangulate
+from polymesh.triangulate import triangle_normals, triangulate
 
 
 class EmbreeUnavailable(RuntimeError):
@@ -29,10 +29,7 @@ class ReferenceSurface:
         self.tris = tris
         self.tm = trimesh.Trimesh(mesh.vertices, tris, process=False, validate=False)
         self.intersector = RayMeshIntersector(self.tm, scale_to_box=False)
-        n = np.cross(mesh.vertices[tris[:, 1]] - mesh.vertices[tris[:, 0]],
-                     mesh.vertices[tris[:, 2]] - mesh.vertices[tris[:, 0]])
-        ln = np.linalg.norm(n, axis=1, keepdims=True)
-        self.normals = n / np.where(ln > 0, ln, 1.0)
+        self.normals = triangle_normals(mesh)
         self._rim_trees: dict = {}  # open-edge samples, by spacing
 
     def rim_distance(self, points: np.ndarray, spacing: float) -> np.ndarray:

@@ -19,6 +19,7 @@ Each confirmed point is also classified: a hole (the mesh surface is missing the
 """
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 
@@ -27,6 +28,7 @@ import numpy as np
 from configs import DetectConfig
 from polymesh import PolyMesh, Similarity
 from polymesh.transform import used_vertices
+from polymesh.triangulate import triangle_normals
 
 from .cluster import Cluster, cluster_points
 from .confirm import ReferenceSurface
@@ -52,16 +54,6 @@ class Detection:
     @property
     def n_broken(self) -> int:
         return int(sum(c.size for c in self.clusters))
-
-
-def _triangle_normals(mesh: PolyMesh) -> np.ndarray:
-    from polymesh.triangulate import triangulate
-
-    tris, _ = triangulate(mesh)
-    v = mesh.vertices
-    n = np.cross(v[tris[:, 1]] - v[tris[:, 0]], v[tris[:, 2]] - v[tris[:, 0]])
-    ln = np.linalg.norm(n, axis=1, keepdims=True)
-    return n / np.where(ln > 0, ln, 1.0)
 
 
 def _cross(pix: np.ndarray, size: int):
@@ -142,13 +134,8 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
     ref_surface = reference_surface or ReferenceSurface(ref_u)
     rast = rasterizer(cfg.H)
     rast.upload_mesh("mesh", mesh_u)
-    mesh_normals = _triangle_normals(mesh_u)
-    _mesh_bvh = []
-
-    def mesh_surface() -> ReferenceSurface:  # built only when the sheet guard needs it
-        if not _mesh_bvh:
-            _mesh_bvh.append(ReferenceSurface(mesh_u))
-        return _mesh_bvh[0]
+    mesh_normals = triangle_normals(mesh_u)
+    mesh_surface = functools.cache(lambda: ReferenceSurface(mesh_u))  # only if the sheet guard needs it
     use_ref_raster = cfg.coverage or cfg.raster_prefilter
     if use_ref_raster:
         rast.upload_mesh("ref", ref_u)
@@ -196,17 +183,16 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
             cpix = np.flatnonzero(cand)
             cand[cpix[_near(agree, cpix, cfg.H, cfg.agree_radius)]] = False
         pix = np.flatnonzero(cand)
+        d = cam.pixel_rays(pix)
         if len(pix) and cfg.back_facing > -cfg.eps_dot:
             # The back-face test with a margin (ours): a face seen almost edge-on flips
             # sides under a vertex offset far below a pixel.
-            back = (src[pix] == BACKFACE)
+            back = np.flatnonzero(src[pix] == BACKFACE)
             tri = (-ids[pix[back]]).astype(np.int64) - 1
-            nd = np.einsum("ij,ij->i", mesh_normals[tri], cam.pixel_rays(pix[back]))
-            drop = np.flatnonzero(back)[nd <= cfg.back_facing]
-            cand[pix[drop]] = False
-            pix = np.delete(pix, drop)
+            keep = np.ones(len(pix), dtype=bool)
+            keep[back] = np.einsum("ij,ij->i", mesh_normals[tri], d[back]) > cfg.back_facing
+            pix, d = pix[keep], d[keep]
         if len(pix):
-            d = cam.pixel_rays(pix)
             dirs.append(d)
             origins.append(np.broadcast_to(cam.eye, d.shape))
             sources.append(src[pix])

@@ -16,7 +16,7 @@ from scipy.spatial import cKDTree
 from configs import RegionConfig
 from polymesh import PolyMesh
 from polymesh import graph
-from polymesh.triangulate import triangulate
+from polymesh.triangulate import triangle_normals, triangulate
 
 
 @dataclass
@@ -77,18 +77,11 @@ def nearest_faces(mesh: PolyMesh, points: np.ndarray, k: int = 16, normals: np.n
     cp = closest_points_on_triangles(rep, v[tris[flat, 0]], v[tris[flat, 1]], v[tris[flat, 2]])
     dist = np.linalg.norm(cp - rep, axis=1).reshape(len(points), k)
     if normals is not None and same_side is not None and same_side.any():
-        tri_n = mesh.cached("tri_normals", lambda: _unit(np.cross(v[tris[:, 1]] - v[tris[:, 0]],
-                                                                   v[tris[:, 2]] - v[tris[:, 0]])))
-        agree = np.einsum("ikj,ij->ik", tri_n[cand], normals) > 0
+        agree = np.einsum("ikj,ij->ik", triangle_normals(mesh)[cand], normals) > 0
         use = same_side & agree.any(axis=1)
         dist = np.where(use[:, None] & ~agree, np.inf, dist)
     best = cand[np.arange(len(points)), np.argmin(dist, axis=1)]
     return face_of[best]
-
-
-def _unit(n: np.ndarray) -> np.ndarray:
-    ln = np.linalg.norm(n, axis=1, keepdims=True)
-    return n / np.where(ln > 0, ln, 1.0)
 
 
 def link_seeds(mesh: PolyMesh, seeds: np.ndarray) -> list[np.ndarray]:

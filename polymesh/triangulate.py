@@ -36,6 +36,20 @@ def triangle_areas(vertices: np.ndarray, tris: np.ndarray) -> np.ndarray:
     return 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
 
 
+def triangle_normals(mesh: PolyMesh) -> np.ndarray:
+    """Unit normals (T, 3) of the triangles of `triangulate(mesh)`, from their winding; zero
+    for degenerate triangles.  Cached on the mesh."""
+
+    def build():
+        tris, _ = triangulate(mesh)
+        v = mesh.vertices
+        n = np.cross(v[tris[:, 1]] - v[tris[:, 0]], v[tris[:, 2]] - v[tris[:, 0]])
+        ln = np.linalg.norm(n, axis=1, keepdims=True)
+        return n / np.where(ln > 0, ln, 1.0)
+
+    return mesh.cached("triangle_normals", build)
+
+
 def face_areas(mesh: PolyMesh) -> np.ndarray:
     tris, face_of = triangulate(mesh)
     return np.bincount(face_of, weights=triangle_areas(mesh.vertices, tris), minlength=mesh.n_faces)

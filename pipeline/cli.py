@@ -56,6 +56,37 @@ def cmd_check(args) -> int:
     return exit_code(results)
 
 
+def cmd_train(args) -> int:
+    from repair.fim.train import train
+
+    overrides = {}
+    for item in args.set or []:
+        key, _, _ = item.partition("=")
+        group, _, name = key.partition(".")
+        if not name or group not in ("model", "data", "tokenizer", "train"):
+            print(f"meshfim train: --set expects GROUP.NAME=VALUE (GROUP model/data/tokenizer/train), got {item!r}",
+                  file=sys.stderr)
+            return 2
+        overrides.setdefault(group, {}).update(_parse_set([f"{name}={item.split('=', 1)[1]}"]))
+    if not Path(args.data).exists():
+        print(f"meshfim train: no such folder or manifest: {args.data}", file=sys.stderr)
+        return 2
+    if args.device == "cuda":
+        import torch
+        if not torch.cuda.is_available():
+            print("meshfim train: --device cuda but no CUDA device is available", file=sys.stderr)
+            return 2
+    try:
+        last = train(args.model, args.data, steps=args.steps, out=args.out, resume=args.resume,
+                     log=args.log, device=args.device, progress=not args.quiet, overrides=overrides)
+    except (KeyError, ValueError) as exc:
+        print(f"meshfim train: {exc.args[0] if exc.args else exc}", file=sys.stderr)
+        return 2
+    print(f"checkpoint: {args.out} (step {last.get('step', '?')}, loss {last.get('loss', float('nan')):.3f})",
+          file=sys.stderr)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="meshfim", description="Local low-poly mesh repair with MeshFIM.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -70,6 +101,19 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override a detection setting of configs/detection.py, e.g. --set coverage=false")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(func=cmd_check)
+
+    t = sub.add_parser("train", help="train MeshFIM on a folder of meshes or a manifest CSV")
+    t.add_argument("--model", default="tiny", help="preset (tiny, paper) or a JSON config file")
+    t.add_argument("--data", required=True, help="a folder of meshes (recursive) or a manifest CSV with a split column")
+    t.add_argument("--steps", type=int, help="total optimizer steps (default: the preset's)")
+    t.add_argument("--out", default="ckpt.pt", help="checkpoint to write (atomically, periodically)")
+    t.add_argument("--resume", help="continue from this checkpoint (its configs win)")
+    t.add_argument("--log", help="append one JSON object per step to this file")
+    t.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    t.add_argument("--set", action="append", metavar="GROUP.NAME=VALUE",
+                   help="override a setting of configs/model.py, e.g. --set model.pointer=false")
+    t.add_argument("--quiet", action="store_true", help="no progress line")
+    t.set_defaults(func=cmd_train)
     return p
 
 

@@ -1,0 +1,291 @@
+"""Sampling a target patch: K candidates in one batch, preallocated KV caches at both levels
+of the hourglass, temperature / top-p, and grammar masks that only allow well-formed
+sequences:
+
+- [eos] only at the first slot of a block (a face boundary), after at least one face;
+- PAD only at the 4th vertex (a triangle), which then pads the block to its end;
+- each block strictly after the previous one in token order (the canonical face order; a
+  repeated face is impossible, so decoding cannot loop), each face starting at its lowest
+  vertex (every later vertex strictly after the first, in YXZ order), no vertex twice in a face;
+- a new vertex may not equal a candidate vertex: the pointer is the one way to name it.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .model import SLOTS, MeshFIM
+
+NEG = float("-inf")
+
+
+@dataclass
+class _Cand:
+    """Decoding state of one candidate."""
+
+    blocks: list = field(default_factory=list)     # finished blocks (12 tokens each)
+    cur: list = field(default_factory=list)        # tokens of the current block
+    copied: list = field(default_factory=list)     # per token of cur: part of a pointer copy
+    forced: list = field(default_factory=list)     # tokens still forced (copy / padding)
+    new: list = field(default_factory=list)        # new target vertex triples (pointer order)
+    new_face: list = field(default_factory=list)   # face index that introduced each
+    done: bool = False
+    ended: bool = False                            # reached [eos] (not cut by the face cap)
+
+
+def _lex_ge(a, b, strict=False) -> bool:
+    a, b = tuple(a), tuple(b)
+    return a > b if strict else a >= b
+
+
+class Sampler:
+    def __init__(self, model: MeshFIM):
+        self.m = model.eval()
+        self.cfg = model.cfg
+        self.L = model.cfg.levels
+        self.PAD, self.EOS = model.PAD, model.EOS
+
+    # --- caches -------------------------------------------------------------------------
+    @staticmethod
+    def _caches(blocks, B, T, device, dtype):
+        out = []
+        for blk in blocks:
+            h = blk.attn.h
+            hd = blk.attn.q.out_features // h
+            out.append({"k": torch.zeros(B, h, T, hd, device=device, dtype=dtype),
+                        "v": torch.zeros(B, h, T, hd, device=device, dtype=dtype)})
+        return out
+
+    def _run(self, blocks, x, caches, pos, mem=None):
+        for blk, c in zip(blocks, caches):
+            x = blk(x, mem=mem, cache=c, pos=pos)
+        return x
+
+    # --- grammar ------------------------------------------------------------------------
+    def _allowed(self, c: _Cand, cand_tok: np.ndarray, n_ctx: int, n_slots: int):
+        """Boolean mask over [coordinate values, PAD, EOS, candidates] at the next slot."""
+        L, PAD, EOS = self.L, self.PAD, self.EOS
+        s = len(c.cur)
+        ok = np.zeros(L + 2 + n_slots, bool)
+        if c.forced:
+            ok[c.forced[0]] = True
+            return ok
+        prev = c.blocks[-1] if c.blocks else None
+        eq = prev is not None and list(c.cur) == list(prev[:s])
+        v, k = divmod(s, 3)
+        first = c.cur[0:3] if s >= 3 else None
+        face_verts = [tuple(c.cur[3 * i:3 * i + 3]) for i in range(s // 3)]
+        part = c.cur[3 * v:s]
+        coords = np.ones(L, bool)
+        # strictly after the previous block: the last free slot decides (slot 8 when the
+        # previous block is a triangle, whose PAD tail nothing can exceed)
+        strict_at = 8 if prev is not None and prev[9] >= L else SLOTS - 1
+        if eq:
+            lo = prev[s]
+            if lo >= L:            # previous block has PAD here: no coordinate is >= PAD
+                coords[:] = False
+            else:
+                coords[:lo + (1 if s == strict_at else 0)] = False
+        if v >= 1 and list(part) == list(first[:k]):
+            coords[:first[k] + (1 if k == 2 else 0)] = False
+        if k == 2:
+            bad = {t for t in face_verts}
+            if self.cfg.pointer:
+                bad |= {tuple(t) for t in cand_tok[:n_ctx].tolist()}
+                bad |= {tuple(t) for t, f in zip(c.new, c.new_face) if f < len(c.blocks)}
+            for t in bad:
+                if tuple(t[:2]) == tuple(part):
+                    coords[t[2]] = False
+        ok[:L] = coords
+        if s == 9:   # a triangle: [PAD PAD PAD] as one choice, compared as a triple
+            ok[PAD] = not (eq and prev[9] >= L)
+        if s == 0 and len(c.blocks) >= 1:
+            ok[EOS] = True
+        if k == 0 and self.cfg.pointer:
+            avail = list(range(n_ctx)) + [n_ctx + i for i, f in enumerate(c.new_face) if f < len(c.blocks)]
+            for a in avail:
+                t = cand_tok[a] if a < n_ctx else c.new[a - n_ctx]
+                t = tuple(int(x) for x in t)
+                if t in face_verts:
+                    continue
+                if eq and not _lex_ge(t, prev[s:s + 3], strict=(s + 2 >= strict_at)):
+                    continue
+                if v >= 1 and not t > tuple(first):
+                    continue
+                ok[L + 2 + a] = True
+        return ok
+
+    # --- decoding -----------------------------------------------------------------------
+    @torch.no_grad()
+    def generate(self, b: dict, k: int = 1, temperature: float = 0.0, top_p: float = 1.0,
+                 max_faces: int | None = None, seed: int = 0, record: bool = False):
+        """b: a collated batch of ONE example (no labels).  Returns a list of k dicts with
+        'blocks' (n, 12) int tokens and 'ended' (reached [eos]); with record=True also the
+        logits at every step (for the cached-vs-full test)."""
+        m, cfg = self.m, self.cfg
+        dev = b["ctx"].device
+        gen = torch.Generator(device="cpu").manual_seed(seed)
+        max_faces = min(max_faces or cfg.max_tgt_faces, cfg.max_tgt_faces)
+        z, _ = m.condition(b)
+        Fc = b["ctx"].shape[1]
+        e_ctx = m.embed_ctx(b["ctx"], b["ctx_bdry"])
+        x = torch.cat([m.s_ctx.view(1, 1, -1), m.face_vectors(e_ctx), m.e_ctx.view(1, 1, -1)], 1)
+        Tf = Fc + 2 + max_faces
+        dtype = x.dtype
+        fc = self._caches(m.face_blocks, 1, Tf, dev, dtype)
+        valid = torch.ones(Fc + 2, dtype=torch.bool, device=dev)
+        valid[1:Fc + 1] = b["ctx_valid"][0]
+        mask = torch.ones(Fc + 2, Fc + 2, dtype=torch.bool, device=dev).tril() & valid[None]
+        h = x
+        for blk, c in zip(m.face_blocks, fc):
+            h = blk(h, mem=z, mask=mask[None, None], cache=c, pos=0)
+        h = m.ln_face(h)
+        ctx_keys = m.ctx_keys(b, h[:, 1:Fc + 1]) if cfg.pointer else None
+        # expand everything to k candidates
+        for c in fc:
+            c["k"], c["v"] = c["k"].repeat(k, 1, 1, 1), c["v"].repeat(k, 1, 1, 1)
+        zk = z.expand(k, -1, -1) if z is not None else None
+        # padded context positions must stay masked for later queries
+        fvalid = torch.ones(Tf, dtype=torch.bool, device=dev)
+        fvalid[:Fc + 2] = valid
+        n_tok = SLOTS * (max_faces + 1) + (SLOTS * Fc if cfg.ctx_tokens else 0)
+        tc = self._caches(m.token_blocks, k, n_tok, dev, dtype)
+        tvalid = torch.ones(n_tok, dtype=torch.bool, device=dev)
+        tpos = 0
+        if cfg.ctx_tokens:
+            yc = m.token_items(h[:, :Fc], e_ctx).flatten(1, 2).expand(k, -1, -1)
+            tvalid[:SLOTS * Fc] = b["ctx_valid"][0].repeat_interleave(SLOTS)
+            tm = (torch.ones(SLOTS * Fc, SLOTS * Fc, dtype=torch.bool, device=dev).tril()
+                  & tvalid[None, :SLOTS * Fc])
+            for blk, c in zip(m.token_blocks, tc):
+                yc = blk(yc, mask=tm[None, None], cache=c, pos=0)
+            tpos = SLOTS * Fc
+        h_last = h[:, -1].expand(k, -1)                     # state at [E_ctx]
+        n_ctx = int(b["cand_valid"][0].sum()) if cfg.pointer else 0
+        cand_tok = b["cand"][0, :n_ctx].cpu().numpy()
+        n_slots = n_ctx + 4 * max_faces
+        keys = torch.zeros(k, n_slots, cfg.d_tok, device=dev, dtype=dtype)
+        if cfg.pointer and n_ctx:
+            keys[:, :n_ctx] = ctx_keys[0, :n_ctx]
+        cands = [_Cand() for _ in range(k)]
+        logs = [[] for _ in range(k)]
+        for j in range(max_faces + 1):
+            up = m.upsample(h_last)                          # (k, dt)
+            prev_e = None
+            for s in range(SLOTS):
+                item = up + m.slot.weight[s]
+                if s > 0:
+                    item = item + prev_e
+                tm = (torch.arange(tpos + 1, device=dev) <= tpos) & tvalid[:tpos + 1]
+                y = item[:, None]
+                for blk, c in zip(m.token_blocks, tc):
+                    y = blk(y, mask=tm[None, None, None], cache=c, pos=tpos)
+                y = m.ln_out(y)[:, 0]
+                logits = m.head(y)
+                if cfg.pointer:
+                    sc = (m.ptr_q(y)[:, None] * keys).sum(-1) / np.sqrt(cfg.d_tok)
+                    logits = torch.cat([logits, sc], -1)
+                tpos += 1
+                chosen = []
+                for i, c in enumerate(cands):
+                    if c.done:
+                        chosen.append((self.PAD, False))
+                        continue
+                    ok = self._allowed(c, cand_tok, n_ctx, n_slots)
+                    if s % 3 != 0 or not cfg.pointer:
+                        ok[self.L + 2:] = False
+                    lg = logits[i].float().masked_fill(~torch.from_numpy(ok).to(dev), NEG)
+                    if record:
+                        logs[i].append(logits[i].float().clone())
+                    if not ok.any():
+                        c.done = True                       # dead end: drop the partial block
+                        c.cur, c.copied, c.forced = [], [], []
+                        chosen.append((self.PAD, False))
+                        continue
+                    t = self._pick(lg, temperature, top_p, gen)
+                    chosen.append(self._apply(c, t, cand_tok, n_ctx, s))
+                toks = torch.tensor([t for t, _ in chosen], device=dev)
+                cop = torch.tensor([cp for _, cp in chosen], device=dev, dtype=dtype)
+                prev_e = m.tok(toks) + (cop[:, None] * m.copied if cfg.pointer else 0)
+                if all(c.done for c in cands):
+                    break
+            if all(c.done for c in cands) or j == max_faces:
+                break
+            # close block j: face level step, new vertices become pointer candidates
+            e = []
+            for c in cands:
+                blk_tok = c.cur if len(c.cur) == SLOTS and not c.done else [self.PAD] * SLOTS
+                cp = c.copied if len(c.cur) == SLOTS and not c.done else [False] * SLOTS
+                e.append((blk_tok, cp))
+            tt = torch.tensor([t for t, _ in e], device=dev)[:, None]
+            cc = torch.tensor([cp for _, cp in e], device=dev)[:, None]
+            fvec = m.face_vectors(m.embed_tgt(tt, cc))[:, 0] + m.tgt_pos.weight[j]
+            pos = Fc + 2 + j
+            fm = fvalid[:pos + 1]
+            hf = fvec[:, None]
+            for blk, c in zip(m.face_blocks, fc):
+                hf = blk(hf, mem=zk, mask=fm[None, None, None], cache=c, pos=pos)
+            h_last = m.ln_face(hf)[:, 0]
+            for i, c in enumerate(cands):
+                if c.done or len(c.cur) != SLOTS:
+                    continue
+                c.blocks.append(list(c.cur))
+                for vi in range(4):
+                    t = tuple(c.cur[3 * vi:3 * vi + 3])
+                    if t[0] == self.PAD or c.copied[3 * vi]:
+                        continue
+                    c.new.append(t)
+                    c.new_face.append(j)
+                    slot = n_ctx + len(c.new) - 1
+                    if cfg.pointer and slot < n_slots:
+                        keys[i, slot] = m.new_keys(torch.tensor([[t]], device=dev), h_last[i:i + 1, None])[0, 0]
+                c.cur, c.copied = [], []
+        out = []
+        for i, c in enumerate(cands):
+            r = {"blocks": np.array(c.blocks, np.int64).reshape(-1, SLOTS), "ended": c.ended}
+            if record:
+                r["logits"] = torch.stack(logs[i]) if logs[i] else torch.zeros(0)
+            out.append(r)
+        return out
+
+    @staticmethod
+    def _pick(lg: torch.Tensor, temperature: float, top_p: float, gen) -> int:
+        if temperature <= 0:
+            return int(torch.argmax(lg))
+        p = torch.softmax(lg / temperature, -1)
+        if top_p < 1.0:
+            sp, si = torch.sort(p, descending=True)
+            keep = torch.cumsum(sp, 0) - sp < top_p
+            p = torch.zeros_like(p).scatter(0, si[keep], sp[keep])
+            p = p / p.sum()
+        return int(torch.multinomial(p.cpu(), 1, generator=gen))
+
+    def _apply(self, c: _Cand, t: int, cand_tok, n_ctx: int, s: int) -> tuple[int, bool]:
+        """Record choice t at slot s; returns the token fed back and whether it is a copy."""
+        L, PAD, EOS = self.L, self.PAD, self.EOS
+        if c.forced:
+            tok = c.forced.pop(0)
+            c.cur.append(tok)
+            c.copied.append(c.copied[-1] if c.copied else False)
+            return tok, c.copied[-1]
+        if t == EOS:
+            c.done = c.ended = True
+            return EOS, False
+        if t == PAD:
+            c.cur.append(PAD)
+            c.copied.append(False)
+            c.forced = [PAD] * (SLOTS - 1 - s)
+            return PAD, False
+        if t >= L + 2:
+            a = t - (L + 2)
+            trip = cand_tok[a] if a < n_ctx else c.new[a - n_ctx]
+            trip = [int(x) for x in trip]
+            c.cur.append(trip[0])
+            c.copied.append(True)
+            c.forced = trip[1:]
+            return trip[0], True
+        c.cur.append(t)
+        c.copied.append(False)
+        return t, False

@@ -1,0 +1,295 @@
+"""MeshFIM: tokenizer, samples, network, cached sampling, training (repair/fim)."""
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from configs import DataConfig, ModelConfig, TokenizerConfig, TrainConfig
+from polymesh import PolyMesh, save
+from polymesh.graph import bfs_rings, is_connected, region_boundary_vertices
+from repair.fim.data import (bfs_region, build_example, collate, context_of, percolation_region,
+                             random_example)
+from repair.fim.model import MeshFIM
+from repair.fim.sample import Sampler
+from repair.fim.tokenizer import (Example, Frame, apply_patch, decode, encode, pointer_targets,
+                                  special_tokens, split_faces)
+from repair.fim.train import to_torch, train
+
+from conftest import cube_sphere, grid_plane
+
+SMALL = ModelConfig(d=64, d_tok=32, d_enc=32, n_head=2, n_face_layers=2, n_token_layers=1,
+                    n_enc_layers=1, n_queries=16, max_ctx_faces=160, max_tgt_faces=64, levels=128)
+DATA = DataConfig(n_points=128, min_faces=4, max_faces=10)
+TOK = TokenizerConfig()
+
+
+def snapped(mesh: PolyMesh, frame: Frame) -> PolyMesh:
+    """The mesh with every vertex moved to its quantization cell center (grid-aligned)."""
+    return PolyMesh(frame.dequantize(frame.quantize(mesh.vertices)), mesh.faces)
+
+
+def cycles(faces, vid_map=None):
+    """Faces as rotation-normalized vertex cycles (winding kept), as a sorted list."""
+    out = []
+    for f in np.asarray(faces):
+        f = [int(x) for x in f if x >= 0]
+        if vid_map is not None:
+            f = [vid_map[x] for x in f]
+        k = f.index(min(f))
+        out.append(tuple(f[k:] + f[:k]))
+    return sorted(out)
+
+
+def region_example(mesh, target, frame, w=3):
+    context = np.concatenate(bfs_rings(mesh, target, w)[1:])
+    bd = region_boundary_vertices(mesh, target)
+    return encode(mesh.vertices, mesh.faces[context], mesh.faces[target], bd, frame), context
+
+
+# --- tokenizer --------------------------------------------------------------------------------
+@pytest.mark.parametrize("tri", [False, True])
+def test_tokenize_detokenize_is_identity_on_grid_aligned_mesh(tri):
+    base = cube_sphere(5)
+    if tri:  # split every other quad into two triangles: a mixed mesh
+        f = []
+        for i, q in enumerate(base.faces):
+            f += [[q[0], q[1], q[2], -1], [q[0], q[2], q[3], -1]] if i % 2 else [list(q)]
+        base = PolyMesh(base.vertices, np.array(f))
+    frame = Frame(np.zeros(3), 1.05, 128)
+    mesh = snapped(base, frame)
+    target = bfs_region(mesh, 7, 12)
+    ex, context = region_example(mesh, target, frame)
+    new_v, patch = decode(ex.tgt, ex, mesh.vertices)
+    # interior vertices come back at exactly their (grid) coordinates, nothing else is new
+    interior = np.setdiff1d(np.unique(mesh.faces[target][mesh.faces[target] >= 0]),
+                            np.unique(mesh.faces[context][mesh.faces[context] >= 0]))
+    assert len(new_v) == len(interior)
+    lut = {tuple(np.round(mesh.vertices[v], 12)): v for v in interior}
+    remap = {len(mesh.vertices) + i: lut[tuple(np.round(p, 12))] for i, p in enumerate(new_v)}
+    remap.update({v: v for v in range(len(mesh.vertices))})
+    assert cycles(patch, remap) == cycles(mesh.faces[target])
+
+
+def test_context_vertices_are_reused_exactly_off_grid():
+    """Off-grid input: the seam vertices of the patch ARE the input's context vertices."""
+    mesh = cube_sphere(6)
+    frame = Frame.region(mesh.vertices, TOK)
+    target = bfs_region(mesh, 40, 9)
+    ex, context = region_example(mesh, target, frame)
+    new_v, patch = decode(ex.tgt, ex, mesh.vertices)
+    bd = region_boundary_vertices(mesh, target)
+    used = set(patch[patch >= 0].tolist())
+    assert set(bd.tolist()) <= used                      # every boundary vertex is reused
+    out = apply_patch(mesh, target, new_v, patch)
+    keep = np.setdiff1d(np.arange(mesh.n_faces), target)
+    assert np.array_equal(out.faces[:len(keep), :4], mesh.faces[keep])   # order and ids kept
+    assert np.array_equal(out.vertices[:mesh.n_vertices], mesh.vertices)  # bit-exact coordinates
+
+
+def test_blocks_are_canonical():
+    mesh = cube_sphere(4)
+    frame = Frame.region(mesh.vertices, TOK)
+    ex, _ = region_example(mesh, bfs_region(mesh, 3, 10), frame)
+    pad, _ = special_tokens(128)
+    for blocks in (ex.ctx, ex.tgt):
+        rows = [tuple(r) for r in blocks.tolist()]
+        assert rows == sorted(rows) and len(set(rows)) == len(rows)        # bottom to top
+        trip = blocks.reshape(-1, 4, 3)
+        for t in trip:
+            real = [tuple(v) for v in t.tolist() if v[0] != pad]
+            assert real[0] == min(real)                                  # lowest vertex first
+
+
+def test_ngons_split_into_quads_and_triangles():
+    faces = np.array([[0, 1, 2, 3, 4, 5, -1], [0, 1, 2, 3, 4, 5, 6], [0, 1, 2, -1, -1, -1, -1]])
+    f4, src = split_faces(faces)
+    assert src.tolist() == [2, 0, 0, 1, 1, 1]          # 6-gon: 2 quads; 7-gon: 2 quads + 1 triangle
+    assert f4.tolist() == [[0, 1, 2, -1], [0, 1, 2, 3], [0, 3, 4, 5],
+                           [0, 1, 2, 3], [0, 3, 4, 5], [0, 5, 6, -1]]
+
+
+# --- samples ----------------------------------------------------------------------------------
+def test_percolation_region_is_connected_with_the_budget():
+    mesh = cube_sphere(8)
+    rng = np.random.default_rng(0)
+    for p in (0.55, 0.85):
+        r = percolation_region(mesh, 5, 30, p, rng)
+        assert len(r) == 30 and len(set(r.tolist())) == 30 and is_connected(mesh, r)
+
+
+def test_augmentation_moves_context_but_keeps_the_seam_shared():
+    mesh = cube_sphere(6)
+    rng = np.random.default_rng(1)
+    target = bfs_region(mesh, 10, 8)
+    context = context_of(mesh, target, 3, 160)
+    ex, clouds = build_example(mesh, target, context, TOK, DataConfig(delta=0.02), 16, rng, augment=True)
+    ptr = pointer_targets(ex, 128)
+    # every boundary vertex of the target is still a pointer copy of a context candidate
+    n_bd = len(region_boundary_vertices(mesh, target))
+    assert int(((ptr >= 0) & (ptr < len(ex.cand))).sum()) >= n_bd
+    assert clouds["pc_gt"].shape == (DataConfig().n_points, 3) and np.abs(clouds["pc_gt"]).max() <= 1.25
+
+
+def one_batch(mesh=None, seed=0, n=1, pointer=True):
+    mesh = mesh or cube_sphere(6)
+    rng = np.random.default_rng(seed)
+    items = []
+    while len(items) < n:
+        ex = random_example(mesh, rng, TOK, DATA, SMALL.n_queries, SMALL.max_tgt_faces)
+        if ex is not None:
+            items.append(ex)
+    return items, collate(items, 128, pointer=pointer)
+
+
+@pytest.mark.parametrize("pointer", [False, True])
+def test_loss_mask_covers_exactly_target_and_eos(pointer):
+    items, b = one_batch(n=3, pointer=pointer)
+    _, eos = special_tokens(128)
+    Ft1 = b["tgt"].shape[1]
+    lab = b["labels"].reshape(len(items), Ft1, 12)
+    for i, (ex, _) in enumerate(items):
+        ft = len(ex.tgt)
+        expect = np.zeros((Ft1, 12), bool)
+        expect[:ft] = True
+        expect[ft, 0] = True
+        if pointer:  # the two slots after a copied vertex's first token are determined by it
+            expect[:ft] &= ~(b["copied"][i, :ft] & (np.arange(12) % 3 != 0))
+        else:
+            assert not b["copied"][i].any()
+        assert np.array_equal(lab[i] != -100, expect)
+        assert lab[i, ft, 0] == eos
+        assert np.array_equal(np.where(b["copied"][i, :ft], ex.tgt, lab[i, :ft]) * expect[:ft],
+                              ex.tgt * expect[:ft]) or pointer
+
+
+# --- network ----------------------------------------------------------------------------------
+@pytest.mark.parametrize("ctx_tokens", [False, True])
+def test_changing_a_future_token_never_changes_an_earlier_logit(ctx_tokens):
+    torch.manual_seed(0)
+    m = MeshFIM(SMALL.override(ctx_tokens=ctx_tokens)).eval()
+    _, b = one_batch(n=2)
+    b = to_torch(b, "cpu")
+    with torch.no_grad():
+        base = m(b)
+        n = int(b["n_tgt"][0])
+        j, s = n // 2, 4
+        b2 = {k: v.clone() for k, v in b.items()}
+        b2["tgt"][0, j, s] = (b2["tgt"][0, j, s] + 5) % 128
+        b2["tgt"][0, j + 1:] = 7
+        out = m(b2)
+    p = j * 12 + s
+    fin = torch.isfinite(base[0])
+    d = (base[0] - out[0]).abs().masked_fill(~fin, 0)
+    assert float(d[:p + 1].max()) == 0.0          # positions up to the change: identical
+    assert float(d[p + 1:].max()) > 0             # and the change is visible after it
+    assert torch.equal(base[1], out[1])           # other samples untouched
+
+
+def test_gate_starts_near_sigmoid_minus_4():
+    torch.manual_seed(0)
+    m = MeshFIM(SMALL).eval()
+    _, b = one_batch(n=2)
+    b = to_torch(b, "cpu")
+    with torch.no_grad():
+        z_hat, g = m.condition(b)
+        z_gt = m.encoder(b["pc_gt"], b["q"])
+    assert abs(float(g.mean()) - 1 / (1 + math.exp(4))) < 2e-3 and float(g.std()) < 2e-3
+    assert torch.allclose(z_hat, z_gt * (1 - g[..., None]))
+    assert float((z_hat - z_gt).abs().max()) < 0.03 * float(z_gt.abs().max())
+
+
+@pytest.mark.parametrize("ctx_tokens", [False, True])
+def test_kv_cache_decoding_equals_full_recomputation(ctx_tokens):
+    torch.manual_seed(2)
+    m = MeshFIM(SMALL.override(ctx_tokens=ctx_tokens)).eval()
+    with torch.no_grad():
+        m.ptr_q.weight.mul_(30)     # make copies likely so the pointer path is exercised too
+    items, b = one_batch(seed=3, n=1)
+    ex, clouds = items[0]
+    bt = to_torch(collate(items, 128, with_labels=False), "cpu")
+    r = Sampler(m).generate(bt, k=1, temperature=0.0, max_faces=8, record=True)[0]
+    assert len(r["blocks"]) >= 2
+    ex2 = Example(ex.ctx, ex.ctx_bdry, r["blocks"], ex.cand, ex.cand_bdry, ex.ctx_inc, ex.frame, ex.ctx_vid)
+    with torch.no_grad():
+        full = m(to_torch(collate([(ex2, clouds)], 128, with_labels=False), "cpu"))[0]
+    ptr = pointer_targets(ex2, 128)
+    nv, nc, nt = m.n_vocab, len(ex.cand), int((ptr == -1).sum())
+    n = len(r["blocks"]) * 12 + (1 if r["ended"] else 0)
+    rec = r["logits"][:n]
+    cached = torch.cat([rec[:, :nv + nc], rec[:, nv + nc:nv + nc + nt]], 1)
+    fin = torch.isfinite(full[:n])
+    assert int(fin.sum()) > n * nv
+    assert float((cached - full[:n])[fin].abs().max()) < 1e-4
+
+
+def test_sampled_blocks_obey_the_grammar():
+    torch.manual_seed(4)
+    m = MeshFIM(SMALL).eval()
+    items, _ = one_batch(seed=5)
+    bt = to_torch(collate(items, 128, with_labels=False), "cpu")
+    pad, _ = special_tokens(128)
+    for r in Sampler(m).generate(bt, k=4, temperature=1.0, max_faces=10, seed=1):
+        rows = [tuple(x) for x in r["blocks"].tolist()]
+        assert rows == sorted(rows) and len(set(rows)) == len(rows)   # strictly increasing
+        for blk in r["blocks"].reshape(-1, 4, 3):
+            real = [tuple(v) for v in blk.tolist() if v[0] != pad]
+            assert len(real) >= 3 and len(set(real)) == len(real) and real[0] == min(real)
+            assert all(v[0] == pad for v in blk.tolist()[len(real):])
+
+
+# --- training ---------------------------------------------------------------------------------
+def test_tiny_model_overfits_one_sample():
+    torch.manual_seed(0)
+    m = MeshFIM(SMALL)
+    _, b = one_batch(seed=7)
+    b = to_torch(b, "cpu")
+    opt = torch.optim.AdamW(m.parameters(), lr=3e-3)
+    first = None
+    for i in range(250):
+        loss = m.loss(b)
+        first = first if first is not None else float(loss.detach())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert first > 3.0 and float(loss.detach()) < 0.05
+
+
+def synthetic_corpus(tmp_path, n=6):
+    """A folder of small, varied quad/triangle meshes (OBJ)."""
+    folder = tmp_path / "meshes"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(n):
+        m = cube_sphere(4 + i % 3) if i % 2 == 0 else grid_plane(6 + i % 4)
+        v = m.vertices * rng.uniform(0.5, 1.5, 3) + rng.normal(0, 0.01, m.vertices.shape)
+        save(PolyMesh(v, m.faces), folder / f"m{i}.obj")
+    return folder
+
+
+def test_resume_continues_the_same_loss_curve(tmp_path):
+    data = synthetic_corpus(tmp_path)
+    spec = tmp_path / "small.json"
+    spec.write_text(json.dumps({"base": "tiny", "model": {k: getattr(SMALL, k) for k in
+                                ("d", "d_tok", "d_enc", "n_head", "n_face_layers", "n_token_layers",
+                                 "n_queries")},
+                                "data": {"n_points": 128, "max_faces": 10},
+                                "train": {"batch": 4, "warmup": 2, "workers": 0, "eval_every": 3,
+                                          "eval_batches": 1, "ckpt_every": 0}}))
+    train(str(spec), data, steps=6, out=tmp_path / "a.pt", log=tmp_path / "a.jsonl", progress=False)
+    # an interrupted run: 3 steps of the same 6-step schedule, then --resume
+    train(str(spec), data, steps=6, out=tmp_path / "b.pt", log=tmp_path / "b.jsonl", progress=False,
+          stop_after=3)
+    assert torch.load(tmp_path / "b.pt", weights_only=True)["step"] == 3
+    train(None, data, resume=tmp_path / "b.pt", out=tmp_path / "b.pt", log=tmp_path / "b.jsonl",
+          progress=False)
+    a = [json.loads(x) for x in (tmp_path / "a.jsonl").read_text().splitlines()]
+    b = [json.loads(x) for x in (tmp_path / "b.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in b] == list(range(1, 7))
+    assert np.allclose([r["loss"] for r in a], [r["loss"] for r in b], rtol=1e-5, atol=1e-6)
+    assert "val_loss" in a[2] and np.isclose(a[2]["val_loss"], b[2]["val_loss"], rtol=1e-5)
+    ck = torch.load(tmp_path / "b.pt", weights_only=True)
+    assert ck["step"] == 6

@@ -25,7 +25,7 @@ class _Overridable:
 
 @dataclass(frozen=True)
 class TokenizerConfig(_Overridable):
-    bits: int = 7            # coordinate quantization (ours: chosen by bench/tokenizer_bench.py)
+    bits: int = 8            # coordinate quantization (ours: chosen by bench/tokenizer_bench.py, README)
     frame: str = "region"    # "region": the region's own bounding cube; "mesh": the whole mesh's unit sphere (paper)
     frame_margin: float = 0.05  # region frame: cube half-side = (1 + margin) * half the largest extent
 
@@ -61,7 +61,7 @@ class ModelConfig(_Overridable):
     n_freqs: int = 8             # Fourier features of point and query positions
     max_ctx_faces: int = 160
     max_tgt_faces: int = 64
-    levels: int = 128            # coordinate vocabulary = TokenizerConfig.levels
+    levels: int = 256            # coordinate vocabulary = TokenizerConfig.levels
     # the five design choices of the paper, each switchable (ablation table)
     boundary_marker: bool = True
     ctx_pos_emb: bool = True

@@ -24,7 +24,7 @@ from conftest import cube_sphere, grid_plane
 SMALL = ModelConfig(d=64, d_tok=32, d_enc=32, n_head=2, n_face_layers=2, n_token_layers=1,
                     n_enc_layers=1, n_queries=16, max_ctx_faces=160, max_tgt_faces=64, levels=128)
 DATA = DataConfig(n_points=128, min_faces=4, max_faces=10)
-TOK = TokenizerConfig()
+TOK = TokenizerConfig(bits=7)
 
 
 def snapped(mesh: PolyMesh, frame: Frame) -> PolyMesh:
@@ -276,7 +276,7 @@ def test_resume_continues_the_same_loss_curve(tmp_path):
     spec.write_text(json.dumps({"base": "tiny", "model": {k: getattr(SMALL, k) for k in
                                 ("d", "d_tok", "d_enc", "n_head", "n_face_layers", "n_token_layers",
                                  "n_queries")},
-                                "data": {"n_points": 128, "max_faces": 10},
+                                "data": {"n_points": 128, "max_faces": 10}, "tokenizer": {"bits": 7},
                                 "train": {"batch": 4, "warmup": 2, "workers": 0, "eval_every": 3,
                                           "eval_batches": 1, "ckpt_every": 0}}))
     train(str(spec), data, steps=6, out=tmp_path / "a.pt", log=tmp_path / "a.jsonl", progress=False)
@@ -293,3 +293,47 @@ def test_resume_continues_the_same_loss_curve(tmp_path):
     assert "val_loss" in a[2] and np.isclose(a[2]["val_loss"], b[2]["val_loss"], rtol=1e-5)
     ck = torch.load(tmp_path / "b.pt", weights_only=True)
     assert ck["step"] == 6
+
+
+def varied_corpus(folder, n=40, seed=0):
+    """n small meshes it has never seen: quad spheres, sheets and boxes, stretched, noisy, half
+    of them triangulated."""
+    folder.mkdir()
+    rng = np.random.default_rng(seed)
+    for i in range(n):
+        m = cube_sphere(3 + i % 4) if i % 3 else grid_plane(5 + i % 5)
+        v = m.vertices * rng.uniform(0.3, 2.0, 3) + rng.normal(0, 0.004, m.vertices.shape)
+        f = m.faces
+        if i % 2:
+            f = np.concatenate([f[:, [0, 1, 2]], f[:, [0, 2, 3]]])
+        save(PolyMesh(v, f), folder / f"unseen{i:02d}.obj")
+    return folder
+
+
+@pytest.mark.slow
+def test_meshfim_train_tiny_cuts_the_loss_on_unseen_meshes(tmp_path):
+    from pipeline.cli import main
+    data = varied_corpus(tmp_path / "meshes")
+    log = tmp_path / "log.jsonl"
+    rc = main(["train", "--model", "tiny", "--data", str(data), "--steps", "60", "--out",
+               str(tmp_path / "t.pt"), "--log", str(log), "--quiet", "--set", "train.workers=0"])
+    assert rc == 0
+    rows = [json.loads(x) for x in log.read_text().splitlines()]
+    assert [r["step"] for r in rows] == list(range(1, 61))
+    first = np.mean([r["loss"] for r in rows[:5]])
+    last = np.mean([r["loss"] for r in rows[-10:]])
+    assert last <= 0.8 * first, (first, last)
+    model_ck = torch.load(tmp_path / "t.pt", weights_only=True)
+    assert model_ck["step"] == 60 and model_ck["configs"]["tokenizer"]["bits"] == 8
+
+
+def test_paper_preset_is_the_papers_scale():
+    from configs import load_preset
+    cfgs = load_preset("paper")
+    mc = cfgs["model"]
+    assert (mc.d, mc.n_head, mc.n_face_layers + mc.n_token_layers) == (1536, 16, 24)
+    with torch.device("meta"):
+        m = MeshFIM(mc)
+    n = sum(p.numel() for p in m.parameters())
+    assert 5e8 < n < 1.5e9          # the same code at the paper's size (hundreds of millions)
+    assert cfgs["data"].max_faces == 1200 and cfgs["data"].w == 3 and cfgs["data"].delta == 0.002

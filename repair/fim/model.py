@@ -129,6 +129,7 @@ class Gate(nn.Module):
         self.head = nn.Linear(D, 1)
         nn.init.normal_(self.head.weight, std=1e-3)
         nn.init.constant_(self.head.bias, -4.0)
+        self.head._keep = True      # MeshFIM's generic initialization leaves it alone
 
     def forward(self, z_gt, z_lp):                         # (B, M, d) x2 -> g (B, M)
         h = torch.cat([self.ln_gt(z_gt.detach()), self.ln_lp(z_lp.detach())], -1)
@@ -184,8 +185,6 @@ class MeshFIM(nn.Module):
     @staticmethod
     def _init(m):
         if isinstance(m, nn.Linear) and not getattr(m, "_keep", False):
-            if m.out_features == 1 and m.bias is not None and float(m.bias.detach()[0]) == -4.0:
-                return  # the gate head keeps its own initialization
             nn.init.normal_(m.weight, std=0.02)
             if m.bias is not None:
                 nn.init.zeros_(m.bias)

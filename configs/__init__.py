@@ -4,7 +4,8 @@
 network and training.  Values that are ours rather than the paper's say so.
 """
 from .detection import DetectConfig, RegionConfig
+from .repair import GateConfig, RoundsConfig
 from .model import DataConfig, ModelConfig, TokenizerConfig, TrainConfig, load_preset
 
 __all__ = ["DetectConfig", "RegionConfig", "DataConfig", "ModelConfig", "TokenizerConfig",
-           "TrainConfig", "load_preset"]
+           "TrainConfig", "load_preset", "GateConfig", "RoundsConfig"]

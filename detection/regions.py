@@ -15,6 +15,7 @@ from scipy.spatial import cKDTree
 
 from configs import RegionConfig
 from polymesh import PolyMesh
+from polymesh.proximity import closest_points_on_triangles
 from polymesh import graph
 from polymesh.triangulate import triangle_normals, triangulate
 
@@ -26,37 +27,6 @@ class DamageGroup:
 
     def to_json(self) -> dict:
         return {"target_faces": self.target.tolist(), "context_faces": self.context.tolist()}
-
-
-def closest_points_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray):
-    """Closest point of each triangle (a, b, c) to p, all arrays (n, 3) (Ericson, 5.1.5)."""
-    ab, ac, ap = b - a, c - a, p - a
-    d1, d2 = np.einsum("ij,ij->i", ab, ap), np.einsum("ij,ij->i", ac, ap)
-    bp = p - b
-    d3, d4 = np.einsum("ij,ij->i", ab, bp), np.einsum("ij,ij->i", ac, bp)
-    cp = p - c
-    d5, d6 = np.einsum("ij,ij->i", ab, cp), np.einsum("ij,ij->i", ac, cp)
-    va, vb, vc = d3 * d6 - d5 * d4, d5 * d2 - d1 * d6, d1 * d4 - d3 * d2
-    with np.errstate(divide="ignore", invalid="ignore"):
-        denom = va + vb + vc
-        v = np.where(denom != 0, vb / denom, 0.0)
-        w = np.where(denom != 0, vc / denom, 0.0)
-        res = a + ab * v[:, None] + ac * w[:, None]          # interior
-        # edges
-        t_ab = np.where(d1 - d3 != 0, d1 / (d1 - d3), 0.0)
-        t_ac = np.where(d2 - d6 != 0, d2 / (d2 - d6), 0.0)
-        t_bc = np.where((d4 - d3) + (d5 - d6) != 0, (d4 - d3) / ((d4 - d3) + (d5 - d6)), 0.0)
-    e_bc = (va <= 0) & (d4 - d3 >= 0) & (d5 - d6 >= 0)
-    res = np.where(e_bc[:, None], b + (c - b) * t_bc[:, None], res)
-    e_ac = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
-    res = np.where(e_ac[:, None], a + ac * t_ac[:, None], res)
-    e_ab = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
-    res = np.where(e_ab[:, None], a + ab * t_ab[:, None], res)
-    # vertices
-    res = np.where(((d6 >= 0) & (d5 <= d6))[:, None], c, res)
-    res = np.where(((d3 >= 0) & (d4 <= d3))[:, None], b, res)
-    res = np.where(((d1 <= 0) & (d2 <= 0))[:, None], a, res)
-    return res
 
 
 def nearest_faces(mesh: PolyMesh, points: np.ndarray, k: int = 16, normals: np.ndarray | None = None,

@@ -87,6 +87,52 @@ def cmd_train(args) -> int:
     return 0
 
 
+def cmd_repair(args) -> int:
+    import os
+
+    from configs import DetectConfig, GateConfig, RoundsConfig
+    from .batch import repair_batch
+
+    meshes = Path(args.meshes)
+    if not meshes.exists():
+        print(f"meshfim repair: no such file or folder: {meshes}", file=sys.stderr)
+        return 2
+    if args.ref_dir is None and args.ref is None:
+        print("meshfim repair: give --ref-dir REFS (or --ref FILE for one mesh)", file=sys.stderr)
+        return 2
+    groups = {"detect": {}, "gate": {}, "rounds": {}}
+    for item in args.set or []:
+        key, _, val = item.partition("=")
+        group, _, name = key.partition(".")
+        if group not in groups or not name:
+            print(f"meshfim repair: --set expects detect.NAME=V, gate.NAME=V or rounds.NAME=V, got {item!r}",
+                  file=sys.stderr)
+            return 2
+        groups[group].update(_parse_set([f"{name}={val}"]))
+    try:
+        det_cfg = DetectConfig().override(**groups["detect"])
+        gate_cfg = GateConfig().override(**groups["gate"])
+        rounds = RoundsConfig().override(T=args.rounds, seed=args.seed, **groups["rounds"])
+        if args.repairers:
+            rounds = rounds.override(repairers=tuple(args.repairers.split(",")))
+    except KeyError as exc:
+        print(f"meshfim repair: {exc.args[0]}", file=sys.stderr)
+        return 2
+    workers = os.cpu_count() or 1 if args.workers is None else args.workers
+    try:
+        stats = repair_batch(meshes, Path(args.ref_dir) if args.ref_dir else None, Path(args.out),
+                             workers=workers, address=args.address, rounds=rounds, det_cfg=det_cfg,
+                             gate_cfg=gate_cfg, weights=args.weights, progress=not args.quiet,
+                             ref=Path(args.ref) if args.ref else None)
+    except ValueError as exc:
+        print(f"meshfim repair: {exc}", file=sys.stderr)
+        return 2
+    print(f"{stats['total']} meshes: {stats['repaired']} repaired of {stats['initially_damaged']} damaged "
+          f"({stats['repaired_pct_of_damaged']}%), {stats['never_damaged']} clean, {stats['errors']} errors; "
+          f"{args.out}/stats.md, {args.out}/report.html", file=sys.stderr)
+    return 2 if stats["errors"] else 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="meshfim", description="Local low-poly mesh repair with MeshFIM.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -101,6 +147,22 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override a detection setting of configs/detection.py, e.g. --set coverage=false")
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(func=cmd_check)
+
+    r = sub.add_parser("repair", help="the batch: detect, regenerate, gate and merge, up to T rounds per mesh")
+    r.add_argument("meshes", help="a folder of meshes (searched recursively) or one mesh file")
+    r.add_argument("--ref-dir", help="folder of references: REFS/<name>.<any supported extension>")
+    r.add_argument("--ref", help="the reference of a single mesh file")
+    r.add_argument("--out", required=True, help="output folder (meshes/, stats.json, stats.md, report.html)")
+    r.add_argument("--rounds", type=int, default=4, help="max rounds T (paper: 4)")
+    r.add_argument("--workers", type=int, help="Ray workers (default: all cores); 0 = in-process")
+    r.add_argument("--address", help="join an existing Ray cluster at this address")
+    r.add_argument("--weights", help="MeshFIM checkpoint (default: the shipped one)")
+    r.add_argument("--repairers", help="comma-separated order, default meshfim,flip,liepa")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--set", action="append", metavar="GROUP.NAME=VALUE",
+                   help="override a setting: detect.*, gate.* (configs/repair.py), rounds.*")
+    r.add_argument("--quiet", action="store_true", help="no progress bar")
+    r.set_defaults(func=cmd_repair)
 
     t = sub.add_parser("train", help="train MeshFIM on a folder of meshes or a manifest CSV")
     t.add_argument("--model", default="tiny", help="preset (tiny, paper) or a JSON config file")

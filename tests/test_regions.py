@@ -1,7 +1,8 @@
 import numpy as np
 
 from configs import RegionConfig
-from detection.regions import closest_points_on_triangles, extract_regions, link_seeds, nearest_faces
+from detection.regions import extract_regions, link_seeds, nearest_faces
+from polymesh.proximity import closest_points_on_triangles
 from polymesh import graph
 
 from conftest import grid_plane, remove_faces

@@ -1,0 +1,42 @@
+"""Alg. 3 (quality gate and merge) and Alg. 4 (iterative repair): the paper's defaults and ours."""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+
+
+class _Overridable:
+    def override(self, **kw):
+        names = {f.name for f in fields(self)}
+        bad = set(kw) - names
+        if bad:
+            raise KeyError(f"unknown {type(self).__name__} setting(s): {', '.join(sorted(bad))}")
+        return replace(self, **kw)
+
+
+@dataclass(frozen=True)
+class GateConfig(_Overridable):
+    eps_ovf: float = 1 / 256      # overflow distance, unit-sphere frame (paper)
+    theta_ovf: float = 0.01       # reject when more than this share of the patch overflows (paper)
+    tau_weld: float = 1e-6        # weld tolerance (paper)
+    n_points: int = 2000          # points sampled on a patch for the overflow ratio (ours)
+    # ours: overflow counted beyond the region's own no-edit overflow (the target faces as they
+    # are), so geometry that already touches K (two-sided walls, unwelded seams) is not held
+    # against a patch; False = the paper's absolute test
+    relative_overflow: bool = True
+    # stricter than the paper (ours): an unattended batch must never make a mesh worse
+    require_boundary: bool = True     # every exposed boundary vertex is used by the patch
+    forbid_new_open: bool = True      # no open edge that the mesh did not have
+    forbid_new_nonmanifold: bool = True
+    forbid_inverted: bool = True      # no patch face facing away from the reference near it
+    facing_radius: float = 0.02       # reference samples within this distance judge a face
+    ref_samples: int = 50000          # reference points (with normals) for the facing test
+
+
+@dataclass(frozen=True)
+class RoundsConfig(_Overridable):
+    T: int = 4                    # max rounds (paper)
+    tau_fp: int = 2               # at most this many broken points: a likely false positive (paper)
+    repairers: tuple = ("meshfim", "flip", "liepa")   # tried in this order (ours)
+    K: int = 8                    # MeshFIM candidates per region, judged by the gate
+    liepa: bool = True            # the classical fill as a last resort
+    seed: int = 0

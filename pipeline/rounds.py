@@ -1,0 +1,144 @@
+"""Alg. 4, iterative repair of one mesh.
+
+Each round detects (Alg. 1), stops when no broken point is found or at most tau_fp (a likely
+false positive), extracts regions (Alg. 2), and for each region tries the repairers in order
+(MeshFIM with K candidates, flip-back, the Liepa fill) until one patch passes the gate
+(Alg. 3).  All accepted patches of a round are merged at once (targets are disjoint), so face
+ids of a round all refer to the mesh that round started from.  A region nothing repairs stays
+as it was.  After the last round one more detection says whether the mesh is repaired.
+
+Input coordinates are kept: work happens in one unit-sphere frame fixed from the input, and
+only new vertices are mapped back; every untouched vertex and face is bit-identical.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from configs import DetectConfig, GateConfig, RegionConfig, RoundsConfig
+from detection.detect import detect
+from detection.regions import extract_regions
+from polymesh import PolyMesh
+from polymesh.transform import Similarity, used_vertices
+from repair import gate as gate_mod
+from repair.flip import flip_back
+from repair.liepa import fill_holes
+
+
+@dataclass
+class RepairResult:
+    mesh: PolyMesh                       # input coordinates
+    status: str                          # "clean", "repaired", "broken"
+    fixed_round: int | None              # round after which no defect was detected
+    rounds: list = field(default_factory=list)
+    seconds: dict = field(default_factory=dict)
+    faces_changed: int = 0               # input faces removed or replaced
+    faces_added: int = 0
+
+
+def _round_seed(seed: int, r: int, g: int) -> int:
+    return (seed * 1_000_003 + r * 1009 + g) % (2 ** 31)
+
+
+def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = DetectConfig(),
+                reg_cfg: RegionConfig = RegionConfig(), gate_cfg: GateConfig = GateConfig(),
+                cfg: RoundsConfig = RoundsConfig(), meshfim=None) -> RepairResult:
+    """`meshfim`: a MeshFIMRepairer (or None: the MeshFIM repairer is skipped)."""
+    t_all = time.perf_counter()
+    secs = {"detect": 0.0, "generate": 0.0, "gate": 0.0}
+    frame = Similarity.unit_sphere(np.concatenate([used_vertices(reference), used_vertices(mesh)]))
+    ref_u = frame.apply_mesh(reference)
+    ref_normals = gate_mod.ReferenceNormals(ref_u, gate_cfg.ref_samples, seed=cfg.seed)
+    cur = mesh                      # input coordinates
+    n_input = mesh.n_faces
+    origin = np.arange(mesh.n_faces)   # input face index of each current face, -1 if new
+    rounds = []
+    status, fixed = "broken", None
+    for r in range(1, cfg.T + 2):
+        t = time.perf_counter()
+        det = detect(cur, reference, det_cfg)
+        secs["detect"] += time.perf_counter() - t
+        n_points = int(sum(c.size for c in det.clusters))
+        rec = {"round": r, "broken_points": n_points, "clusters": len(det.clusters), "regions": [],
+               "detect_s": round(time.perf_counter() - t, 3)}
+        rounds.append(rec)
+        if n_points == 0 or n_points <= cfg.tau_fp:
+            status, fixed = ("clean", 0) if r == 1 else ("repaired", r - 1)
+            rec["verdict"] = "no defect" if n_points == 0 else f"{n_points} points <= tau_fp"
+            break
+        if r == cfg.T + 1:
+            rec["verdict"] = "still broken"
+            break
+        cur_u = frame.apply_mesh(cur)
+        groups = extract_regions(cur_u, det.clusters, reg_cfg)
+        accepted = []
+        for gi, grp in enumerate(groups):
+            target, context = np.asarray(grp.target), np.asarray(grp.context)
+            entry = {"target_faces": int(len(target)), "center": frame.invert(
+                cur_u.face_centroids()[target].mean(0)).tolist(), "tried": [], "fixed_by": None}
+            for name in cfg.repairers:
+                if name == "liepa" and not cfg.liepa:
+                    continue
+                t = time.perf_counter()
+                patches = _propose(name, cur_u, target, context, ref_u, ref_normals, gate_cfg, cfg,
+                                   meshfim, _round_seed(cfg.seed, r, gi))
+                secs["generate"] += time.perf_counter() - t
+                if patches is None:
+                    entry["tried"].append({"repairer": name, "result": "not applicable"})
+                    continue
+                t = time.perf_counter()
+                verdicts = []
+                for p in patches:
+                    res, welded = gate_mod.check(cur_u, target, context, p, ref_normals, gate_cfg,
+                                                 seed=_round_seed(cfg.seed, r, gi))
+                    verdicts.append(res)
+                    if res.ok:
+                        accepted.append((target, welded))
+                        break
+                secs["gate"] += time.perf_counter() - t
+                best = next((v for v in verdicts if v.ok), verdicts[0] if verdicts else None)
+                entry["tried"].append({"repairer": name, "candidates": len(patches),
+                                       "result": "accepted" if best is not None and best.ok else
+                                       (best.reason if best is not None else "no candidate"),
+                                       "gate": best.to_json() if best is not None else None})
+                if best is not None and best.ok:
+                    entry["fixed_by"] = name
+                    entry["faces_out"] = int(len(accepted[-1][1].faces))
+                    break
+            rec["regions"].append(entry)
+        rec["accepted"] = len(accepted)
+        if not accepted:
+            rec["verdict"] = "no patch passed the gate"
+            status = "broken"
+            # nothing changed: the next detection would find the same; stop here
+            break
+        merged_u = gate_mod.apply(cur_u, accepted)
+        # back to input coordinates: old vertices exactly, new ones mapped
+        new_v = frame.invert(merged_u.vertices[cur.n_vertices:])
+        keep = np.ones(cur.n_faces, bool)
+        for target, _ in accepted:
+            keep[target] = False
+        origin = np.concatenate([origin[keep], np.full(merged_u.n_faces - int(keep.sum()), -1)])
+        cur = PolyMesh(np.concatenate([cur.vertices, new_v]), merged_u.faces)
+    kept_input = int((origin >= 0).sum())
+    secs["total"] = time.perf_counter() - t_all
+    return RepairResult(cur, status, fixed, rounds, {k: round(v, 3) for k, v in secs.items()},
+                        faces_changed=n_input - kept_input, faces_added=int((origin < 0).sum()))
+
+
+def _propose(name, mesh_u, target, context, ref_u, ref_normals, gate_cfg, cfg, meshfim, seed):
+    """Candidate patches of one repairer, best first; None when it does not apply."""
+    if name == "meshfim":
+        if meshfim is None:
+            return None
+        cands = meshfim.candidates(mesh_u, target, ref_u, k=cfg.K, seed=seed, gate_cfg=gate_cfg)
+        return [c.patch for c in cands] or None
+    if name == "flip":
+        p = flip_back(mesh_u, target, ref_normals, gate_cfg.facing_radius)
+        return None if p is None else [p]
+    if name == "liepa":
+        p = fill_holes(mesh_u, target)
+        return None if p is None else [p]
+    raise KeyError(f"unknown repairer {name!r} (meshfim, flip, liepa)")

@@ -1,0 +1,24 @@
+"""Flip-back: the cheap repair for a region that is simply inverted against the reference.
+
+The patch is the target itself with every face that is turned away from the reference
+reversed (winding), nothing else changed; None when no face of the target is inverted."""
+from __future__ import annotations
+
+import numpy as np
+
+from polymesh import PolyMesh
+
+from .gate import Patch, ReferenceNormals, inverted_faces
+
+
+def flip_back(mesh: PolyMesh, target: np.ndarray, ref: ReferenceNormals, radius: float) -> Patch | None:
+    target = np.unique(np.asarray(target, dtype=np.int64))
+    sub = PolyMesh(mesh.vertices, mesh.faces[target])
+    bad = inverted_faces(sub, ref, radius)
+    if not bad.any():
+        return None
+    f = sub.faces.copy()
+    for i in np.flatnonzero(bad):
+        k = int((f[i] >= 0).sum())
+        f[i, :k] = f[i, :k][::-1]
+    return Patch(np.zeros((0, 3)), f, "flip", {"flipped": int(bad.sum())})

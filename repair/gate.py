@@ -1,0 +1,227 @@
+"""Alg. 3, the quality gate and the merge.
+
+The paper's gate: sample the patch, reject it when more than theta_ovf of its points lie within
+eps_ovf of the remaining mesh K = M minus (target and context); otherwise remove the target,
+weld patch vertices within tau_weld of the exposed boundary, append.
+
+Ours, stricter, because an unattended batch must never make a mesh worse: also reject a patch
+that leaves an exposed boundary vertex unused, adds an open or non-manifold edge the mesh did
+not have, or has a face turned away from the reference where the reference is near.
+
+Everything here works in the unit-sphere frame.  Faces outside the target are never touched:
+the merged mesh is the kept faces in their file order, then the patches; every input vertex
+keeps its index and coordinates, new vertices are appended.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from configs import GateConfig
+from polymesh import PolyMesh
+from polymesh.graph import boundary_edges, nonmanifold_edges, region_boundary_vertices
+from polymesh.proximity import distance_to_triangles
+from polymesh.sampling import sample_surface
+from polymesh.triangulate import triangle_normals, triangulate
+
+
+@dataclass
+class Patch:
+    """A replacement for a target region: `faces` (G, k) index the mesh's vertices, or
+    n_vertices + i for new vertex i of `vertices` (N, 3), in the same frame as the mesh."""
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    repairer: str = ""
+    info: dict = field(default_factory=dict)
+
+
+@dataclass
+class GateResult:
+    ok: bool
+    reason: str                 # "" when accepted, else one line
+    overflow: float = 0.0       # share of patch points within eps_ovf of K
+    baseline_overflow: float = 0.0   # the same for the target faces as they are (no edit)
+    unmatched: int = 0          # exposed boundary vertices the patch does not use
+    new_open: int = 0
+    new_nonmanifold: int = 0
+    inverted: int = 0           # patch faces turned away from the reference
+
+    def to_json(self) -> dict:
+        return {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in self.__dict__.items()}
+
+
+class ReferenceNormals:
+    """Reference surface samples with their normals (unit-sphere frame), for the facing test."""
+
+    def __init__(self, reference: PolyMesh, n: int, seed: int = 0):
+        pts, tri = _sample_triangles(reference, n, seed)
+        self.points, self.normals = pts, triangle_normals(reference)[tri]
+        self.tree = cKDTree(pts)
+
+    def facing(self, points: np.ndarray, normals: np.ndarray, radius: float, k: int = 8) -> np.ndarray:
+        """+1 where a nearby reference sample faces the same way, -1 where nearby samples exist
+        and all face away, 0 where no reference is within `radius`."""
+        d, idx = self.tree.query(points, k=k, distance_upper_bound=radius)
+        near = np.isfinite(d)
+        idx = np.where(near, idx, 0)
+        dots = np.einsum("pkc,pc->pk", self.normals[idx], normals)
+        agree = (near & (dots > 0)).any(1)
+        against = (near & (dots < 0)).any(1)
+        return np.where(agree, 1, np.where(against, -1, 0))
+
+
+def _sample_triangles(mesh: PolyMesh, n: int, seed: int):
+    """Area-weighted samples and the triangle (of `triangulate`) each lies on."""
+    rng = np.random.default_rng(seed)
+    tris, _ = triangulate(mesh)
+    v = mesh.vertices
+    a, b, c = v[tris[:, 0]], v[tris[:, 1]], v[tris[:, 2]]
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    if area.sum() <= 0:
+        return np.zeros((0, 3)), np.zeros(0, np.int64)
+    pick = rng.choice(len(tris), size=n, p=area / area.sum())
+    u, w = rng.random(n), rng.random(n)
+    flip = u + w > 1
+    u[flip], w[flip] = 1 - u[flip], 1 - w[flip]
+    pts = a[pick] + u[:, None] * (b[pick] - a[pick]) + w[:, None] * (c[pick] - a[pick])
+    return pts, pick
+
+
+def _edge_set(edges: np.ndarray) -> set:
+    e = np.sort(np.asarray(edges).reshape(-1, 2), axis=1)
+    return set(map(tuple, e.tolist()))
+
+
+def weld(mesh: PolyMesh, target: np.ndarray, patch: Patch, tau_weld: float) -> Patch:
+    """Alg. 3's weld: new patch vertices within tau_weld of an exposed boundary vertex become
+    that vertex."""
+    if len(patch.vertices) == 0:
+        return patch
+    bd = region_boundary_vertices(mesh, target)
+    if len(bd) == 0:
+        return patch
+    d, j = cKDTree(mesh.vertices[bd]).query(patch.vertices, distance_upper_bound=tau_weld)
+    hit = np.isfinite(d)
+    if not hit.any():
+        return patch
+    n = mesh.n_vertices
+    remap = np.arange(n + len(patch.vertices))
+    remap[n + np.flatnonzero(hit)] = bd[j[hit]]
+    keep_new = np.flatnonzero(~hit)
+    remap[n + keep_new] = n + np.arange(len(keep_new))
+    f = patch.faces
+    faces = np.where(f >= 0, remap[np.maximum(f, 0)], -1)
+    return Patch(patch.vertices[keep_new], faces, patch.repairer, dict(patch.info))
+
+
+def apply(mesh: PolyMesh, patches: list[tuple[np.ndarray, Patch]]) -> PolyMesh:
+    """The merge: remove every target, append every patch (targets pairwise disjoint)."""
+    keep = np.ones(mesh.n_faces, bool)
+    verts = [mesh.vertices]
+    new_faces = []
+    n = mesh.n_vertices
+    for target, p in patches:
+        keep[np.asarray(target, dtype=np.int64)] = False
+        f = p.faces.copy()
+        f[f >= mesh.n_vertices] += n - mesh.n_vertices
+        verts.append(p.vertices)
+        n += len(p.vertices)
+        new_faces.append(f)
+    k = max([mesh.faces.shape[1]] + [f.shape[1] for f in new_faces])
+    pad = lambda f: np.pad(f, ((0, 0), (0, k - f.shape[1])), constant_values=-1)
+    faces = np.concatenate([pad(mesh.faces[keep])] + [pad(f) for f in new_faces])
+    return PolyMesh(np.concatenate(verts), faces)
+
+
+def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
+          ref: ReferenceNormals | None, cfg: GateConfig = GateConfig(), seed: int = 0) -> tuple[GateResult, Patch]:
+    """Gate one patch against the mesh (all unit-sphere frame).  Returns the verdict and the
+    welded patch (what `apply` should merge)."""
+    target = np.unique(np.asarray(target, dtype=np.int64))
+    patch = weld(mesh, target, patch, cfg.tau_weld)
+    f = patch.faces
+    if len(f) == 0 or ((f >= 0).sum(1) < 3).any():
+        return GateResult(False, "empty or degenerate patch"), patch
+    if f.max() >= mesh.n_vertices + len(patch.vertices):
+        return GateResult(False, "patch face refers to a missing vertex"), patch
+    merged = apply(mesh, [(target, patch)])
+    pm = PolyMesh(merged.vertices, merged.faces[mesh.n_faces - len(target):])   # the patch alone
+    # overflow onto K = M \ (target U context)
+    rest = np.ones(mesh.n_faces, bool)
+    rest[target] = False
+    rest[np.asarray(context, dtype=np.int64)] = False
+    pts, _ = sample_surface(pm, cfg.n_points, np.random.default_rng(seed))
+    if len(pts) == 0:
+        return GateResult(False, "patch has no area"), patch
+    K = PolyMesh(mesh.vertices, mesh.faces[rest])
+    overflow = overflow_ratio(pts, K, cfg.eps_ovf)
+    baseline = 0.0
+    if cfg.relative_overflow:
+        base_pts, _ = sample_surface(PolyMesh(mesh.vertices, mesh.faces[target]), cfg.n_points,
+                                     np.random.default_rng(seed))
+        baseline = overflow_ratio(base_pts, K, cfg.eps_ovf)
+    res = GateResult(True, "", overflow=overflow, baseline_overflow=baseline)
+    if overflow > baseline + cfg.theta_ovf:
+        res.ok, res.reason = False, (f"overflow {100 * overflow:.1f}% > {100 * cfg.theta_ovf:.0f}%"
+                                     + (f" + no-edit {100 * baseline:.1f}%" if cfg.relative_overflow else ""))
+        return res, patch
+    if cfg.require_boundary:
+        bd = region_boundary_vertices(mesh, target)
+        res.unmatched = int(len(np.setdiff1d(bd, f[f >= 0])))
+        if res.unmatched:
+            res.ok, res.reason = False, f"{res.unmatched} boundary vertices not matched"
+            return res, patch
+    if cfg.forbid_new_open:
+        before = _edge_set(boundary_edges(mesh))
+        after = _edge_set(boundary_edges(merged))
+        res.new_open = len(after - before)
+        if res.new_open:
+            res.ok, res.reason = False, f"{res.new_open} new open edges"
+            return res, patch
+    if cfg.forbid_new_nonmanifold:
+        before = _edge_set(nonmanifold_edges(mesh))
+        after = _edge_set(nonmanifold_edges(merged))
+        res.new_nonmanifold = len(after - before)
+        if res.new_nonmanifold:
+            res.ok, res.reason = False, f"{res.new_nonmanifold} new non-manifold edges"
+            return res, patch
+    if cfg.forbid_inverted and ref is not None:
+        res.inverted = int(inverted_faces(pm, ref, cfg.facing_radius).sum())
+        if res.inverted:
+            res.ok, res.reason = False, f"{res.inverted} patch faces turned away from the reference"
+            return res, patch
+    return res, patch
+
+
+def overflow_ratio(points: np.ndarray, K: PolyMesh, eps: float) -> float:
+    """Share of `points` within eps of the mesh K (exact point-triangle distances)."""
+    if len(points) == 0 or K.n_faces == 0:
+        return 0.0
+    tris, _ = triangulate(K)
+    return float((distance_to_triangles(points, K.vertices, tris, max_dist=eps) <= eps).mean())
+
+
+def inverted_faces(mesh: PolyMesh, ref: ReferenceNormals, radius: float, per_face: int = 8) -> np.ndarray:
+    """Faces (boolean per face) where samples seeing the reference turned the other way
+    outnumber those seeing it the same way two to one: a face inside out against the
+    reference.  A two-sided reference sheet has both ways near, so it never counts."""
+    rng = np.random.default_rng(0)
+    tris, face_of = triangulate(mesh)
+    v = mesh.vertices
+    a, b, c = v[tris[:, 0]], v[tris[:, 1]], v[tris[:, 2]]
+    n_tri = np.cross(b - a, c - a)
+    norm = np.linalg.norm(n_tri, axis=1, keepdims=True)
+    n_tri = n_tri / np.where(norm > 0, norm, 1)
+    m = per_face
+    u, w = rng.random((len(tris), m)), rng.random((len(tris), m))
+    flip = u + w > 1
+    u[flip], w[flip] = 1 - u[flip], 1 - w[flip]
+    pts = a[:, None] + u[..., None] * (b - a)[:, None] + w[..., None] * (c - a)[:, None]
+    vote = ref.facing(pts.reshape(-1, 3), np.repeat(n_tri, m, 0), radius).reshape(len(tris), m)
+    per_face_vote = np.zeros((mesh.n_faces, 2))
+    np.add.at(per_face_vote[:, 0], face_of, (vote > 0).sum(1))
+    np.add.at(per_face_vote[:, 1], face_of, (vote < 0).sum(1))
+    return (per_face_vote[:, 1] > 0) & (per_face_vote[:, 1] > 2 * per_face_vote[:, 0])

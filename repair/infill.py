@@ -1,0 +1,105 @@
+"""One region in, candidate patches out: MeshFIM on a target region of a mesh.
+
+The target is removed, its 3-ring context tokenized in the region's frame, K candidates are
+sampled in one batch (the first greedy, the rest with temperature / top-p), decoded with the
+weld in token space (context vertices are reused exactly), and ranked by a stated score:
+boundary vertices matched (more is better), then overflow onto the rest of the mesh, then the
+one-way Chamfer distance from the patch to the reference.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from configs import GateConfig
+from polymesh import PolyMesh
+from polymesh.graph import region_boundary_vertices
+from polymesh.proximity import distance_to_triangles
+from polymesh.sampling import sample_surface
+from polymesh.triangulate import triangulate
+
+from .gate import Patch
+
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "meshfim-tiny.pt"
+
+
+@dataclass
+class Scored:
+    patch: Patch
+    matched: int
+    boundary: int
+    overflow: float
+    chamfer: float
+
+    def key(self):
+        return (-self.matched, self.overflow, self.chamfer)
+
+
+class MeshFIMRepairer:
+    """Loads the model once (a Ray actor holds one); `candidates` gives ranked patches."""
+
+    def __init__(self, weights: str | Path | None = None, device: str = "cpu", threads: int | None = None):
+        import torch
+
+        from .fim.sample import Sampler
+        from .fim.train import load_checkpoint
+
+        if threads:
+            torch.set_num_threads(threads)
+        path = Path(weights) if weights else DEFAULT_WEIGHTS
+        if not path.exists():
+            raise FileNotFoundError(f"MeshFIM weights not found: {path}")
+        self.model, self.cfgs, _ = load_checkpoint(path, device)
+        self.model.eval()
+        self.sampler = Sampler(self.model)
+        self.device = device
+        self.path = path
+
+    def candidates(self, mesh: PolyMesh, target: np.ndarray, reference: PolyMesh, k: int = 8,
+                   seed: int = 0, temperature: float = 0.8, top_p: float = 0.95,
+                   gate_cfg: GateConfig = GateConfig(), context: np.ndarray | None = None) -> list[Scored]:
+        """Ranked candidate patches for `target` (all unit-sphere frame)."""
+        import torch
+
+        from .fim.data import build_example, collate, context_of
+        from .fim.tokenizer import decode
+        from .fim.train import to_torch
+
+        dcfg, tcfg, mcfg = self.cfgs["data"], self.cfgs["tokenizer"], self.cfgs["model"]
+        target = np.unique(np.asarray(target, dtype=np.int64))
+        rng = np.random.default_rng(seed)
+        ctx = context_of(mesh, target, dcfg.w, dcfg.max_ctx_faces) if context is None else context
+        ex, clouds = build_example(mesh, target, ctx, tcfg, dcfg, mcfg.n_queries, rng, augment=False,
+                                   reference=reference, with_target=False)
+        b = to_torch(collate([(ex, clouds)], tcfg.levels, with_labels=False, pointer=mcfg.pointer), self.device)
+        max_faces = min(mcfg.max_tgt_faces, max(8, 3 * len(target)))
+        torch.manual_seed(seed)
+        runs = self.sampler.generate(b, k=1, temperature=0.0, max_faces=max_faces, seed=seed)
+        if k > 1:
+            runs += self.sampler.generate(b, k=k - 1, temperature=temperature, top_p=top_p,
+                                          max_faces=max_faces, seed=seed + 1)
+        bd = region_boundary_vertices(mesh, target)
+        rest = np.ones(mesh.n_faces, bool)
+        rest[target] = False
+        rest[ctx] = False
+        K = PolyMesh(mesh.vertices, mesh.faces[rest])
+        k_tris, _ = triangulate(K)
+        r_tris, _ = triangulate(reference)
+        out = []
+        for i, r in enumerate(runs):
+            nv, faces = decode(r["blocks"], ex, mesh.vertices)
+            if len(faces) == 0:
+                continue
+            p = Patch(nv, faces, "meshfim", {"candidate": i, "ended": bool(r["ended"]), "faces": int(len(faces))})
+            pm = PolyMesh(np.concatenate([mesh.vertices, nv]), faces)
+            pts, _ = sample_surface(pm, 500, np.random.default_rng(seed))
+            if len(pts) == 0:
+                continue
+            ovf = float((distance_to_triangles(pts, K.vertices, k_tris, max_dist=gate_cfg.eps_ovf)
+                         <= gate_cfg.eps_ovf).mean()) if len(k_tris) else 0.0
+            ch = float(distance_to_triangles(pts[:200], reference.vertices, r_tris).mean())
+            out.append(Scored(p, int(np.isin(bd, faces).sum()), len(bd), ovf, ch))
+        out.sort(key=Scored.key)
+        return out

@@ -1,0 +1,167 @@
+"""The classical hole fill (Liepa 2003, "Filling holes in meshes"): each boundary loop is
+triangulated by dynamic programming over its vertices, minimizing first the largest dihedral
+angle (between the new triangles and with the mesh faces along the loop), then the area.
+No vertex is added, so the fill is welded exactly to the loop.
+
+Two uses:
+- `fill_holes`: the repair pipeline's last resort.  The patch is the target unchanged plus the
+  triangles that close every open loop lying wholly inside it (a hole in the region).
+- `fill_region`: the local-editing baseline.  The target is removed and the exposed loops
+  filled (the "Liepa hole filling of the removed region" of the paper's comparison).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from polymesh import PolyMesh
+from polymesh.graph import directed_edges, edge_groups
+
+from .gate import Patch
+
+MAX_LOOP = 400   # loops longer than this are not filled (O(n^3))
+
+
+def _open_halfedges(mesh: PolyMesh):
+    he, face_of = directed_edges(mesh)
+    _, inv, counts = edge_groups(mesh)
+    open_ = counts[inv] == 1
+    return he[open_], face_of[open_]
+
+
+def fill_loops(mesh: PolyMesh, halfedges: np.ndarray, faces_of: np.ndarray) -> tuple[list, list]:
+    """Chain the open half-edges (u -> v) of the faces along holes into loops and fill each.
+    Returns (triangles (t, 3) per loop, loop vertex ids per loop); loops that do not close
+    (a non-manifold rim) are skipped."""
+    normals = mesh.face_normals()
+    # fill orientation: the fill traverses each rim edge opposite to the mesh face: v -> u
+    nxt = {}
+    adj = {}
+    for (u, v), f in zip(halfedges.tolist(), faces_of.tolist()):
+        if v in nxt:        # a vertex with two outgoing rim edges: ambiguous, skip its loop
+            nxt[v] = -1
+            continue
+        nxt[v] = u
+        adj[v] = normals[f]
+    tris, loops = [], []
+    seen = set()
+    for start in list(nxt):
+        if start in seen or nxt[start] < 0:
+            continue
+        loop = [start]
+        seen.add(start)
+        cur = nxt[start]
+        ok = True
+        while cur != start:
+            if cur in seen or cur not in nxt or nxt[cur] < 0 or len(loop) > MAX_LOOP:
+                ok = False
+                break
+            seen.add(cur)
+            loop.append(cur)
+            cur = nxt[cur]
+        if not ok or len(loop) < 3:
+            continue
+        t = triangulate_loop(mesh.vertices[loop], np.array([adj[v] for v in loop]))
+        tris.append(np.asarray(loop)[t])
+        loops.append(loop)
+    return tris, loops
+
+
+def _unit(v):
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.where(n > 0, n, 1)
+
+
+def triangulate_loop(P: np.ndarray, adj: np.ndarray | None = None) -> np.ndarray:
+    """Liepa's DP on a polygon P (n, 3) in fill orientation; adj[i] is the normal of the mesh
+    face across edge (i, i+1).  Returns (n - 2, 3) indices into P."""
+    n = len(P)
+    if n == 3:
+        return np.array([[0, 1, 2]])
+    if adj is None:
+        adj = np.zeros((n, 3))
+    INF = np.inf
+    ang = np.full((n, n), INF)
+    area = np.full((n, n), INF)
+    top = np.full((n, n, 3), 0.0)        # normal of the triangle on edge (i, k) inside [i..k]
+    lam = np.full((n, n), -1, np.int64)
+    for i in range(n - 1):
+        ang[i, i + 1] = 0.0
+        area[i, i + 1] = 0.0
+        top[i, i + 1] = adj[i]
+    for L in range(2, n):
+        for i in range(0, n - L):
+            k = i + L
+            ms = np.arange(i + 1, k)
+            cr = np.cross(P[ms] - P[i], P[k] - P[i])
+            a_t = 0.5 * np.linalg.norm(cr, axis=1)
+            n_t = _unit(cr)
+            a1 = np.arccos(np.clip((n_t * top[i, ms]).sum(1), -1, 1))
+            a2 = np.arccos(np.clip((n_t * top[ms, k]).sum(1), -1, 1))
+            # a zero normal (an edge with no face across, or a degenerate triangle) adds no angle
+            a1 = np.where(np.abs(top[i, ms]).sum(1) > 0, a1, 0.0)
+            a2 = np.where(np.abs(top[ms, k]).sum(1) > 0, a2, 0.0)
+            c_ang = np.maximum.reduce([ang[i, ms], ang[ms, k], a1, a2])
+            if i == 0 and k == n - 1:           # the closing edge (n-1, 0) is a rim edge too
+                a3 = np.arccos(np.clip((n_t * adj[n - 1]).sum(1), -1, 1))
+                c_ang = np.maximum(c_ang, np.where(np.abs(adj[n - 1]).sum() > 0, a3, 0.0))
+            c_area = area[i, ms] + area[ms, k] + a_t
+            best = np.lexsort((c_area, np.round(c_ang, 4)))[0]
+            ang[i, k], area[i, k] = c_ang[best], c_area[best]
+            lam[i, k] = ms[best]
+            top[i, k] = n_t[best]
+    out = []
+    stack = [(0, n - 1)]
+    while stack:
+        i, k = stack.pop()
+        if k - i < 2:
+            continue
+        m = lam[i, k]
+        out.append((i, m, k))
+        stack.append((i, m))
+        stack.append((m, k))
+    return np.array(out, np.int64)
+
+
+def fill_holes(mesh: PolyMesh, target: np.ndarray) -> Patch | None:
+    """The target unchanged plus fills of the open loops lying wholly inside it."""
+    target = np.unique(np.asarray(target, dtype=np.int64))
+    he, fo = _open_halfedges(mesh)
+    inside = np.zeros(mesh.n_faces, bool)
+    inside[target] = True
+    tverts = np.zeros(mesh.n_vertices, bool)
+    tv = mesh.faces[target]
+    tverts[tv[tv >= 0]] = True
+    sel = inside[fo]
+    if not sel.any():
+        return None
+    tris, loops = fill_loops(mesh, he[sel], fo[sel])
+    # keep only loops made of target vertices whose every edge is open in the mesh: a hole
+    keep = [t for t, lp in zip(tris, loops) if tverts[lp].all()]
+    if not keep:
+        return None
+    fill = np.concatenate(keep)
+    k = max(mesh.faces.shape[1], 3)
+    base = np.pad(mesh.faces[target], ((0, 0), (0, k - mesh.faces.shape[1])), constant_values=-1)
+    fill = np.pad(fill, ((0, 0), (0, k - 3)), constant_values=-1)
+    return Patch(np.zeros((0, 3)), np.concatenate([base, fill]), "liepa",
+                 {"filled_loops": len(keep), "fill_faces": int(len(fill))})
+
+
+def fill_region(mesh: PolyMesh, target: np.ndarray) -> Patch | None:
+    """Remove the target and fill the loops it leaves (edges it shared with the rest)."""
+    target = np.unique(np.asarray(target, dtype=np.int64))
+    keep = np.ones(mesh.n_faces, bool)
+    keep[target] = False
+    rest = PolyMesh(mesh.vertices, mesh.faces[keep])
+    he, fo = _open_halfedges(rest)
+    # exposed rim: open in the rest, but not open in the mesh
+    he_all, _ = _open_halfedges(mesh)
+    was_open = set(map(tuple, np.sort(he_all, 1).tolist()))
+    sel = np.array([tuple(e) not in was_open for e in np.sort(he, 1).tolist()], bool) if len(he) else np.zeros(0, bool)
+    if not sel.any():
+        return None
+    tris, _ = fill_loops(rest, he[sel], fo[sel])
+    if not tris:
+        return None
+    fill = np.concatenate(tris)
+    return Patch(np.zeros((0, 3)), fill, "liepa-region", {"fill_faces": int(len(fill))})

@@ -28,8 +28,9 @@ class GateConfig(_Overridable):
     forbid_new_open: bool = True      # no open edge that the mesh did not have
     forbid_new_nonmanifold: bool = True
     forbid_inverted: bool = True      # no patch face facing away from the reference near it
-    facing_radius: float = 0.02       # reference samples within this distance judge a face
-    ref_samples: int = 50000          # reference points (with normals) for the facing test
+    facing_radius: float = 0.01       # facing test: ray from this far outside a patch point
+    max_off_reference: float = 0.05   # at most this share of the patch farther than
+    reference_gap: float = 0.01       # ... this from the reference (never close an intended opening)
 
 
 @dataclass(frozen=True)

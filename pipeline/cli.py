@@ -133,6 +133,39 @@ def cmd_repair(args) -> int:
     return 2 if stats["errors"] else 0
 
 
+def cmd_infill(args) -> int:
+    import json
+    import time
+
+    from polymesh import MeshError, load, save
+
+    t0 = time.perf_counter()
+    try:
+        mesh = load(args.mesh).validate()
+        ref = load(args.ref).validate()
+        faces = json.loads(Path(args.faces).read_text())
+        if not isinstance(faces, list) or not all(isinstance(f, int) for f in faces):
+            raise ValueError("FACES.json must be a list of integer face ids")
+    except (OSError, MeshError, ValueError) as exc:
+        print(f"meshfim infill: {exc}", file=sys.stderr)
+        return 2
+    if Path(args.out).resolve() == Path(args.mesh).resolve():
+        print("meshfim infill: --out must not be the input mesh", file=sys.stderr)
+        return 2
+    from repair.infill import InfillError, MeshFIMRepairer, infill
+    try:
+        rep = MeshFIMRepairer(args.weights)
+        out, best = infill(mesh, faces, ref, rep, k=args.samples, seed=args.seed)
+        save(out, args.out)
+    except (InfillError, FileNotFoundError, MeshError) as exc:
+        print(f"meshfim infill: {exc}", file=sys.stderr)
+        return 2
+    print(f"faces in {len(set(faces))}, faces out {len(best.patch.faces)}, boundary vertices matched "
+          f"{best.matched}/{best.boundary}, overflow {100 * best.overflow:.1f}%, "
+          f"{time.perf_counter() - t0:.1f} s -> {args.out}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="meshfim", description="Local low-poly mesh repair with MeshFIM.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -163,6 +196,16 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override a setting: detect.*, gate.* (configs/repair.py), rounds.*")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_repair)
+
+    i = sub.add_parser("infill", help="regenerate a set of faces with MeshFIM")
+    i.add_argument("mesh")
+    i.add_argument("--ref", required=True, help="the reference (dense) mesh")
+    i.add_argument("--faces", required=True, help="JSON list of 0-based face ids (the file's face order)")
+    i.add_argument("--out", required=True, help="the edited mesh (OBJ or PLY)")
+    i.add_argument("--samples", type=int, default=8, help="K candidates; the best by the stated score is kept")
+    i.add_argument("--seed", type=int, default=0)
+    i.add_argument("--weights", help="checkpoint (default: the shipped one)")
+    i.set_defaults(func=cmd_infill)
 
     t = sub.add_parser("train", help="train MeshFIM on a folder of meshes or a manifest CSV")
     t.add_argument("--model", default="tiny", help="preset (tiny, paper) or a JSON config file")

@@ -50,7 +50,7 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
     secs = {"detect": 0.0, "generate": 0.0, "gate": 0.0}
     frame = Similarity.unit_sphere(np.concatenate([used_vertices(reference), used_vertices(mesh)]))
     ref_u = frame.apply_mesh(reference)
-    ref_normals = gate_mod.ReferenceNormals(ref_u, gate_cfg.ref_samples, seed=cfg.seed)
+    ref_normals = gate_mod.ReferenceNormals(ref_u)
     cur = mesh                      # input coordinates
     n_input = mesh.n_faces
     origin = np.arange(mesh.n_faces)   # input face index of each current face, -1 if new

@@ -48,46 +48,46 @@ class GateResult:
     new_open: int = 0
     new_nonmanifold: int = 0
     inverted: int = 0           # patch faces turned away from the reference
+    off_reference: float = 0.0  # share of patch points farther than reference_gap from it
 
     def to_json(self) -> dict:
         return {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in self.__dict__.items()}
 
 
 class ReferenceNormals:
-    """Reference surface samples with their normals (unit-sphere frame), for the facing test."""
+    """The reference (unit-sphere frame) for the facing and on-reference tests: an Embree BVH
+    (trimesh + embreex) and exact distances."""
 
-    def __init__(self, reference: PolyMesh, n: int, seed: int = 0):
-        pts, tri = _sample_triangles(reference, n, seed)
-        self.points, self.normals = pts, triangle_normals(reference)[tri]
-        self.tree = cKDTree(pts)
+    def __init__(self, reference: PolyMesh):
+        import trimesh
+        from trimesh.ray.ray_pyembree import RayMeshIntersector
 
-    def facing(self, points: np.ndarray, normals: np.ndarray, radius: float, k: int = 8) -> np.ndarray:
-        """+1 where a nearby reference sample faces the same way, -1 where nearby samples exist
-        and all face away, 0 where no reference is within `radius`."""
-        d, idx = self.tree.query(points, k=k, distance_upper_bound=radius)
-        near = np.isfinite(d)
-        idx = np.where(near, idx, 0)
-        dots = np.einsum("pkc,pc->pk", self.normals[idx], normals)
-        agree = (near & (dots > 0)).any(1)
-        against = (near & (dots < 0)).any(1)
-        return np.where(agree, 1, np.where(against, -1, 0))
+        self.mesh = reference
+        self.tris, _ = triangulate(reference)
+        self.normals = triangle_normals(reference)
+        tm = trimesh.Trimesh(reference.vertices, self.tris, process=False, validate=False)
+        self.rays = RayMeshIntersector(tm, scale_to_box=False)
 
+    def facing(self, points: np.ndarray, normals: np.ndarray, radius: float) -> np.ndarray:
+        """Look at the reference from just outside each point (offset `radius` along its normal,
+        ray towards -normal): +1 where the first reference hit within 2 radius faces the same
+        way, -1 where it faces the other way (the point's face is inside out), 0 where no
+        reference is there.  A thin plate is judged by its near side, not its far one."""
+        out = np.zeros(len(points), np.int64)
+        if len(points) == 0:
+            return out
+        origins = points + normals * radius
+        loc, ray, tri = self.rays.intersects_location(origins, -normals, multiple_hits=False)
+        if len(ray) == 0:
+            return out
+        t = np.einsum("ij,ij->i", loc - origins[ray], -normals[ray])
+        ok = (t >= 0) & (t <= 2 * radius)
+        d = np.einsum("ij,ij->i", self.normals[tri[ok]], normals[ray[ok]])
+        out[ray[ok]] = np.where(d > 0, 1, np.where(d < 0, -1, 0))
+        return out
 
-def _sample_triangles(mesh: PolyMesh, n: int, seed: int):
-    """Area-weighted samples and the triangle (of `triangulate`) each lies on."""
-    rng = np.random.default_rng(seed)
-    tris, _ = triangulate(mesh)
-    v = mesh.vertices
-    a, b, c = v[tris[:, 0]], v[tris[:, 1]], v[tris[:, 2]]
-    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
-    if area.sum() <= 0:
-        return np.zeros((0, 3)), np.zeros(0, np.int64)
-    pick = rng.choice(len(tris), size=n, p=area / area.sum())
-    u, w = rng.random(n), rng.random(n)
-    flip = u + w > 1
-    u[flip], w[flip] = 1 - u[flip], 1 - w[flip]
-    pts = a[pick] + u[:, None] * (b[pick] - a[pick]) + w[:, None] * (c[pick] - a[pick])
-    return pts, pick
+    def distance(self, points: np.ndarray, max_dist: float) -> np.ndarray:
+        return distance_to_triangles(points, self.mesh.vertices, self.tris, max_dist=max_dist)
 
 
 def _edge_set(edges: np.ndarray) -> set:
@@ -188,6 +188,12 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
         if res.new_nonmanifold:
             res.ok, res.reason = False, f"{res.new_nonmanifold} new non-manifold edges"
             return res, patch
+    if cfg.max_off_reference < 1 and ref is not None:
+        off = float((ref.distance(pts, cfg.reference_gap) > cfg.reference_gap).mean())
+        res.off_reference = off
+        if off > cfg.max_off_reference:
+            res.ok, res.reason = False, f"{100 * off:.0f}% of the patch is off the reference"
+            return res, patch
     if cfg.forbid_inverted and ref is not None:
         res.inverted = int(inverted_faces(pm, ref, cfg.facing_radius).sum())
         if res.inverted:
@@ -207,7 +213,7 @@ def overflow_ratio(points: np.ndarray, K: PolyMesh, eps: float) -> float:
 def inverted_faces(mesh: PolyMesh, ref: ReferenceNormals, radius: float, per_face: int = 8) -> np.ndarray:
     """Faces (boolean per face) where samples seeing the reference turned the other way
     outnumber those seeing it the same way two to one: a face inside out against the
-    reference.  A two-sided reference sheet has both ways near, so it never counts."""
+    reference (see ReferenceNormals.facing)."""
     rng = np.random.default_rng(0)
     tris, face_of = triangulate(mesh)
     v = mesh.vertices

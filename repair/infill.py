@@ -103,3 +103,40 @@ class MeshFIMRepairer:
             out.append(Scored(p, int(np.isin(bd, faces).sum()), len(bd), ovf, ch))
         out.sort(key=Scored.key)
         return out
+
+
+class InfillError(ValueError):
+    """A target that cannot be infilled (one line, for the command's exit code 2)."""
+
+
+def infill(mesh: PolyMesh, target, reference: PolyMesh, repairer: MeshFIMRepairer | None = None,
+           k: int = 8, seed: int = 0) -> tuple[PolyMesh, Scored]:
+    """Replace `target` (face ids, the file's order) by the best of k MeshFIM candidates.
+
+    Input coordinates in and out: every face outside the target and every input vertex is kept
+    exactly (same coordinates, same order); the patch's new vertices and faces are appended."""
+    from polymesh.graph import is_connected
+    from polymesh.transform import Similarity, used_vertices
+
+    from .gate import apply
+
+    target = np.asarray(target, dtype=np.int64).reshape(-1)
+    if len(target) == 0:
+        raise InfillError("no target faces given")
+    bad = target[(target < 0) | (target >= mesh.n_faces)]
+    if len(bad):
+        raise InfillError(f"face ids out of range (the mesh has {mesh.n_faces} faces): {bad[:5].tolist()}")
+    target = np.unique(target)
+    if len(target) >= mesh.n_faces:
+        raise InfillError("the target is the whole mesh: there is no context to infill from")
+    if not is_connected(mesh, target):
+        raise InfillError("the target faces are not one connected region (over shared edges)")
+    repairer = repairer or MeshFIMRepairer()
+    frame = Similarity.unit_sphere(np.concatenate([used_vertices(reference), used_vertices(mesh)]))
+    mesh_u, ref_u = frame.apply_mesh(mesh), frame.apply_mesh(reference)
+    cands = repairer.candidates(mesh_u, target, ref_u, k=k, seed=seed)
+    if not cands:
+        raise InfillError("MeshFIM produced no face for this region")
+    best = cands[0]
+    patch = Patch(frame.invert(best.patch.vertices), best.patch.faces, "meshfim", best.patch.info)
+    return apply(mesh, [(target, patch)]), best

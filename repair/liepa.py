@@ -5,7 +5,7 @@ No vertex is added, so the fill is welded exactly to the loop.
 
 Two uses:
 - `fill_holes`: the repair pipeline's last resort.  The patch is the target unchanged plus the
-  triangles that close every open loop lying wholly inside it (a hole in the region).
+  triangles that close every open loop running along it (a hole at the region).
 - `fill_region`: the local-editing baseline.  The target is removed and the exposed loops
   filled (the "Liepa hole filling of the removed region" of the paper's comparison).
 """
@@ -18,7 +18,7 @@ from polymesh.graph import directed_edges, edge_groups
 
 from .gate import Patch
 
-MAX_LOOP = 400   # loops longer than this are not filled (O(n^3))
+MAX_LOOP = 200   # loops longer than this are not filled (O(n^3))
 
 
 def _open_halfedges(mesh: PolyMesh):
@@ -123,20 +123,18 @@ def triangulate_loop(P: np.ndarray, adj: np.ndarray | None = None) -> np.ndarray
 
 
 def fill_holes(mesh: PolyMesh, target: np.ndarray) -> Patch | None:
-    """The target unchanged plus fills of the open loops lying wholly inside it."""
+    """The target unchanged plus fills of the open loops (holes) that run along it: every loop
+    of open edges with at least one edge on a target face.  The gate then rejects a fill that
+    is not on the reference, so an intended opening is never closed."""
     target = np.unique(np.asarray(target, dtype=np.int64))
     he, fo = _open_halfedges(mesh)
+    if len(he) == 0:
+        return None
     inside = np.zeros(mesh.n_faces, bool)
     inside[target] = True
-    tverts = np.zeros(mesh.n_vertices, bool)
-    tv = mesh.faces[target]
-    tverts[tv[tv >= 0]] = True
-    sel = inside[fo]
-    if not sel.any():
-        return None
-    tris, loops = fill_loops(mesh, he[sel], fo[sel])
-    # keep only loops made of target vertices whose every edge is open in the mesh: a hole
-    keep = [t for t, lp in zip(tris, loops) if tverts[lp].all()]
+    tris, loops = fill_loops(mesh, he, fo)
+    on_target = set(he[inside[fo]].ravel().tolist())
+    keep = [t for t, lp in zip(tris, loops) if on_target.intersection(lp)]
     if not keep:
         return None
     fill = np.concatenate(keep)

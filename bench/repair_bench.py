@@ -1,0 +1,150 @@
+"""The repair batch on injected damage from the dev split: repair rate by the paper's criterion
+and by independent checks against the clean mesh, and throughput.
+
+For each dev mesh (no non-manifold or inconsistent edges, no duplicate faces): a reference
+(the clean mesh subdivided) and one jittered damaged copy, alternating flipped faces (1-10)
+and holes (1-30 faces); every fourth mesh also gives a jittered clean copy.  Then
+`meshfim repair` runs on the folder and each repaired mesh is checked against its clean mesh:
+no open edge the clean mesh does not have, no face wound against the clean mesh, the removed
+surface covered (95% of points sampled on it within 0.01 of the output, unit-sphere frame),
+and the input's kept faces unchanged and in order.  Clean copies must come back byte-identical.
+
+    .venv/bin/python -m bench.repair_bench [--meshes 40] [--workers 1] [--repairers flip,liepa]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from bench.detection_bench import dev_meshes
+from configs import RoundsConfig
+from pipeline.batch import repair_batch
+from polymesh import PolyMesh, load, save
+from polymesh.graph import boundary_edges, directed_edges
+from polymesh.proximity import distance_to_triangles
+from polymesh.sampling import sample_surface
+from polymesh.transform import Similarity
+from polymesh.triangulate import triangulate
+
+
+def build(paths, folder: Path):
+    from bench.inject import jitter, make_damaged, subdivide_reference, visible_faces
+
+    (folder / "in").mkdir(parents=True, exist_ok=True)
+    (folder / "refs").mkdir(exist_ok=True)
+    truth = {}
+    for i, p in enumerate(paths):
+        rng = np.random.default_rng(5000 + i)
+        clean = load(p)
+        name = Path(p).stem
+        ref = subdivide_reference(clean)
+        kind = "flip" if i % 2 == 0 else "hole"
+        n = int(rng.integers(1, 11 if kind == "flip" else 31))
+        made = make_damaged(clean, kind, n, rng, visible_faces(clean), 1e-3)
+        if made is None:
+            continue
+        damaged, defect = made
+        save(damaged, folder / "in" / f"{name}.obj")
+        save(ref, folder / "refs" / f"{name}.ply")
+        truth[f"{name}.obj"] = {"clean": p, "kind": kind, "size": n, "gt": defect.gt_faces.tolist()}
+        if i % 4 == 0:
+            save(jitter(clean, 1e-3, rng), folder / "in" / f"{name}__clean.obj")
+            save(ref, folder / "refs" / f"{name}__clean.ply")
+            truth[f"{name}__clean.obj"] = {"clean": p, "kind": "clean"}
+    (folder / "truth.json").write_text(json.dumps(truth, indent=1))
+    return truth
+
+
+def independent_checks(clean: PolyMesh, damaged: PolyMesh, out: PolyMesh, truth: dict, kept: int) -> dict:
+    """Checks of a repaired mesh against its clean original (vertex ids shared by construction)."""
+    res = {}
+    ce = set(map(tuple, np.sort(boundary_edges(clean), 1).tolist()))
+    oe = set(map(tuple, np.sort(boundary_edges(out), 1).tolist()))
+    res["no_new_open"] = oe <= ce
+    # orientation: every directed edge of the output that clean has undirected, clean has directed
+    che = set(map(tuple, directed_edges(clean)[0].tolist()))
+    ohe = directed_edges(out)[0].tolist()
+    und = {tuple(sorted(e)) for e in che}
+    res["no_inverted"] = all(tuple(e) in che for e in ohe if tuple(sorted(e)) in und)
+    # the removed surface covered
+    if truth["kind"] == "hole":
+        fr = Similarity.unit_sphere(clean.vertices)
+        gt = np.asarray(truth["gt"])
+        pts, _ = sample_surface(PolyMesh(fr.apply(clean.vertices), clean.faces[gt]), 400, np.random.default_rng(0))
+        ou = fr.apply_mesh(out)
+        tris, _ = triangulate(ou)
+        d = distance_to_triangles(pts, ou.vertices, tris)
+        res["covered"] = bool((d <= 0.01).mean() >= 0.95)
+    else:
+        res["covered"] = True
+    # the kept faces are the input's, in order
+    dm = {tuple(f): i for i, f in enumerate(damaged.faces.tolist())}
+    idx = [dm.get(tuple(f[:damaged.faces.shape[1]]), -1) for f in out.faces[:kept].tolist()]
+    res["outside_unchanged"] = all(i >= 0 for i in idx) and idx == sorted(idx)
+    return res
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--data", default="../shared/data")
+    ap.add_argument("--meshes", type=int, default=40)
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--repairers", default="meshfim,flip,liepa")
+    ap.add_argument("--out", default="bench_out/repair")
+    args = ap.parse_args(argv)
+    root = Path(args.out)
+    paths = dev_meshes(Path(args.data), args.meshes)
+    if not (root / "set" / "truth.json").exists():
+        build(paths, root / "set")
+    truth = json.loads((root / "set" / "truth.json").read_text())
+    t0 = time.time()
+    stats = repair_batch(root / "set" / "in", root / "set" / "refs", root / "out", workers=args.workers,
+                         rounds=RoundsConfig(repairers=tuple(args.repairers.split(","))), progress=True)
+    wall = time.time() - t0
+    recs = {m["name"]: m for m in json.loads((root / "out" / "stats.json").read_text())["meshes"]}
+    damaged = [n for n, t in truth.items() if t["kind"] != "clean"]
+    ok_paper = ok_all = 0
+    fails = {"no_new_open": 0, "no_inverted": 0, "covered": 0, "outside_unchanged": 0}
+    by_kind = {}
+    for n in damaged:
+        r = recs[n]
+        t = truth[n]
+        paper = r["status"] == "repaired"
+        good = False
+        if r["status"] in ("repaired", "broken"):
+            dmg = load(root / "set" / "in" / n)
+            out = load(root / "out" / "meshes" / n)
+            kept = dmg.n_faces - r.get("faces_changed", 0)
+            chk = independent_checks(load(t["clean"]), dmg, out, t, kept)
+            for k, v in chk.items():
+                fails[k] += int(not v)
+            good = paper and all(chk.values())
+        ok_paper += paper
+        ok_all += good
+        k = by_kind.setdefault(t["kind"], [0, 0, 0])
+        k[0] += 1
+        k[1] += paper
+        k[2] += good
+    cleans = [n for n, t in truth.items() if t["kind"] == "clean"]
+    same = sum((root / "out" / "meshes" / n).read_bytes() == (root / "set" / "in" / n).read_bytes() for n in cleans)
+    nd = len(damaged)
+    print(f"\n{nd} damaged + {len(cleans)} clean jittered copies from {len(paths)} dev meshes; "
+          f"repairers {args.repairers}; {args.workers} worker(s)")
+    print(f"repaired by the paper's criterion (no broken point): {ok_paper}/{nd} = {100 * ok_paper / max(nd, 1):.1f}%")
+    print(f"... and passing every independent check: {ok_all}/{nd} = {100 * ok_all / max(nd, 1):.1f}%")
+    print("by kind: " + ", ".join(f"{k} {v[1]}/{v[0]} paper, {v[2]}/{v[0]} all checks" for k, v in by_kind.items()))
+    print(f"independent check failures among processed: {fails}")
+    print(f"clean copies byte-identical: {same}/{len(cleans)}; flagged clean copies: "
+          f"{sum(recs[n]['status'] != 'clean' for n in cleans)}")
+    s = stats["seconds"]
+    print(f"throughput: {3600 * len(truth) / wall:.0f} meshes/hour wall; summed seconds detect {s['detect']:.0f}, "
+          f"generate {s['generate']:.0f}, gate {s['gate']:.0f}, total {s['total']:.0f}")
+    print(f"\n{(root / 'out' / 'stats.md').read_text().split(chr(10) + chr(10) + '| Mesh')[0]}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,122 @@
+"""`meshfim repair`: Alg. 4 rounds, the batch, resume after SIGKILL, Ray = in-process."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.batch import repair_batch
+from pipeline.rounds import repair_mesh
+from polymesh import load
+from configs import RoundsConfig
+
+from conftest import ROOT, SAMPLES
+
+FAST = ["--repairers", "flip,liepa", "--quiet"]
+
+
+def corpus(tmp_path: Path) -> tuple[Path, Path]:
+    """The bundled samples plus an unreadable mesh and a mesh without a reference."""
+    meshes, refs = tmp_path / "in", tmp_path / "refs"
+    shutil.copytree(SAMPLES / "meshes", meshes)
+    shutil.copytree(SAMPLES / "refs", refs)
+    (meshes / "garbage.obj").write_text("v 0 0 nan\nf 1 2\n")
+    shutil.copy(SAMPLES / "meshes" / "well_clean.obj", meshes / "orphan.obj")
+    return meshes, refs
+
+
+def run_cli(*args, check=True) -> subprocess.CompletedProcess:
+    cmd = [sys.executable, "-m", "pipeline.cli", "repair", *map(str, args)]
+    p = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=600)
+    if check and p.returncode not in (0, 2):
+        raise AssertionError(p.stderr)
+    return p
+
+
+def outputs(out: Path) -> dict:
+    return {str(p.relative_to(out)): p.read_bytes() for p in sorted((out / "meshes").rglob("*")) if p.is_file()}
+
+
+def test_rounds_repair_the_flipped_sample_and_touch_nothing_else():
+    mesh = load(SAMPLES / "meshes" / "rock_flipped.obj")
+    ref = load(SAMPLES / "refs" / "rock_flipped.ply")
+    res = repair_mesh(mesh, ref, cfg=RoundsConfig(repairers=("flip", "liepa")))
+    assert res.status == "repaired" and res.fixed_round == 1
+    assert res.rounds[-1]["broken_points"] == 0                       # the paper's criterion
+    region = res.rounds[0]["regions"][0]
+    assert region["fixed_by"] == "flip"
+    kept = mesh.n_faces - res.faces_changed
+    assert np.array_equal(res.mesh.vertices[:mesh.n_vertices], mesh.vertices)
+    # the kept faces are the input's, in order; the replaced ones are the same set, re-wound
+    out_f = res.mesh.faces
+    assert res.faces_added == res.faces_changed
+    assert set(map(tuple, np.sort(out_f[kept:], 1).tolist())) <= set(map(tuple, np.sort(mesh.faces, 1).tolist()))
+
+
+@pytest.mark.slow
+def test_batch_outputs_errors_and_clean_copies(tmp_path):
+    meshes, refs = corpus(tmp_path)
+    out = tmp_path / "out"
+    p = run_cli(meshes, "--ref-dir", refs, "--out", out, "--workers", "0", *FAST)
+    assert p.returncode == 2                          # not everything could be processed
+    stats = json.loads((out / "stats.json").read_text())
+    by = {m["name"]: m for m in stats["meshes"]}
+    assert by["garbage.obj"]["status"] == "error" and "\n" not in by["garbage.obj"]["error"]
+    assert by["orphan.obj"]["error"] == "no reference mesh found"
+    assert by["well_clean.obj"]["status"] == "clean"
+    assert (out / "meshes" / "well_clean.obj").read_bytes() == (meshes / "well_clean.obj").read_bytes()
+    assert by["rock_flipped.obj"]["status"] == "repaired"
+    assert stats["stats"]["initially_damaged"] == 2 and stats["stats"]["repaired"] >= 1
+    assert "Cumulative Fixed" in (out / "stats.md").read_text()
+    html = (out / "report.html").read_text()
+    assert "rock_flipped.obj" in html and "renders/rock_flipped.obj/r1-0-before.png" in html
+    assert (out / "renders" / "rock_flipped.obj" / "r1-0-after.png").read_bytes()[:4] == b"\x89PNG"
+    # the input folder is never written
+    assert sorted(p.name for p in meshes.iterdir()) == sorted(["garbage.obj", "orphan.obj", "rock_flipped.obj",
+                                                              "terrace_hole.obj", "well_clean.obj"])
+
+
+@pytest.mark.slow
+def test_batch_killed_with_sigkill_resumes_to_the_same_result(tmp_path):
+    meshes, refs = corpus(tmp_path)
+    ref_out, out = tmp_path / "uninterrupted", tmp_path / "killed"
+    run_cli(meshes, "--ref-dir", refs, "--out", ref_out, "--workers", "0", *FAST)
+    cmd = [sys.executable, "-m", "pipeline.cli", "repair", str(meshes), "--ref-dir", str(refs),
+           "--out", str(out), "--workers", "0", *FAST]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 300
+    while time.time() < deadline and len(list((out / "records").glob("*.json"))) < 2:
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    done = {p.name: p.stat().st_mtime_ns for p in (out / "records").glob("*.json")}
+    assert 2 <= len(done) < 5                                  # killed in the middle
+    assert not (out / "stats.json").exists()
+    run_cli(meshes, "--ref-dir", refs, "--out", out, "--workers", "0", *FAST)
+    for name, mtime in done.items():                           # finished meshes not redone
+        assert (out / "records" / name).stat().st_mtime_ns == mtime
+    assert outputs(out) == outputs(ref_out)
+    assert not [p for p in out.rglob("*") if ".tmp" in p.name]  # no temporary left behind
+    a = json.loads((out / "stats.json").read_text())["stats"]
+    b = json.loads((ref_out / "stats.json").read_text())["stats"]
+    assert {k: v for k, v in a.items() if k != "seconds"} == {k: v for k, v in b.items() if k != "seconds"}
+
+
+@pytest.mark.slow
+def test_ray_batch_equals_in_process_batch(tmp_path):
+    meshes, refs = corpus(tmp_path)
+    rounds = RoundsConfig(repairers=("flip", "liepa"), seed=3)
+    repair_batch(meshes, refs, tmp_path / "local", workers=0, rounds=rounds, progress=False)
+    repair_batch(meshes, refs, tmp_path / "ray", workers=2, rounds=rounds, progress=False)
+    a, b = outputs(tmp_path / "local"), outputs(tmp_path / "ray")
+    assert a == b and len(a) == 5
+    ray_files = list((tmp_path / "ray").rglob("session_*"))
+    assert not ray_files                                   # nothing of Ray's lands in OUT

@@ -1,0 +1,147 @@
+"""Alg. 3: the quality gate and the merge (repair/gate.py), flip-back and the Liepa fill."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from configs import GateConfig
+from polymesh import PolyMesh
+from polymesh.graph import bfs_rings, boundary_edges, grow
+from repair.flip import flip_back
+from repair.gate import Patch, ReferenceNormals, apply, check
+from repair.liepa import fill_holes, fill_region, triangulate_loop
+
+from conftest import cube_sphere, flip_faces, remove_faces
+
+
+@pytest.fixture(scope="module")
+def ref():
+    return cube_sphere(6)
+
+
+@pytest.fixture(scope="module")
+def normals(ref):
+    return ReferenceNormals(ref)
+
+
+def region(mesh, seed=20, rings=2):
+    t = grow(mesh, [seed], rings)
+    c = np.concatenate(bfs_rings(mesh, t, 1)[1:])
+    return t, c
+
+
+def test_the_unchanged_target_passes(ref, normals):
+    t, c = region(ref)
+    res, _ = check(ref, t, c, Patch(np.zeros((0, 3)), ref.faces[t]), normals)
+    assert res.ok and res.overflow == 0.0 and res.reason == ""
+
+
+def test_gate_rejects_an_overflowing_patch(ref, normals):
+    t, c = region(ref)
+    far = np.setdiff1d(np.arange(ref.n_faces), np.concatenate([t, c]))[:6]  # faces of K
+    patch = Patch(np.zeros((0, 3)), np.concatenate([ref.faces[t], ref.faces[far][:, ::-1]]))
+    res, _ = check(ref, t, c, patch, normals, GateConfig(forbid_new_nonmanifold=False))
+    assert not res.ok and res.reason.startswith("overflow") and res.overflow > 0.01
+
+
+def test_gate_rejects_an_unmatched_boundary_vertex(ref, normals):
+    t, c = region(ref)
+    from polymesh.graph import region_boundary_vertices
+    bd = region_boundary_vertices(ref, t)
+    f = ref.faces[t].copy()
+    moved = ref.vertices[bd[0]] * 1.001                      # 1e-3 away: beyond tau_weld
+    f[f == bd[0]] = ref.n_vertices                           # a new vertex instead of the rim one
+    res, _ = check(ref, t, c, Patch(moved[None], f), normals)
+    assert not res.ok and res.unmatched == 1 and "boundary" in res.reason
+
+
+def test_weld_snaps_vertices_within_tau_weld(ref, normals):
+    t, c = region(ref)
+    from polymesh.graph import region_boundary_vertices
+    bd = region_boundary_vertices(ref, t)
+    f = ref.faces[t].copy()
+    f[f == bd[0]] = ref.n_vertices
+    near = ref.vertices[bd[0]] + 1e-7
+    res, welded = check(ref, t, c, Patch(near[None], f), normals)
+    assert res.ok and len(welded.vertices) == 0 and np.array_equal(np.sort(welded.faces, 1), np.sort(ref.faces[t], 1))
+
+
+def test_gate_rejects_an_inverted_face(ref, normals):
+    t, c = region(ref)
+    f = ref.faces[t].copy()
+    f[3] = f[3][::-1]
+    res, _ = check(ref, t, c, Patch(np.zeros((0, 3)), f), normals)
+    assert not res.ok and res.inverted == 1 and "reference" in res.reason
+
+
+def test_gate_rejects_new_open_edges(ref, normals):
+    t, c = region(ref)
+    res, _ = check(ref, t, c, Patch(np.zeros((0, 3)), ref.faces[t][1:]), normals, GateConfig(require_boundary=False))
+    assert not res.ok and res.new_open > 0
+
+
+def test_merge_leaves_faces_outside_the_target_identical(ref):
+    t, _ = region(ref)
+    new_v = ref.vertices[ref.faces[t[0]]].mean(0, keepdims=True)
+    patch = Patch(new_v, np.array([[ref.faces[t[0], 0], ref.faces[t[0], 1], ref.n_vertices, -1]]))
+    out = apply(ref, [(t, patch)])
+    keep = np.setdiff1d(np.arange(ref.n_faces), t)
+    assert np.array_equal(out.faces[:len(keep)], ref.faces[keep])         # same faces, same order
+    assert np.array_equal(out.vertices[:ref.n_vertices], ref.vertices)     # bit-identical
+    assert out.n_faces == len(keep) + 1 and np.allclose(out.vertices[-1], new_v[0])
+
+
+def test_liepa_closes_a_hole_and_passes_the_gate(ref, normals):
+    holed = remove_faces(ref, [40, 41, 46])
+    rim = np.unique(np.concatenate([ref.faces[40], ref.faces[41], ref.faces[46]]))
+    seeds = [i for i in range(holed.n_faces) if np.isin(holed.faces[i], rim).any()]
+    t = grow(holed, seeds, 1)
+    c = np.concatenate(bfs_rings(holed, t, 1)[1:])
+    p = fill_holes(holed, t)
+    assert p is not None and p.info["filled_loops"] == 1
+    res, w = check(holed, t, c, p, normals)
+    assert res.ok
+    out = apply(holed, [(t, w)])
+    assert len(boundary_edges(holed)) == 8 and len(boundary_edges(out)) == 0
+
+
+def test_liepa_region_fill_is_watertight(ref, normals):
+    t, c = region(ref, rings=1)
+    p = fill_region(ref, t)
+    out = apply(ref, [(t, p)])
+    assert len(boundary_edges(out)) == 0 and len(p.vertices) == 0
+
+
+def test_triangulate_loop_of_a_planar_polygon_covers_it():
+    ang = np.linspace(0, 2 * np.pi, 9)[:-1]
+    P = np.stack([np.cos(ang), np.sin(ang), np.zeros(8)], 1)
+    tri = triangulate_loop(P, np.tile([0, 0, 1.0], (8, 1)))
+    area = 0.5 * np.linalg.norm(np.cross(P[tri[:, 1]] - P[tri[:, 0]], P[tri[:, 2]] - P[tri[:, 0]]), axis=1).sum()
+    assert len(tri) == 6 and np.isclose(area, 0.5 * 8 * np.sin(2 * np.pi / 8))
+    n = np.cross(P[tri[:, 1]] - P[tri[:, 0]], P[tri[:, 2]] - P[tri[:, 0]])
+    assert (n[:, 2] > 0).all()                                 # loop orientation kept
+
+
+def test_flip_back_repairs_flipped_faces(ref, normals):
+    bad = flip_faces(ref, [20, 21])
+    t, c = region(bad, seed=20, rings=2)
+    p = flip_back(bad, t, normals, 0.01)
+    assert p is not None and p.info["flipped"] == 2
+    res, w = check(bad, t, c, p, normals)
+    assert res.ok
+    out = apply(bad, [(t, w)])
+    keep = np.setdiff1d(np.arange(bad.n_faces), t)
+    assert np.array_equal(out.faces[:len(keep)], bad.faces[keep])
+    assert flip_back(ref, t, normals, 0.01) is None                 # nothing inverted: not applicable
+
+
+def test_gate_never_closes_an_opening_the_reference_has_too():
+    opened = remove_faces(cube_sphere(6), [40, 41, 46])      # an intended opening, in both
+    normals = ReferenceNormals(opened)
+    rim = np.unique(np.concatenate([cube_sphere(6).faces[i] for i in (40, 41, 46)]))
+    seeds = [i for i in range(opened.n_faces) if np.isin(opened.faces[i], rim).any()]
+    t = grow(opened, seeds, 1)
+    c = np.concatenate(bfs_rings(opened, t, 1)[1:])
+    p = fill_holes(opened, t)
+    res, _ = check(opened, t, c, p, normals)
+    assert not res.ok and "off the reference" in res.reason and res.off_reference > 0.05

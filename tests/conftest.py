@@ -79,3 +79,17 @@ def flip_faces(mesh: PolyMesh, faces) -> PolyMesh:
         k = int((f[i] >= 0).sum())
         f[i, :k] = f[i, :k][::-1]
     return PolyMesh(mesh.vertices, f)
+
+
+def synthetic_corpus(tmp_path, n=6):
+    """A folder of small, varied quad/triangle meshes (OBJ)."""
+    from polymesh import save
+
+    folder = tmp_path / "meshes"
+    folder.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(n):
+        m = cube_sphere(4 + i % 3) if i % 2 == 0 else grid_plane(6 + i % 4)
+        v = m.vertices * rng.uniform(0.5, 1.5, 3) + rng.normal(0, 0.01, m.vertices.shape)
+        save(PolyMesh(v, m.faces), folder / f"m{i}.obj")
+    return folder

@@ -18,7 +18,7 @@ from pipeline.rounds import repair_mesh
 from polymesh import load
 from configs import RoundsConfig
 
-from conftest import ROOT, SAMPLES
+from conftest import ROOT, SAMPLES, synthetic_corpus
 
 FAST = ["--repairers", "flip,liepa", "--quiet"]
 
@@ -120,3 +120,51 @@ def test_ray_batch_equals_in_process_batch(tmp_path):
     assert a == b and len(a) == 5
     ray_files = list((tmp_path / "ray").rglob("session_*"))
     assert not ray_files                                   # nothing of Ray's lands in OUT
+
+
+@pytest.fixture(scope="module")
+def small_ckpt(tmp_path_factory):
+    """A small MeshFIM trained for a few steps on synthetic meshes (enough to run, not to be good)."""
+    from repair.fim.train import train
+    tmp = tmp_path_factory.mktemp("ck")
+    spec = tmp / "small.json"
+    spec.write_text(json.dumps({"base": "tiny", "model": {"d": 64, "d_tok": 32, "d_enc": 32, "n_head": 2,
+                                                          "n_face_layers": 2, "n_token_layers": 1, "n_queries": 16},
+                                "data": {"n_points": 128, "max_faces": 10},
+                                "train": {"batch": 4, "workers": 0, "eval_every": 0, "ckpt_every": 0}}))
+    train(str(spec), synthetic_corpus(tmp), steps=3, out=tmp / "small.pt", progress=False)
+    return tmp / "small.pt"
+
+
+def test_meshfim_repairer_runs_in_the_rounds_and_the_gate_judges_it(small_ckpt):
+    from repair.infill import MeshFIMRepairer
+    mesh = load(SAMPLES / "meshes" / "rock_flipped.obj")
+    ref = load(SAMPLES / "refs" / "rock_flipped.ply")
+    res = repair_mesh(mesh, ref, cfg=RoundsConfig(repairers=("meshfim", "flip"), K=2, T=1),
+                      meshfim=MeshFIMRepairer(small_ckpt))
+    tried = res.rounds[0]["regions"][0]["tried"]
+    assert tried[0]["repairer"] == "meshfim"
+    assert tried[0]["result"] == "not applicable" or tried[0]["candidates"] >= 1
+    assert res.rounds[0]["regions"][0]["fixed_by"] in ("meshfim", "flip")
+    assert np.array_equal(res.mesh.vertices[:mesh.n_vertices], mesh.vertices)
+
+
+def test_meshfim_infill_keeps_every_other_face_and_vertex(small_ckpt, tmp_path):
+    from pipeline.cli import main
+    faces = tmp_path / "faces.json"
+    faces.write_text("[10, 11, 12]")
+    src = SAMPLES / "meshes" / "well_clean.obj"
+    out = tmp_path / "edited.obj"
+    rc = main(["infill", str(src), "--ref", str(SAMPLES / "refs" / "well_clean.ply"), "--faces", str(faces),
+               "--out", str(out), "--samples", "2", "--weights", str(small_ckpt)])
+    mesh, got = load(src), load(out)
+    if rc == 0:
+        keep = np.setdiff1d(np.arange(mesh.n_faces), [10, 11, 12])
+        k = mesh.faces.shape[1]
+        assert np.array_equal(got.faces[:len(keep), :k], mesh.faces[keep])
+        assert np.array_equal(got.vertices[:mesh.n_vertices], mesh.vertices)
+    else:
+        assert rc == 2 and not out.exists()       # "produced no face" is a clean, one-line failure
+    faces.write_text("[10, 99999]")
+    assert main(["infill", str(src), "--ref", str(SAMPLES / "refs" / "well_clean.ply"), "--faces", str(faces),
+                 "--out", str(tmp_path / "x.obj"), "--weights", str(small_ckpt)]) == 2

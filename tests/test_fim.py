@@ -19,7 +19,7 @@ from repair.fim.tokenizer import (Example, Frame, apply_patch, decode, encode, p
                                   special_tokens, split_faces)
 from repair.fim.train import to_torch, train
 
-from conftest import cube_sphere, grid_plane
+from conftest import cube_sphere, grid_plane, synthetic_corpus
 
 SMALL = ModelConfig(d=64, d_tok=32, d_enc=32, n_head=2, n_face_layers=2, n_token_layers=1,
                     n_enc_layers=1, n_queries=16, max_ctx_faces=160, max_tgt_faces=64, levels=128)
@@ -256,18 +256,6 @@ def test_tiny_model_overfits_one_sample():
         loss.backward()
         opt.step()
     assert first > 3.0 and float(loss.detach()) < 0.05
-
-
-def synthetic_corpus(tmp_path, n=6):
-    """A folder of small, varied quad/triangle meshes (OBJ)."""
-    folder = tmp_path / "meshes"
-    folder.mkdir()
-    rng = np.random.default_rng(0)
-    for i in range(n):
-        m = cube_sphere(4 + i % 3) if i % 2 == 0 else grid_plane(6 + i % 4)
-        v = m.vertices * rng.uniform(0.5, 1.5, 3) + rng.normal(0, 0.01, m.vertices.shape)
-        save(PolyMesh(v, m.faces), folder / f"m{i}.obj")
-    return folder
 
 
 def test_resume_continues_the_same_loss_curve(tmp_path):

@@ -139,6 +139,6 @@ def _propose(name, mesh_u, target, context, ref_u, ref_normals, gate_cfg, cfg, m
         p = flip_back(mesh_u, target, ref_normals, gate_cfg.facing_radius)
         return None if p is None else [p]
     if name == "liepa":
-        p = fill_holes(mesh_u, target)
+        p = fill_holes(mesh_u, target, ref_normals)
         return None if p is None else [p]
     raise KeyError(f"unknown repairer {name!r} (meshfim, flip, liepa)")

@@ -61,3 +61,24 @@ def distance_to_triangles(points: np.ndarray, vertices: np.ndarray, tris: np.nda
         d = np.linalg.norm(cp - rep, axis=1).reshape(n, t)
         out[s:s + step] = d.min(1)
     return out
+
+
+def closest_points_on_mesh(points: np.ndarray, vertices: np.ndarray, tris: np.ndarray,
+                           chunk: int = 2_000_000) -> np.ndarray:
+    """The closest surface point of the triangles to each point (exact, brute force in chunks;
+    meant for few points)."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    out = points.copy()
+    if len(points) == 0 or len(tris) == 0:
+        return out
+    tv = vertices[tris]
+    step = max(1, chunk // len(tv))
+    for s in range(0, len(points), step):
+        p = points[s:s + step]
+        n, t = len(p), len(tv)
+        rep = np.repeat(p, t, axis=0)
+        a, b, c = (np.tile(tv[:, i], (n, 1)) for i in range(3))
+        cp = closest_points_on_triangles(rep, a, b, c).reshape(n, t, 3)
+        d = np.linalg.norm(cp - p[:, None], axis=2)
+        out[s:s + step] = cp[np.arange(n), d.argmin(1)]
+    return out

@@ -68,23 +68,28 @@ class ReferenceNormals:
         tm = trimesh.Trimesh(reference.vertices, self.tris, process=False, validate=False)
         self.rays = RayMeshIntersector(tm, scale_to_box=False)
 
-    def facing(self, points: np.ndarray, normals: np.ndarray, radius: float) -> np.ndarray:
+    def facing(self, points: np.ndarray, normals: np.ndarray, radius: float, tol: float = 0.003) -> np.ndarray:
         """Look at the reference from just outside each point (offset `radius` along its normal,
-        ray towards -normal): +1 where the first reference hit within 2 radius faces the same
-        way, -1 where it faces the other way (the point's face is inside out), 0 where no
-        reference is there.  A thin plate is judged by its near side, not its far one."""
+        ray towards -normal) and keep the hits at the point's own depth (within `tol`): +1
+        where one of them faces the same way, -1 where they all face the other way (the
+        point's face is inside out), 0 where the reference is not there.  Judging hits at the
+        point's depth, not the first hit, keeps thin walls and two-sided sheets (coincident
+        opposite faces) from being misread."""
         out = np.zeros(len(points), np.int64)
         if len(points) == 0:
             return out
         origins = points + normals * radius
-        loc, ray, tri = self.rays.intersects_location(origins, -normals, multiple_hits=False)
+        loc, ray, tri = self.rays.intersects_location(origins, -normals, multiple_hits=True)
         if len(ray) == 0:
             return out
         t = np.einsum("ij,ij->i", loc - origins[ray], -normals[ray])
-        ok = (t >= 0) & (t <= 2 * radius)
-        d = np.einsum("ij,ij->i", self.normals[tri[ok]], normals[ray[ok]])
-        out[ray[ok]] = np.where(d > 0, 1, np.where(d < 0, -1, 0))
-        return out
+        at = np.abs(t - radius) <= tol
+        d = np.einsum("ij,ij->i", self.normals[tri[at]], normals[ray[at]])
+        agree = np.zeros(len(points), bool)
+        against = np.zeros(len(points), bool)
+        agree[ray[at][d > 0]] = True
+        against[ray[at][d < 0]] = True
+        return np.where(agree, 1, np.where(against, -1, 0))
 
     def distance(self, points: np.ndarray, max_dist: float) -> np.ndarray:
         return distance_to_triangles(points, self.mesh.vertices, self.tris, max_dist=max_dist)
@@ -153,6 +158,15 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
     rest = np.ones(mesh.n_faces, bool)
     rest[target] = False
     rest[np.asarray(context, dtype=np.int64)] = False
+    # faces welded to the patch (sharing a seam vertex) are its neighbours, as the context is:
+    # a fill whose hole runs past the context touches them by construction
+    seam = np.zeros(mesh.n_vertices + 1, bool)
+    rim = np.zeros(mesh.n_vertices, bool)
+    rim[region_boundary_vertices(mesh, target)] = True
+    rim[boundary_edges(mesh).ravel()] = True
+    sv = f[(f >= 0) & (f < mesh.n_vertices)]
+    seam[sv[rim[sv]]] = True
+    rest &= ~seam[np.where(mesh.faces >= 0, mesh.faces, mesh.n_vertices)].any(1)
     pts, _ = sample_surface(pm, cfg.n_points, np.random.default_rng(seed))
     if len(pts) == 0:
         return GateResult(False, "patch has no area"), patch
@@ -210,24 +224,25 @@ def overflow_ratio(points: np.ndarray, K: PolyMesh, eps: float) -> float:
     return float((distance_to_triangles(points, K.vertices, tris, max_dist=eps) <= eps).mean())
 
 
-def inverted_faces(mesh: PolyMesh, ref: ReferenceNormals, radius: float, per_face: int = 8) -> np.ndarray:
+# fixed barycentric sample points: a face gets the same verdict whichever set it is judged in
+_BARY = np.array([[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3],
+                  [0.45, 0.45, 0.10], [0.10, 0.45, 0.45], [0.45, 0.10, 0.45]])
+
+
+def inverted_faces(mesh: PolyMesh, ref: ReferenceNormals, radius: float) -> np.ndarray:
     """Faces (boolean per face) where samples seeing the reference turned the other way
     outnumber those seeing it the same way two to one: a face inside out against the
-    reference (see ReferenceNormals.facing)."""
-    rng = np.random.default_rng(0)
+    reference (see ReferenceNormals.facing).  Deterministic per face."""
     tris, face_of = triangulate(mesh)
     v = mesh.vertices
     a, b, c = v[tris[:, 0]], v[tris[:, 1]], v[tris[:, 2]]
     n_tri = np.cross(b - a, c - a)
     norm = np.linalg.norm(n_tri, axis=1, keepdims=True)
     n_tri = n_tri / np.where(norm > 0, norm, 1)
-    m = per_face
-    u, w = rng.random((len(tris), m)), rng.random((len(tris), m))
-    flip = u + w > 1
-    u[flip], w[flip] = 1 - u[flip], 1 - w[flip]
-    pts = a[:, None] + u[..., None] * (b - a)[:, None] + w[..., None] * (c - a)[:, None]
+    m = len(_BARY)
+    pts = (_BARY[None, :, 0, None] * a[:, None] + _BARY[None, :, 1, None] * b[:, None]
+           + _BARY[None, :, 2, None] * c[:, None])
     vote = ref.facing(pts.reshape(-1, 3), np.repeat(n_tri, m, 0), radius).reshape(len(tris), m)
-    per_face_vote = np.zeros((mesh.n_faces, 2))
-    np.add.at(per_face_vote[:, 0], face_of, (vote > 0).sum(1))
-    np.add.at(per_face_vote[:, 1], face_of, (vote < 0).sum(1))
-    return (per_face_vote[:, 1] > 0) & (per_face_vote[:, 1] > 2 * per_face_vote[:, 0])
+    agree = np.bincount(face_of, (vote > 0).sum(1), minlength=mesh.n_faces)
+    against = np.bincount(face_of, (vote < 0).sum(1), minlength=mesh.n_faces)
+    return (against > 0) & (against > 2 * agree)

@@ -122,10 +122,37 @@ def triangulate_loop(P: np.ndarray, adj: np.ndarray | None = None) -> np.ndarray
     return np.array(out, np.int64)
 
 
-def fill_holes(mesh: PolyMesh, target: np.ndarray) -> Patch | None:
+def refine(vertices: np.ndarray, tris: np.ndarray, max_area: float, levels: int = 3):
+    """Split fill triangles larger than `max_area` at their centroid (1 -> 3), up to `levels`
+    times.  Edges are never split, so the rim stays exactly the loop (no T-junction).
+    Returns (new vertex coordinates (N, 3), triangles indexing vertices then the new ones)."""
+    base = len(vertices)
+    pts = [vertices]
+    new = []
+    cur = tris
+    for _ in range(levels):
+        allv = np.concatenate(pts + ([np.array(new)] if new else []))
+        a, b, c = allv[cur[:, 0]], allv[cur[:, 1]], allv[cur[:, 2]]
+        area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+        big = area > max_area
+        if not big.any():
+            break
+        cen = (a[big] + b[big] + c[big]) / 3
+        ids = base + len(new) + np.arange(len(cen))
+        new.extend(cen.tolist())
+        t = cur[big]
+        split = np.concatenate([np.stack([t[:, 0], t[:, 1], ids], 1), np.stack([t[:, 1], t[:, 2], ids], 1),
+                                np.stack([t[:, 2], t[:, 0], ids], 1)])
+        cur = np.concatenate([cur[~big], split])
+    return np.array(new).reshape(-1, 3), cur
+
+
+def fill_holes(mesh: PolyMesh, target: np.ndarray, reference=None) -> Patch | None:
     """The target unchanged plus fills of the open loops (holes) that run along it: every loop
-    of open edges with at least one edge on a target face.  The gate then rejects a fill that
-    is not on the reference, so an intended opening is never closed."""
+    of open edges with at least one edge on a target face.  With a `reference` (a
+    ReferenceNormals), the fill is refined to the rim's edge length and its new vertices are
+    moved onto the reference, so the fill follows the surface it replaces.  The gate then
+    rejects a fill that is not on the reference, so an intended opening is never closed."""
     target = np.unique(np.asarray(target, dtype=np.int64))
     he, fo = _open_halfedges(mesh)
     if len(he) == 0:
@@ -134,15 +161,24 @@ def fill_holes(mesh: PolyMesh, target: np.ndarray) -> Patch | None:
     inside[target] = True
     tris, loops = fill_loops(mesh, he, fo)
     on_target = set(he[inside[fo]].ravel().tolist())
-    keep = [t for t, lp in zip(tris, loops) if on_target.intersection(lp)]
+    keep = [(t, lp) for t, lp in zip(tris, loops) if on_target.intersection(lp)]
     if not keep:
         return None
-    fill = np.concatenate(keep)
+    fill = np.concatenate([t for t, _ in keep])
+    new_v = np.zeros((0, 3))
+    if reference is not None:
+        V = mesh.vertices
+        rim = np.concatenate([np.stack([lp, np.roll(lp, -1)], 1) for _, lp in keep])
+        edge = np.linalg.norm(V[rim[:, 0]] - V[rim[:, 1]], axis=1).mean()
+        new_v, fill = refine(V, fill, max_area=0.5 * edge ** 2)
+        if len(new_v):
+            from polymesh.proximity import closest_points_on_mesh
+            new_v = closest_points_on_mesh(new_v, reference.mesh.vertices, reference.tris)
     k = max(mesh.faces.shape[1], 3)
     base = np.pad(mesh.faces[target], ((0, 0), (0, k - mesh.faces.shape[1])), constant_values=-1)
     fill = np.pad(fill, ((0, 0), (0, k - 3)), constant_values=-1)
-    return Patch(np.zeros((0, 3)), np.concatenate([base, fill]), "liepa",
-                 {"filled_loops": len(keep), "fill_faces": int(len(fill))})
+    return Patch(new_v, np.concatenate([base, fill]), "liepa",
+                 {"filled_loops": len(keep), "fill_faces": int(len(fill)), "new_vertices": int(len(new_v))})
 
 
 def fill_region(mesh: PolyMesh, target: np.ndarray) -> Patch | None:

@@ -147,6 +147,25 @@ def refine(vertices: np.ndarray, tris: np.ndarray, max_area: float, levels: int 
     return np.array(new).reshape(-1, 3), cur
 
 
+def project_along(reference, points: np.ndarray, normal: np.ndarray, max_dist: float) -> np.ndarray:
+    """Move each point to the nearest reference hit along +-normal (Embree), within max_dist;
+    points with no hit stay.  Along the fill's normal, not to the closest point: a thin
+    shell's far side is never chosen over its near one."""
+    n = len(points)
+    dirs = np.concatenate([np.tile(normal, (n, 1)), np.tile(-normal, (n, 1))])
+    origins = np.concatenate([points, points])
+    loc, ray, _ = reference.rays.intersects_location(origins, dirs, multiple_hits=False)
+    out = points.copy()
+    best = np.full(n, np.inf)
+    for l, r in zip(loc, ray):
+        i = r % n
+        d = float(np.linalg.norm(l - points[i]))
+        if d < best[i] and d <= max_dist:
+            best[i] = d
+            out[i] = l
+    return out
+
+
 def fill_holes(mesh: PolyMesh, target: np.ndarray, reference=None) -> Patch | None:
     """The target unchanged plus fills of the open loops (holes) that run along it: every loop
     of open edges with at least one edge on a target face.  With a `reference` (a
@@ -170,10 +189,12 @@ def fill_holes(mesh: PolyMesh, target: np.ndarray, reference=None) -> Patch | No
         V = mesh.vertices
         rim = np.concatenate([np.stack([lp, np.roll(lp, -1)], 1) for _, lp in keep])
         edge = np.linalg.norm(V[rim[:, 0]] - V[rim[:, 1]], axis=1).mean()
+        # the fill's plane normal (area-weighted), for projecting along it
+        a, b, c = V[fill[:, 0]], V[fill[:, 1]], V[fill[:, 2]]
+        nrm = np.cross(b - a, c - a).sum(0)
         new_v, fill = refine(V, fill, max_area=0.5 * edge ** 2)
-        if len(new_v):
-            from polymesh.proximity import closest_points_on_mesh
-            new_v = closest_points_on_mesh(new_v, reference.mesh.vertices, reference.tris)
+        if len(new_v) and np.linalg.norm(nrm) > 0:
+            new_v = project_along(reference, new_v, nrm / np.linalg.norm(nrm), max_dist=3 * edge)
     k = max(mesh.faces.shape[1], 3)
     base = np.pad(mesh.faces[target], ((0, 0), (0, k - mesh.faces.shape[1])), constant_values=-1)
     fill = np.pad(fill, ((0, 0), (0, k - 3)), constant_values=-1)

@@ -1,11 +1,13 @@
 """Defaults of Alg. 1 (broken-point detection) and Alg. 2 (damage-region extraction)."""
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass
+
+from ._base import Overridable
 
 
 @dataclass(frozen=True)
-class DetectConfig:
+class DetectConfig(Overridable):
     # --- Alg. 1, the paper's defaults ---------------------------------------------------
     N_v: int = 48              # viewpoints on a Fibonacci sphere
     H: int = 640               # rasterization resolution (H x H)
@@ -51,13 +53,6 @@ class DetectConfig:
     # shows a camera-facing reference surface; Embree still decides each one.
     raster_prefilter: bool = True
     dedupe_voxel: float = 0.005  # voxel size for the weighted DBSCAN dedupe
-
-    def override(self, **kw) -> "DetectConfig":
-        names = {f.name for f in fields(self)}
-        bad = set(kw) - names
-        if bad:
-            raise KeyError(f"unknown detection setting(s): {', '.join(sorted(bad))}")
-        return replace(self, **kw)
 
 
 @dataclass(frozen=True)

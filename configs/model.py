@@ -7,24 +7,14 @@ d = 1536 / depth 24 / 16 heads (paper scale).  Everything else is ours and says 
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import dataclass
 from pathlib import Path
 
-
-class _Overridable:
-    def override(self, **kw):
-        names = {f.name for f in fields(self)}
-        bad = set(kw) - names
-        if bad:
-            raise KeyError(f"unknown {type(self).__name__} setting(s): {', '.join(sorted(bad))}")
-        return replace(self, **kw)
-
-    def to_dict(self) -> dict:
-        return asdict(self)
+from ._base import Overridable
 
 
 @dataclass(frozen=True)
-class TokenizerConfig(_Overridable):
+class TokenizerConfig(Overridable):
     bits: int = 8            # coordinate quantization (ours: chosen by bench/tokenizer_bench.py, README)
     frame: str = "region"    # "region": the region's own bounding cube; "mesh": the whole mesh's unit sphere (paper)
     frame_margin: float = 0.05  # region frame: cube half-side = (1 + margin) * half the largest extent
@@ -35,7 +25,7 @@ class TokenizerConfig(_Overridable):
 
 
 @dataclass(frozen=True)
-class DataConfig(_Overridable):
+class DataConfig(Overridable):
     w: int = 3                   # context = w BFS rings around the target (paper: 3)
     delta: float = 0.002         # context augmentation U(-delta, delta), unit-sphere frame (paper)
     percolation: float = 0.3     # share of targets grown by percolation (paper: 30%)
@@ -49,7 +39,7 @@ class DataConfig(_Overridable):
 
 
 @dataclass(frozen=True)
-class ModelConfig(_Overridable):
+class ModelConfig(Overridable):
     d: int = 256                 # face-level width
     d_tok: int = 128             # token-level width (the outer level of the hourglass)
     d_enc: int = 128             # point-cloud encoder width (the gate works at 2 d_enc)
@@ -74,7 +64,7 @@ class ModelConfig(_Overridable):
 
 
 @dataclass(frozen=True)
-class TrainConfig(_Overridable):
+class TrainConfig(Overridable):
     batch: int = 16
     lr: float = 1e-3
     min_lr: float = 1e-4

@@ -1,20 +1,13 @@
 """Alg. 3 (quality gate and merge) and Alg. 4 (iterative repair): the paper's defaults and ours."""
 from __future__ import annotations
 
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass
 
-
-class _Overridable:
-    def override(self, **kw):
-        names = {f.name for f in fields(self)}
-        bad = set(kw) - names
-        if bad:
-            raise KeyError(f"unknown {type(self).__name__} setting(s): {', '.join(sorted(bad))}")
-        return replace(self, **kw)
+from ._base import Overridable
 
 
 @dataclass(frozen=True)
-class GateConfig(_Overridable):
+class GateConfig(Overridable):
     eps_ovf: float = 1 / 256      # overflow distance, unit-sphere frame (paper)
     theta_ovf: float = 0.01       # reject when more than this share of the patch overflows (paper)
     tau_weld: float = 1e-6        # weld tolerance (paper)
@@ -34,7 +27,7 @@ class GateConfig(_Overridable):
 
 
 @dataclass(frozen=True)
-class RoundsConfig(_Overridable):
+class RoundsConfig(Overridable):
     T: int = 4                    # max rounds (paper)
     tau_fp: int = 2               # at most this many broken points: a likely false positive (paper)
     repairers: tuple = ("meshfim", "flip", "liepa")   # tried in this order (ours)

@@ -35,6 +35,17 @@ def closest_points_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: 
     return res
 
 
+def _closest_in_chunks(points: np.ndarray, tv: np.ndarray, chunk: int):
+    """For chunks of points: (slice, closest points (n, T, 3) on each of the T triangles tv)."""
+    step = max(1, chunk // len(tv))
+    for s in range(0, len(points), step):
+        p = points[s:s + step]
+        n, t = len(p), len(tv)
+        rep = np.repeat(p, t, axis=0)
+        a, b, c = (np.tile(tv[:, i], (n, 1)) for i in range(3))
+        yield slice(s, s + n), closest_points_on_triangles(rep, a, b, c).reshape(n, t, 3)
+
+
 def distance_to_triangles(points: np.ndarray, vertices: np.ndarray, tris: np.ndarray,
                           max_dist: float = np.inf, chunk: int = 2_000_000) -> np.ndarray:
     """Distance from each point to the nearest of the triangles (exact).  Triangles whose
@@ -51,15 +62,8 @@ def distance_to_triangles(points: np.ndarray, vertices: np.ndarray, tris: np.nda
         tv = tv[keep]
         if len(tv) == 0:
             return out
-    step = max(1, chunk // len(tv))
-    for s in range(0, len(points), step):
-        p = points[s:s + step]
-        n, t = len(p), len(tv)
-        rep = np.repeat(p, t, axis=0)
-        a, b, c = (np.tile(tv[:, i], (n, 1)) for i in range(3))
-        cp = closest_points_on_triangles(rep, a, b, c)
-        d = np.linalg.norm(cp - rep, axis=1).reshape(n, t)
-        out[s:s + step] = d.min(1)
+    for sl, cp in _closest_in_chunks(points, tv, chunk):
+        out[sl] = np.linalg.norm(cp - points[sl, None], axis=2).min(1)
     return out
 
 
@@ -71,14 +75,7 @@ def closest_points_on_mesh(points: np.ndarray, vertices: np.ndarray, tris: np.nd
     out = points.copy()
     if len(points) == 0 or len(tris) == 0:
         return out
-    tv = vertices[tris]
-    step = max(1, chunk // len(tv))
-    for s in range(0, len(points), step):
-        p = points[s:s + step]
-        n, t = len(p), len(tv)
-        rep = np.repeat(p, t, axis=0)
-        a, b, c = (np.tile(tv[:, i], (n, 1)) for i in range(3))
-        cp = closest_points_on_triangles(rep, a, b, c).reshape(n, t, 3)
-        d = np.linalg.norm(cp - p[:, None], axis=2)
-        out[s:s + step] = cp[np.arange(n), d.argmin(1)]
+    for sl, cp in _closest_in_chunks(points, vertices[tris], chunk):
+        d = np.linalg.norm(cp - points[sl, None], axis=2)
+        out[sl] = cp[np.arange(len(cp)), d.argmin(1)]
     return out

@@ -188,19 +188,12 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
         if res.unmatched:
             res.ok, res.reason = False, f"{res.unmatched} boundary vertices not matched"
             return res, patch
-    if cfg.forbid_new_open:
-        before = _edge_set(boundary_edges(mesh))
-        after = _edge_set(boundary_edges(merged))
-        res.new_open = len(after - before)
-        if res.new_open:
-            res.ok, res.reason = False, f"{res.new_open} new open edges"
-            return res, patch
-    if cfg.forbid_new_nonmanifold:
-        before = _edge_set(nonmanifold_edges(mesh))
-        after = _edge_set(nonmanifold_edges(merged))
-        res.new_nonmanifold = len(after - before)
-        if res.new_nonmanifold:
-            res.ok, res.reason = False, f"{res.new_nonmanifold} new non-manifold edges"
+    for on, edges, field_, what in ((cfg.forbid_new_open, boundary_edges, "new_open", "open"),
+                                    (cfg.forbid_new_nonmanifold, nonmanifold_edges, "new_nonmanifold", "non-manifold")):
+        n_new = len(_edge_set(edges(merged)) - _edge_set(edges(mesh))) if on else 0
+        setattr(res, field_, n_new)
+        if n_new:
+            res.ok, res.reason = False, f"{n_new} new {what} edges"
             return res, patch
     if cfg.max_off_reference < 1 and ref is not None:
         off = float((ref.distance(pts, cfg.reference_gap) > cfg.reference_gap).mean())

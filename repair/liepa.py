@@ -166,14 +166,12 @@ def project_along(reference, points: np.ndarray, normal: np.ndarray, max_dist: f
     return out
 
 
-def fill_holes(mesh: PolyMesh, target: np.ndarray, reference=None, reverse: bool = False) -> Patch | None:
+def fill_holes(mesh: PolyMesh, target: np.ndarray, reference=None) -> Patch | None:
     """The target unchanged plus fills of the open loops (holes) that run along it: every loop
     of open edges with at least one edge on a target face.  With a `reference` (a
     ReferenceNormals), the fill is refined to the rim's edge length and its new vertices are
     moved onto the reference, so the fill follows the surface it replaces.  The gate then
-    rejects a fill that is not on the reference, so an intended opening is never closed.
-    `reverse` winds the fill against its rim faces (for a rim whose faces disagree with the
-    reference; the gate judges both)."""
+    rejects a fill that is not on the reference, so an intended opening is never closed."""
     target = np.unique(np.asarray(target, dtype=np.int64))
     he, fo = _open_halfedges(mesh)
     if len(he) == 0:
@@ -186,8 +184,6 @@ def fill_holes(mesh: PolyMesh, target: np.ndarray, reference=None, reverse: bool
     if not keep:
         return None
     fill = np.concatenate([t for t, _ in keep])
-    if reverse:
-        fill = fill[:, ::-1]
     new_v = np.zeros((0, 3))
     if reference is not None:
         V = mesh.vertices
@@ -203,8 +199,7 @@ def fill_holes(mesh: PolyMesh, target: np.ndarray, reference=None, reverse: bool
     base = np.pad(mesh.faces[target], ((0, 0), (0, k - mesh.faces.shape[1])), constant_values=-1)
     fill = np.pad(fill, ((0, 0), (0, k - 3)), constant_values=-1)
     return Patch(new_v, np.concatenate([base, fill]), "liepa",
-                 {"filled_loops": len(keep), "fill_faces": int(len(fill)), "new_vertices": int(len(new_v)),
-                  "reversed": reverse})
+                 {"filled_loops": len(keep), "fill_faces": int(len(fill)), "new_vertices": int(len(new_v))})
 
 
 def fill_region(mesh: PolyMesh, target: np.ndarray) -> Patch | None:

@@ -1,0 +1,106 @@
+"""The local-editing benchmark of the paper's main table, on the dev split.
+
+Each dev mesh gets Gaussian vertex noise (sigma 0.004 on its unit box, so its faces differ from
+the clean reference) and 4 random target regions (8 to 48 faces, 30% percolation, 3-ring
+context).  Each method regenerates each region; the paper's metrics (repair/metrics.py) are
+computed against the clean mesh:
+
+- MeshFIM (the shipped weights or --weights), K candidates, the best by the stated score;
+- Liepa: the target removed and its loops filled (no training);
+- no edit: the target itself (the reference for OvR and A-Overflow).
+
+    .venv/bin/python -m bench.infill_bench [--meshes 20] [--regions 4] [--samples 8] [--weights CKPT]
+
+(The paper's other training-free baseline, a local Modified Butterfly subdivision of the
+target, is not implemented yet.)
+"""
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from bench.detection_bench import dev_meshes
+from configs import DataConfig
+from polymesh import PolyMesh, load
+from polymesh.sampling import sample_surface
+from polymesh.transform import Similarity
+from repair.fim.data import context_of, sample_target
+from repair.liepa import fill_region
+from repair.metrics import N_GT, aggregate, score_sample
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--data", default="../shared/data")
+    ap.add_argument("--meshes", type=int, default=20)
+    ap.add_argument("--regions", type=int, default=4)
+    ap.add_argument("--samples", type=int, default=8)
+    ap.add_argument("--weights", default=None)
+    ap.add_argument("--sigma", type=float, default=0.004)
+    ap.add_argument("--no-meshfim", action="store_true")
+    args = ap.parse_args(argv)
+    meshfim = None
+    if not args.no_meshfim:
+        from repair.infill import MeshFIMRepairer
+        meshfim = MeshFIMRepairer(args.weights)
+    dcfg = DataConfig(min_faces=8, max_faces=48)
+    scores = {"MeshFIM": [], "Liepa": [], "no edit": []}
+    secs = {k: 0.0 for k in scores}
+    paths = dev_meshes(Path(args.data), args.meshes)
+    for i, p in enumerate(paths):
+        rng = np.random.default_rng(7000 + i)
+        clean = load(p)
+        lo, hi = clean.vertices.min(0), clean.vertices.max(0)
+        noisy = PolyMesh(clean.vertices + rng.normal(0, args.sigma * float((hi - lo).max()), clean.vertices.shape),
+                         clean.faces)
+        fr = Similarity.unit_sphere(clean.vertices)
+        gt_u, mesh_u = fr.apply_mesh(clean), fr.apply_mesh(noisy)
+        tree = cKDTree(sample_surface(gt_u, N_GT, rng)[0])
+        for j in range(args.regions):
+            target = np.unique(sample_target(mesh_u, rng, dcfg))
+            context = context_of(mesh_u, target, dcfg.w, 10 ** 6)
+            if len(target) < dcfg.min_faces or len(context) == 0:
+                continue
+            seed = 100 * i + j
+            t = time.perf_counter()
+            scores["no edit"].append(score_sample(gt_u, mesh_u, target, context, np.zeros((0, 3)),
+                                                  mesh_u.faces[target], seed=seed, gt_tree=tree))
+            secs["no edit"] += time.perf_counter() - t
+            t = time.perf_counter()
+            lp = fill_region(mesh_u, target)
+            secs["Liepa"] += time.perf_counter() - t
+            scores["Liepa"].append(score_sample(gt_u, mesh_u, target, context,
+                                                np.zeros((0, 3)) if lp is None else lp.vertices,
+                                                np.zeros((0, 3), np.int64) if lp is None else lp.faces,
+                                                seed=seed, gt_tree=tree))
+            if meshfim is not None:
+                t = time.perf_counter()
+                cands = meshfim.candidates(mesh_u, target, gt_u, k=args.samples, seed=seed)
+                secs["MeshFIM"] += time.perf_counter() - t
+                best = cands[0].patch if cands else None
+                scores["MeshFIM"].append(score_sample(gt_u, mesh_u, target, context,
+                                                      np.zeros((0, 3)) if best is None else best.vertices,
+                                                      np.zeros((0, 3), np.int64) if best is None else best.faces,
+                                                      seed=seed, gt_tree=tree))
+        print(f"\r{i + 1}/{len(paths)} meshes", end="", flush=True)
+    print()
+    n = len(scores["no edit"])
+    print(f"{n} regions from {len(paths)} dev meshes (8-48 faces, sigma {args.sigma}, K = {args.samples})\n")
+    cols = ["PMR", "A-VMR", "O-CDIR", "CD-PR", "#F-Inc", "OvR", "A-Overflow"]
+    print("| method | " + " | ".join(cols) + " | s/region |")
+    print("|---|" + "---|" * (len(cols) + 1))
+    for name, sc in scores.items():
+        if not sc:
+            continue
+        row = aggregate(sc)
+        print(f"| {name} | " + " | ".join(f"{row[c]:.2f}" for c in cols) + f" | {secs[name] / len(sc):.2f} |")
+    ne = aggregate(scores["no edit"])
+    print(f"\nno-edit reference: OvR {ne['OvR no-edit']:.2f}, A-Overflow {ne['A-Overflow no-edit']:.2f}")
+
+
+if __name__ == "__main__":
+    main()

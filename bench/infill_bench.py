@@ -61,9 +61,12 @@ def main(argv=None):
         gt_u, mesh_u = fr.apply_mesh(clean), fr.apply_mesh(noisy)
         tree = cKDTree(sample_surface(gt_u, N_GT, rng)[0])
         for j in range(args.regions):
-            target = np.unique(sample_target(mesh_u, rng, dcfg))
-            context = context_of(mesh_u, target, dcfg.w, 10 ** 6)
-            if len(target) < dcfg.min_faces or len(context) == 0:
+            for _ in range(20):       # a region of 8+ faces with a context (small parts give fewer)
+                target = np.unique(sample_target(mesh_u, rng, dcfg))
+                context = context_of(mesh_u, target, dcfg.w, 10 ** 6)
+                if len(target) >= dcfg.min_faces and len(context):
+                    break
+            else:
                 continue
             seed = 100 * i + j
             t = time.perf_counter()

@@ -93,3 +93,19 @@ def synthetic_corpus(tmp_path, n=6):
         v = m.vertices * rng.uniform(0.5, 1.5, 3) + rng.normal(0, 0.01, m.vertices.shape)
         save(PolyMesh(v, m.faces), folder / f"m{i}.obj")
     return folder
+
+
+@pytest.fixture(scope="session")
+def small_ckpt(tmp_path_factory):
+    """A small MeshFIM trained for a few steps on synthetic meshes (enough to run, not to be good)."""
+    import json
+
+    from repair.fim.train import train
+    tmp = tmp_path_factory.mktemp("ck")
+    spec = tmp / "small.json"
+    spec.write_text(json.dumps({"base": "tiny", "model": {"d": 64, "d_tok": 32, "d_enc": 32, "n_head": 2,
+                                                          "n_face_layers": 2, "n_token_layers": 1, "n_queries": 16},
+                                "data": {"n_points": 128, "max_faces": 10},
+                                "train": {"batch": 4, "workers": 0, "eval_every": 0, "ckpt_every": 0}}))
+    train(str(spec), synthetic_corpus(tmp), steps=3, out=tmp / "small.pt", progress=False)
+    return tmp / "small.pt"

@@ -122,20 +122,6 @@ def test_ray_batch_equals_in_process_batch(tmp_path):
     assert not ray_files                                   # nothing of Ray's lands in OUT
 
 
-@pytest.fixture(scope="module")
-def small_ckpt(tmp_path_factory):
-    """A small MeshFIM trained for a few steps on synthetic meshes (enough to run, not to be good)."""
-    from repair.fim.train import train
-    tmp = tmp_path_factory.mktemp("ck")
-    spec = tmp / "small.json"
-    spec.write_text(json.dumps({"base": "tiny", "model": {"d": 64, "d_tok": 32, "d_enc": 32, "n_head": 2,
-                                                          "n_face_layers": 2, "n_token_layers": 1, "n_queries": 16},
-                                "data": {"n_points": 128, "max_faces": 10},
-                                "train": {"batch": 4, "workers": 0, "eval_every": 0, "ckpt_every": 0}}))
-    train(str(spec), synthetic_corpus(tmp), steps=3, out=tmp / "small.pt", progress=False)
-    return tmp / "small.pt"
-
-
 def test_meshfim_repairer_runs_in_the_rounds_and_the_gate_judges_it(small_ckpt):
     from repair.infill import MeshFIMRepairer
     mesh = load(SAMPLES / "meshes" / "rock_flipped.obj")

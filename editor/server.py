@@ -1,0 +1,217 @@
+"""The brush editor's local server: `meshfim edit MESH --ref REF [--port P]`.
+
+It listens on 127.0.0.1 only, refuses clients that are not local, serves the page's static
+files from its own folder only, and answers a small JSON API over one editing session:
+
+    GET  /api/mesh, /api/reference     the meshes (vertices, faces padded with -1)
+    GET  /api/state                    selection, context, undo/redo depth
+    POST /api/stroke    {mode: "2d", face, rings} | {mode: "3d", center, radius}, erase?, eye?
+    POST /api/context   {width}
+    POST /api/clear
+    POST /api/regenerate {samples?, seed?}   MeshFIM on the selection (the `infill` function)
+    POST /api/accept | /api/reject | /api/undo | /api/redo
+    POST /api/save      {overwrite?}   next to the input (<stem>.edited<ext>), never over it
+                                       unless overwrite is true
+
+Malformed or oversized requests get a 400 / 413 with a one-line JSON error.
+"""
+from __future__ import annotations
+
+import json
+import threading
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+
+import numpy as np
+
+from polymesh import PolyMesh, load, save
+
+from . import selection as sel
+
+STATIC = Path(__file__).resolve().parent / "static"
+MAX_BODY = 1 << 20          # 1 MiB: a stroke is a few numbers
+LOCAL = {"127.0.0.1", "::1", "::ffff:127.0.0.1"}
+
+
+class BadRequest(ValueError):
+    pass
+
+
+def _mesh_json(m: PolyMesh) -> dict:
+    return {"vertices": m.vertices.tolist(), "faces": m.faces.tolist()}
+
+
+class Session:
+    """One editing session: the mesh as edited so far, the selection, a pending patch, undo."""
+
+    def __init__(self, mesh_path: Path, ref_path: Path, weights: str | None = None):
+        self.path = Path(mesh_path).resolve()
+        self.mesh = load(self.path).validate()
+        self.ref = load(ref_path).validate()
+        self.weights = weights
+        self.selection = np.zeros(0, np.int64)
+        self.width = 3
+        self.pending: PolyMesh | None = None
+        self.undo: list[PolyMesh] = []
+        self.redo: list[PolyMesh] = []
+        self.lock = threading.Lock()
+        self._repairer = None
+
+    def state(self) -> dict:
+        return {"selection": self.selection.tolist(),
+                "context": sel.context_ring(self.mesh, self.selection, self.width).tolist() if len(self.selection) else [],
+                "width": self.width, "pending": self.pending is not None,
+                "undo": len(self.undo), "redo": len(self.redo), "faces": self.mesh.n_faces}
+
+    def stroke(self, req: dict) -> dict:
+        mode = req.get("mode")
+        if mode == "2d":
+            face, rings = _int(req, "face"), _int(req, "rings", 0)
+            if not 0 <= face < self.mesh.n_faces:
+                raise BadRequest(f"face {face} does not exist (the mesh has {self.mesh.n_faces})")
+            faces = sel.brush_2d(self.mesh, face, rings)
+        elif mode == "3d":
+            center = req.get("center")
+            if not (isinstance(center, list) and len(center) == 3 and all(isinstance(x, (int, float)) for x in center)):
+                raise BadRequest("center must be [x, y, z]")
+            faces = sel.brush_3d(self.mesh, center, float(req.get("radius", 0)))
+        else:
+            raise BadRequest('mode must be "2d" or "3d"')
+        if req.get("eye") is not None:
+            faces = sel.facing_camera(self.mesh, faces, req["eye"])
+        self.selection, status = sel.commit_stroke(self.mesh, self.selection, faces, bool(req.get("erase")))
+        return {"status": status, "stroke": faces.tolist(), **self.state()}
+
+    def regenerate(self, req: dict) -> dict:
+        if len(self.selection) == 0:
+            raise BadRequest("nothing selected")
+        from repair.infill import MeshFIMRepairer, infill
+        if self._repairer is None:
+            self._repairer = MeshFIMRepairer(self.weights)
+        out, best = infill(self.mesh, self.selection, self.ref, self._repairer,
+                           k=_int(req, "samples", 4), seed=_int(req, "seed", 0))
+        self.pending = out
+        n_keep = self.mesh.n_faces - len(self.selection)
+        return {"patch": {"vertices": out.vertices[self.mesh.n_vertices:].tolist(),
+                          "faces": out.faces[n_keep:].tolist(), "first_new_vertex": self.mesh.n_vertices},
+                "matched": best.matched, "boundary": best.boundary, "overflow": best.overflow,
+                "chamfer": best.chamfer}
+
+    def accept(self) -> dict:
+        if self.pending is None:
+            raise BadRequest("no patch to accept: regenerate first")
+        self.undo.append(self.mesh)
+        self.redo.clear()
+        self.mesh, self.pending = self.pending, None
+        self.selection = np.zeros(0, np.int64)
+        return self.state()
+
+    def step(self, back: bool) -> dict:
+        src, dst = (self.undo, self.redo) if back else (self.redo, self.undo)
+        if not src:
+            raise BadRequest("nothing to " + ("undo" if back else "redo"))
+        dst.append(self.mesh)
+        self.mesh = src.pop()
+        self.pending, self.selection = None, np.zeros(0, np.int64)
+        return self.state()
+
+    def save(self, req: dict) -> dict:
+        target = self.path if req.get("overwrite") is True else self.path.with_name(
+            self.path.stem + ".edited" + self.path.suffix)
+        save(self.mesh, target)
+        return {"saved": str(target)}
+
+
+def _int(req: dict, key: str, default=None) -> int:
+    v = req.get(key, default)
+    if not isinstance(v, int) or isinstance(v, bool):
+        raise BadRequest(f"{key} must be an integer")
+    return v
+
+
+def make_handler(session: Session):
+    class Handler(BaseHTTPRequestHandler):
+        server_version = "meshfim-edit"
+
+        def log_message(self, *args):      # quiet
+            pass
+
+        def _send(self, code: int, body: bytes, ctype: str = "application/json"):
+            self.send_response(code)
+            self.send_header("Content-Type", ctype)
+            self.send_header("Content-Length", str(len(body)))
+            self.send_header("Cache-Control", "no-store")
+            self.end_headers()
+            self.wfile.write(body)
+
+        def _json(self, code: int, obj):
+            self._send(code, json.dumps(obj).encode())
+
+        def _local(self) -> bool:
+            if self.client_address[0] not in LOCAL:
+                self._json(403, {"error": "only local clients may use this editor"})
+                return False
+            return True
+
+        def do_GET(self):
+            if not self._local():
+                return
+            path = self.path.split("?", 1)[0]
+            if path == "/api/mesh":
+                return self._json(200, _mesh_json(session.mesh))
+            if path == "/api/reference":
+                return self._json(200, _mesh_json(session.ref))
+            if path == "/api/state":
+                return self._json(200, session.state())
+            if path == "/":
+                path = "/static/index.html"
+            if path.startswith("/static/"):
+                f = (STATIC / path[len("/static/"):]).resolve()
+                if STATIC in f.parents and f.is_file():
+                    ctype = {".html": "text/html", ".js": "text/javascript", ".css": "text/css"}.get(
+                        f.suffix, "application/octet-stream")
+                    return self._send(200, f.read_bytes(), ctype)
+            return self._json(404, {"error": f"no such resource: {path}"})
+
+        def do_POST(self):
+            if not self._local():
+                return
+            try:
+                n = int(self.headers.get("Content-Length") or 0)
+            except ValueError:
+                return self._json(400, {"error": "bad Content-Length"})
+            if n > MAX_BODY:
+                return self._json(413, {"error": f"request too large ({n} bytes > {MAX_BODY})"})
+            raw = self.rfile.read(n) if n else b"{}"
+            try:
+                req = json.loads(raw or b"{}")
+                if not isinstance(req, dict):
+                    raise ValueError
+            except ValueError:
+                return self._json(400, {"error": "the body must be a JSON object"})
+            routes = {"/api/stroke": lambda: session.stroke(req),
+                      "/api/context": lambda: (setattr(session, "width", _int(req, "width")), session.state())[1],
+                      "/api/clear": lambda: (setattr(session, "selection", np.zeros(0, np.int64)), session.state())[1],
+                      "/api/regenerate": lambda: session.regenerate(req),
+                      "/api/accept": session.accept,
+                      "/api/reject": lambda: (setattr(session, "pending", None), session.state())[1],
+                      "/api/undo": lambda: session.step(True),
+                      "/api/redo": lambda: session.step(False),
+                      "/api/save": lambda: session.save(req)}
+            fn = routes.get(self.path)
+            if fn is None:
+                return self._json(404, {"error": f"no such endpoint: {self.path}"})
+            try:
+                with session.lock:
+                    return self._json(200, fn())
+            except BadRequest as exc:
+                return self._json(400, {"error": str(exc)})
+            except Exception as exc:   # one bad request must not stop the editor
+                return self._json(500, {"error": f"{type(exc).__name__}: {exc}"})
+
+    return Handler
+
+
+def serve(session: Session, port: int = 0) -> ThreadingHTTPServer:
+    """A server on 127.0.0.1 (a free port when 0); call serve_forever() on it."""
+    return ThreadingHTTPServer(("127.0.0.1", port), make_handler(session))

@@ -1,0 +1,115 @@
+"""The brush editor's selection rules and local server (editor/)."""
+from __future__ import annotations
+
+import json
+import shutil
+import threading
+import urllib.error
+import urllib.request
+
+import numpy as np
+import pytest
+
+from editor import selection as sel
+from editor.server import MAX_BODY, Session, serve
+from polymesh import load
+from polymesh.graph import bfs_rings, grow, is_connected
+
+from conftest import SAMPLES, cube_sphere
+
+
+def test_2d_and_3d_brushes():
+    m = cube_sphere(6)
+    assert np.array_equal(sel.brush_2d(m, 10, 2), grow(m, [10], 2))
+    c = m.face_centroids()
+    got = sel.brush_3d(m, c[10], 0.3)
+    assert set(got.tolist()) == {i for i in range(m.n_faces) if np.linalg.norm(c[i] - c[10]) <= 0.3}
+    # the back-face test keeps only faces facing a camera on the +x axis
+    vis = sel.facing_camera(m, np.arange(m.n_faces), [5.0, 0, 0])
+    assert len(vis) and (m.face_normals()[vis] @ np.array([1.0, 0, 0]) > -0.6).all()
+    assert len(vis) < m.n_faces
+
+
+def test_connectivity_rules():
+    m = cube_sphere(6)
+    s, st = sel.commit_stroke(m, [], grow(m, [10], 1))
+    assert st == "added" and is_connected(m, s)
+    far = grow(m, [m.n_faces - 1], 0)
+    s2, st2 = sel.commit_stroke(m, s, far)
+    assert st2 == "orphan" and np.array_equal(s2, s)                  # refused, unchanged
+    ring = np.setdiff1d(grow(m, s, 1), s)
+    near = np.intersect1d(grow(m, [ring[0]], 1), ring)          # a connected stroke on the ring
+    assert is_connected(m, near)
+    s3, st3 = sel.commit_stroke(m, s, near)
+    assert st3 == "added" and set(near.tolist()) <= set(s3.tolist())
+    # a two-piece stroke keeps its largest piece; erasing keeps the target one connected patch
+    two = np.concatenate([grow(m, [100], 1), [m.n_faces - 1]])
+    s4, _ = sel.commit_stroke(m, [], two)
+    assert m.n_faces - 1 not in s4 and is_connected(m, s4)
+    s5, st5 = sel.commit_stroke(m, s3, s3[:2], erase=True)
+    assert st5 == "erased" and (len(s5) == 0 or is_connected(m, s5)) and not np.isin(s3[:2], s5).any()
+
+
+@pytest.mark.parametrize("width", [1, 3])
+def test_context_ring(width):
+    m = cube_sphere(6)
+    t = grow(m, [10], 1)
+    assert np.array_equal(sel.context_ring(m, t, width), np.sort(np.concatenate(bfs_rings(m, t, width)[1:])))
+
+
+@pytest.fixture
+def server(tmp_path, small_ckpt):
+    shutil.copy(SAMPLES / "meshes" / "well_clean.obj", tmp_path / "well.obj")
+    session = Session(tmp_path / "well.obj", SAMPLES / "refs" / "well_clean.ply", weights=str(small_ckpt))
+    srv = serve(session)
+    th = threading.Thread(target=srv.serve_forever, daemon=True)
+    th.start()
+    yield f"http://127.0.0.1:{srv.server_address[1]}", session, tmp_path
+    srv.shutdown()
+
+
+def call(base, path, body=None, raw=None):
+    data = raw if raw is not None else (None if body is None else json.dumps(body).encode())
+    req = urllib.request.Request(base + path, data=data, method="POST" if data is not None else "GET")
+    try:
+        with urllib.request.urlopen(req, timeout=60) as r:
+            return r.status, json.loads(r.read())
+    except urllib.error.HTTPError as e:
+        return e.code, json.loads(e.read())
+
+
+def test_server_selection_matches_its_own_bfs_and_refuses_bad_requests(server):
+    base, session, _ = server
+    st, mesh = call(base, "/api/mesh")
+    assert st == 200 and len(mesh["faces"]) == session.mesh.n_faces
+    st, r = call(base, "/api/stroke", {"mode": "2d", "face": 5, "rings": 2})
+    assert st == 200 and r["status"] == "added" and r["selection"] == grow(session.mesh, [5], 2).tolist()
+    st, r = call(base, "/api/context", {"width": 1})
+    assert r["context"] == sel.context_ring(session.mesh, grow(session.mesh, [5], 2), 1).tolist()
+    assert call(base, "/api/stroke", {"mode": "2d", "face": 10 ** 6, "rings": 1})[0] == 400
+    assert call(base, "/api/stroke", {"mode": "4d"})[0] == 400
+    assert call(base, "/api/stroke", raw=b"{not json")[0] == 400
+    assert call(base, "/api/stroke", raw=b"x" * (MAX_BODY + 1))[0] == 413
+    assert call(base, "/static/../server.py")[0] == 404
+    assert call(base, "/static/%2e%2e/server.py")[0] == 404
+    assert call(base, "/api/nothing", {})[0] == 404
+
+
+def test_regenerate_accept_undo_save(server):
+    base, session, folder = server
+    before = load(folder / "well.obj")
+    call(base, "/api/stroke", {"mode": "2d", "face": 20, "rings": 1})
+    target = np.array(call(base, "/api/state")[1]["selection"])
+    st, r = call(base, "/api/regenerate", {"samples": 2})
+    assert st == 200, r
+    assert r["boundary"] > 0 and 0 <= r["matched"] <= r["boundary"]
+    assert call(base, "/api/accept", {})[1]["undo"] == 1
+    st, r = call(base, "/api/save", {})
+    saved = load(r["saved"])
+    assert r["saved"].endswith("well.edited.obj")
+    keep = np.setdiff1d(np.arange(before.n_faces), target)
+    k = before.faces.shape[1]
+    assert np.array_equal(saved.faces[:len(keep), :k], before.faces[keep])          # outside unchanged
+    assert np.array_equal(saved.vertices[:before.n_vertices], before.vertices)
+    assert (folder / "well.obj").read_bytes() == (SAMPLES / "meshes" / "well_clean.obj").read_bytes()
+    assert call(base, "/api/undo", {})[1]["redo"] == 1 and session.mesh.n_faces == before.n_faces

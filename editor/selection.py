@@ -16,8 +16,9 @@ from polymesh import PolyMesh
 from polymesh.graph import bfs_rings, connected_components, grow, neighbors
 
 
-def brush_2d(mesh: PolyMesh, face: int, rings: int) -> np.ndarray:
-    return grow(mesh, [int(face)], int(rings))
+def brush_2d(mesh: PolyMesh, faces, rings: int) -> np.ndarray:
+    """The faces within `rings` BFS rings of the hit face (or of each of the hit faces)."""
+    return grow(mesh, np.atleast_1d(np.asarray(faces, dtype=np.int64)), int(rings))
 
 
 def brush_3d(mesh: PolyMesh, center, radius: float) -> np.ndarray:

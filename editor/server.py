@@ -29,6 +29,7 @@ from polymesh import PolyMesh, load, save
 from . import selection as sel
 
 STATIC = Path(__file__).resolve().parent / "static"
+THREE = Path(__file__).resolve().parents[1] / "node_modules" / "three"   # `npm install` at the root
 MAX_BODY = 1 << 20          # 1 MiB: a stroke is a few numbers
 LOCAL = {"127.0.0.1", "::1", "::ffff:127.0.0.1"}
 
@@ -65,16 +66,26 @@ class Session:
 
     def stroke(self, req: dict) -> dict:
         mode = req.get("mode")
-        if mode == "2d":
-            face, rings = _int(req, "face"), _int(req, "rings", 0)
-            if not 0 <= face < self.mesh.n_faces:
-                raise BadRequest(f"face {face} does not exist (the mesh has {self.mesh.n_faces})")
-            faces = sel.brush_2d(self.mesh, face, rings)
+        if mode == "2d":   # one face or the faces a drag passed over, each grown by `rings`
+            hits = req.get("faces", [req.get("face")])
+            rings = _int(req, "rings", 0)
+            if not (isinstance(hits, list) and hits and len(hits) <= 10000
+                    and all(isinstance(f, int) and not isinstance(f, bool) for f in hits)):
+                raise BadRequest("face (or faces) must be integer face ids")
+            bad = [f for f in hits if not 0 <= f < self.mesh.n_faces]
+            if bad:
+                raise BadRequest(f"face {bad[0]} does not exist (the mesh has {self.mesh.n_faces})")
+            faces = sel.brush_2d(self.mesh, hits, rings)
         elif mode == "3d":
-            center = req.get("center")
-            if not (isinstance(center, list) and len(center) == 3 and all(isinstance(x, (int, float)) for x in center)):
-                raise BadRequest("center must be [x, y, z]")
-            faces = sel.brush_3d(self.mesh, center, float(req.get("radius", 0)))
+            centers = req.get("centers", [req.get("center")])
+            if not (isinstance(centers, list) and centers and len(centers) <= 10000 and all(
+                    isinstance(c, list) and len(c) == 3 and all(isinstance(x, (int, float)) for x in c)
+                    for c in centers)):
+                raise BadRequest("center (or centers) must be [x, y, z]")
+            radius = req.get("radius", 0)
+            if not isinstance(radius, (int, float)) or radius < 0:
+                raise BadRequest("radius must be a number >= 0")
+            faces = np.unique(np.concatenate([sel.brush_3d(self.mesh, c, float(radius)) for c in centers]))
         else:
             raise BadRequest('mode must be "2d" or "3d"')
         if req.get("eye") is not None:
@@ -165,9 +176,11 @@ def make_handler(session: Session):
                 return self._json(200, session.state())
             if path == "/":
                 path = "/static/index.html"
-            if path.startswith("/static/"):
-                f = (STATIC / path[len("/static/"):]).resolve()
-                if STATIC in f.parents and f.is_file():
+            for prefix, root in (("/static/", STATIC), ("/vendor/three/", THREE)):
+                if not path.startswith(prefix):
+                    continue
+                f = (root / path[len(prefix):]).resolve()
+                if root.resolve() in f.parents and f.is_file():
                     ctype = {".html": "text/html", ".js": "text/javascript", ".css": "text/css"}.get(
                         f.suffix, "application/octet-stream")
                     return self._send(200, f.read_bytes(), ctype)

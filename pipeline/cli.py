@@ -166,6 +166,27 @@ def cmd_infill(args) -> int:
     return 0
 
 
+def cmd_edit(args) -> int:
+    from editor.server import THREE, Session, serve
+    from polymesh import MeshError
+
+    if not (THREE / "build" / "three.module.js").is_file():
+        print("meshfim edit: three.js is not installed: run `npm install` in the project root", file=sys.stderr)
+        return 2
+    try:
+        session = Session(Path(args.mesh), Path(args.ref), weights=args.weights)
+        srv = serve(session, args.port)
+    except (OSError, MeshError) as exc:
+        print(f"meshfim edit: {exc}", file=sys.stderr)
+        return 2
+    print(f"meshfim edit: http://127.0.0.1:{srv.server_address[1]}/  (Ctrl+C to stop)", file=sys.stderr, flush=True)
+    try:
+        srv.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="meshfim", description="Local low-poly mesh repair with MeshFIM.")
     sub = p.add_subparsers(dest="command", required=True)
@@ -206,6 +227,13 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--seed", type=int, default=0)
     i.add_argument("--weights", help="checkpoint (default: the shipped one)")
     i.set_defaults(func=cmd_infill)
+
+    e = sub.add_parser("edit", help="the brush editor in the browser (a local server on 127.0.0.1)")
+    e.add_argument("mesh")
+    e.add_argument("--ref", required=True, help="the reference (dense) mesh")
+    e.add_argument("--port", type=int, default=0, help="port (default: a free one)")
+    e.add_argument("--weights", help="MeshFIM checkpoint (default: the shipped one)")
+    e.set_defaults(func=cmd_edit)
 
     t = sub.add_parser("train", help="train MeshFIM on a folder of meshes or a manifest CSV")
     t.add_argument("--model", default="tiny", help="preset (tiny, paper) or a JSON config file")

@@ -113,3 +113,16 @@ def test_regenerate_accept_undo_save(server):
     assert np.array_equal(saved.vertices[:before.n_vertices], before.vertices)
     assert (folder / "well.obj").read_bytes() == (SAMPLES / "meshes" / "well_clean.obj").read_bytes()
     assert call(base, "/api/undo", {})[1]["redo"] == 1 and session.mesh.n_faces == before.n_faces
+
+
+def test_non_local_clients_are_refused(tmp_path):
+    from editor.server import make_handler
+    shutil.copy(SAMPLES / "meshes" / "well_clean.obj", tmp_path / "well.obj")
+    Handler = make_handler(Session(tmp_path / "well.obj", SAMPLES / "refs" / "well_clean.ply"))
+    sent = []
+    for addr, ok in (("10.1.2.3", False), ("192.168.0.7", False), ("127.0.0.1", True), ("::1", True)):
+        h = Handler.__new__(Handler)          # the request plumbing is not needed for the check
+        h.client_address = (addr, 50000)
+        h._json = lambda code, obj: sent.append((code, obj))
+        assert h._local() is ok
+    assert [c for c, _ in sent] == [403, 403] and "local" in sent[0][1]["error"]

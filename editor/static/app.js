@@ -69,7 +69,7 @@ function makeView(container, geometry) {
 
 // --- the page ----------------------------------------------------------------------------
 const state = { mesh: null, selection: [], context: [], hover: new Set(), stroke: [], strokeFaces: new Set(),
-                painting: false, erase: false, patch: null, lastStroke: null, busy: false };
+                painting: false, erase: false, patch: null, lastStroke: null, busy: false, moveMs: [], frames: 0 };
 let left, right, camera, L, adj;
 
 async function loadMesh() {
@@ -190,6 +190,7 @@ async function main() {
       d.position.copy(camera.position);
       v.renderer.render(v.scene, camera);
     }
+    state.frames++;
     requestAnimationFrame(frame);
   };
   frame();
@@ -203,6 +204,7 @@ async function main() {
     if (h) { state.stroke.push(h); footprint(h).forEach((f) => state.strokeFaces.add(f)); recolor(); }
   });
   canvas.addEventListener('pointermove', (e) => {
+    const t0 = performance.now();
     const h = pickAt(e.clientX, e.clientY);
     if (state.painting && h) {
       const last = state.stroke[state.stroke.length - 1];
@@ -211,6 +213,8 @@ async function main() {
     }
     state.hover = !state.painting && h ? footprint(h) : new Set();
     recolor();
+    state.moveMs.push(performance.now() - t0);      // brush feedback cost (bench/editor_bench.mjs)
+    if (state.moveMs.length > 200) state.moveMs.shift();
   });
   window.addEventListener('pointerup', async (e) => {
     if (e.button !== 0 || !state.painting) return;

@@ -7,12 +7,10 @@ computed against the clean mesh:
 
 - MeshFIM (the shipped weights or --weights), K candidates, the best by the stated score;
 - Liepa: the target removed and its loops filled (no training);
+- Modified Butterfly: one level of global subdivision, the target's children kept (no training);
 - no edit: the target itself (the reference for OvR and A-Overflow).
 
     .venv/bin/python -m bench.infill_bench [--meshes 20] [--regions 4] [--samples 8] [--weights CKPT]
-
-(The paper's other training-free baseline, a local Modified Butterfly subdivision of the
-target, is not implemented yet.)
 """
 from __future__ import annotations
 
@@ -29,6 +27,7 @@ from polymesh import PolyMesh, load
 from polymesh.sampling import sample_surface
 from polymesh.transform import Similarity
 from repair.fim.data import context_of, sample_target
+from repair.butterfly import butterfly_patch
 from repair.liepa import fill_region
 from repair.metrics import N_GT, aggregate, score_sample
 
@@ -48,7 +47,7 @@ def main(argv=None):
         from repair.infill import MeshFIMRepairer
         meshfim = MeshFIMRepairer(args.weights)
     dcfg = DataConfig(min_faces=8, max_faces=48)
-    scores = {"MeshFIM": [], "Liepa": [], "no edit": []}
+    scores = {"MeshFIM": [], "Liepa": [], "Butterfly": [], "no edit": []}
     secs = {k: 0.0 for k in scores}
     paths = dev_meshes(Path(args.data), args.meshes)
     for i, p in enumerate(paths):
@@ -80,6 +79,11 @@ def main(argv=None):
                                                 np.zeros((0, 3)) if lp is None else lp.vertices,
                                                 np.zeros((0, 3), np.int64) if lp is None else lp.faces,
                                                 seed=seed, gt_tree=tree))
+            t = time.perf_counter()
+            bf = butterfly_patch(mesh_u, target)
+            secs["Butterfly"] += time.perf_counter() - t
+            scores["Butterfly"].append(score_sample(gt_u, mesh_u, target, context, bf.vertices, bf.faces,
+                                                    seed=seed, gt_tree=tree))
             if meshfim is not None:
                 t = time.perf_counter()
                 cands = meshfim.candidates(mesh_u, target, gt_u, k=args.samples, seed=seed)

@@ -156,7 +156,11 @@ def _ray_start(workers: int, address: str | None):
 
     scratch = None
     if address:
-        ray.init(address=address, log_to_driver=False)
+        try:
+            ray.init(address=address, log_to_driver=False)
+        except Exception as exc:   # auth, network: one line, not a traceback
+            first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise ValueError(f"cannot join the Ray cluster at {address}: {first}") from None
     else:
         scratch = tempfile.mkdtemp(prefix="meshfim-ray-")
         token = Path(scratch) / "auth_token"

@@ -18,7 +18,7 @@ from pipeline.rounds import repair_mesh
 from polymesh import load
 from configs import RoundsConfig
 
-from conftest import ROOT, SAMPLES, synthetic_corpus
+from conftest import ROOT, SAMPLES
 
 FAST = ["--repairers", "flip,liepa", "--quiet"]
 

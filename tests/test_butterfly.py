@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from polymesh import PolyMesh
 from polymesh.graph import grow
 from polymesh.triangulate import triangulate
 from repair.butterfly import _weights, butterfly_patch, subdivide

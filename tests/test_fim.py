@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from configs import DataConfig, ModelConfig, TokenizerConfig, TrainConfig
+from configs import DataConfig, ModelConfig, TokenizerConfig
 from polymesh import PolyMesh, save
 from polymesh.graph import bfs_rings, is_connected, region_boundary_vertices
 from repair.fim.data import (bfs_region, build_example, collate, context_of, percolation_region,

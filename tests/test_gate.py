@@ -5,7 +5,6 @@ import numpy as np
 import pytest
 
 from configs import GateConfig
-from polymesh import PolyMesh
 from polymesh.graph import bfs_rings, boundary_edges, grow
 from repair.flip import flip_back
 from repair.gate import Patch, ReferenceNormals, apply, check

@@ -65,17 +65,3 @@ def distance_to_triangles(points: np.ndarray, vertices: np.ndarray, tris: np.nda
     for sl, cp in _closest_in_chunks(points, tv, chunk):
         out[sl] = np.linalg.norm(cp - points[sl, None], axis=2).min(1)
     return out
-
-
-def closest_points_on_mesh(points: np.ndarray, vertices: np.ndarray, tris: np.ndarray,
-                           chunk: int = 2_000_000) -> np.ndarray:
-    """The closest surface point of the triangles to each point (exact, brute force in chunks;
-    meant for few points)."""
-    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    out = points.copy()
-    if len(points) == 0 or len(tris) == 0:
-        return out
-    for sl, cp in _closest_in_chunks(points, vertices[tris], chunk):
-        d = np.linalg.norm(cp - points[sl, None], axis=2)
-        out[sl] = cp[np.arange(len(cp)), d.argmin(1)]
-    return out

@@ -20,7 +20,7 @@ from polymesh.proximity import distance_to_triangles
 from polymesh.sampling import sample_surface
 from polymesh.triangulate import triangulate
 
-from .gate import Patch
+from .gate import Patch, overflow_ratio
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "meshfim-tiny.pt"
 
@@ -85,7 +85,6 @@ class MeshFIMRepairer:
         rest[target] = False
         rest[ctx] = False
         K = PolyMesh(mesh.vertices, mesh.faces[rest])
-        k_tris, _ = triangulate(K)
         r_tris, _ = triangulate(reference)
         out = []
         for i, r in enumerate(runs):
@@ -97,8 +96,7 @@ class MeshFIMRepairer:
             pts, _ = sample_surface(pm, 500, np.random.default_rng(seed))
             if len(pts) == 0:
                 continue
-            ovf = float((distance_to_triangles(pts, K.vertices, k_tris, max_dist=gate_cfg.eps_ovf)
-                         <= gate_cfg.eps_ovf).mean()) if len(k_tris) else 0.0
+            ovf = overflow_ratio(pts, K, gate_cfg.eps_ovf)
             ch = float(distance_to_triangles(pts[:200], reference.vertices, r_tris).mean())
             out.append(Scored(p, int(np.isin(bd, faces).sum()), len(bd), ovf, ch))
         out.sort(key=Scored.key)

@@ -20,9 +20,8 @@ from scipy.spatial import cKDTree
 
 from polymesh import PolyMesh
 from polymesh.graph import region_boundary_vertices
-from polymesh.proximity import distance_to_triangles
 from polymesh.sampling import sample_surface
-from polymesh.triangulate import triangulate
+from .gate import overflow_ratio
 
 TAU = 1e-6
 N_GT, N_PATCH = 100_000, 20_000
@@ -55,13 +54,6 @@ def one_way_chamfer(points: np.ndarray, gt_tree: cKDTree) -> float:
     return float(gt_tree.query(points)[0].mean())
 
 
-def overflow_of(points: np.ndarray, residual: PolyMesh, eps: float = EPS_OVF) -> float:
-    if len(points) == 0 or residual.n_faces == 0:
-        return 0.0
-    tris, _ = triangulate(residual)
-    return float((distance_to_triangles(points, residual.vertices, tris, max_dist=eps) <= eps).mean())
-
-
 def score_sample(gt: PolyMesh, mesh: PolyMesh, target, context, new_vertices: np.ndarray,
                  patch_faces: np.ndarray, seed: int = 0, gt_tree: cKDTree | None = None,
                  n_gt: int = N_GT, n_patch: int = N_PATCH, tau: float = TAU, eps_ovf: float = EPS_OVF) -> SampleScore:
@@ -91,8 +83,8 @@ def score_sample(gt: PolyMesh, mesh: PolyMesh, target, context, new_vertices: np
     rest[context] = False
     residual = PolyMesh(mesh.vertices, mesh.faces[rest])
     return SampleScore(matched, int(len(bd)), one_way_chamfer(t_pts, gt_tree), one_way_chamfer(p_pts, gt_tree),
-                       int(len(target)), int(len(pf)), overflow_of(p_pts, residual, eps_ovf),
-                       overflow_of(t_pts, residual, eps_ovf))
+                       int(len(target)), int(len(pf)), overflow_ratio(p_pts, residual, eps_ovf),
+                       overflow_ratio(t_pts, residual, eps_ovf))
 
 
 def aggregate(scores: list[SampleScore], theta_ovf: float = THETA_OVF) -> dict:

@@ -31,6 +31,7 @@ from . import selection as sel
 STATIC = Path(__file__).resolve().parent / "static"
 THREE = Path(__file__).resolve().parents[1] / "node_modules" / "three"   # `npm install` at the root
 MAX_BODY = 1 << 20          # 1 MiB: a stroke is a few numbers
+DRAIN_LIMIT = 16 * MAX_BODY # oversized bodies up to this are read and dropped before the 413
 LOCAL = {"127.0.0.1", "::1", "::ffff:127.0.0.1"}
 
 
@@ -194,6 +195,17 @@ def make_handler(session: Session):
             except ValueError:
                 return self._json(400, {"error": "bad Content-Length"})
             if n > MAX_BODY:
+                # Read (and drop) a moderately oversized body before answering: closing
+                # with unread bytes makes the kernel reset the connection, and the client
+                # would see a broken pipe instead of the 413.
+                if n <= DRAIN_LIMIT:
+                    left = n
+                    while left > 0:
+                        chunk = self.rfile.read(min(left, 1 << 16))
+                        if not chunk:
+                            break
+                        left -= len(chunk)
+                self.close_connection = True
                 return self._json(413, {"error": f"request too large ({n} bytes > {MAX_BODY})"})
             raw = self.rfile.read(n) if n else b"{}"
             try:

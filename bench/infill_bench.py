@@ -11,6 +11,11 @@ computed against the clean mesh:
 - no edit: the target itself (the reference for OvR and A-Overflow).
 
     .venv/bin/python -m bench.infill_bench [--meshes 20] [--regions 4] [--samples 8] [--weights CKPT]
+                                           [--ablate]
+
+--ablate adds MeshFIM rows that each change one decoding choice of the default (K = 1; no
+done signal; block order off, so decoding can loop), with three diagnostics per row: regions
+whose patch ended by [eos], patches that repeat a face, and faces per patch.
 """
 from __future__ import annotations
 
@@ -32,6 +37,12 @@ from repair.liepa import fill_region
 from repair.metrics import N_GT, aggregate, score_sample
 
 
+def repeats_a_face(faces: np.ndarray) -> bool:
+    """Two faces of the patch on the same vertex set (the loop of a decoder that repeats itself)."""
+    keys = {tuple(sorted(int(x) for x in f if x >= 0)) for f in np.asarray(faces)}
+    return len(keys) < len(faces)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default="../shared/data")
@@ -41,13 +52,21 @@ def main(argv=None):
     ap.add_argument("--weights", default=None)
     ap.add_argument("--sigma", type=float, default=0.004)
     ap.add_argument("--no-meshfim", action="store_true")
+    ap.add_argument("--ablate", action="store_true", help="MeshFIM rows changing one decoding choice each")
     args = ap.parse_args(argv)
-    meshfim = None
+    variants = {}          # row name -> (repairer, K)
     if not args.no_meshfim:
         from repair.infill import MeshFIMRepairer
-        meshfim = MeshFIMRepairer(args.weights)
+        base = MeshFIMRepairer(args.weights)
+        variants["MeshFIM"] = (base, args.samples)
+        if args.ablate:
+            variants["MeshFIM, K = 1"] = (base, 1)
+            variants["MeshFIM, no done signal"] = (base.with_sampling(cover_boundary=False), args.samples)
+            variants["MeshFIM, block order off (can loop)"] = (base.with_sampling(strict_order=False),
+                                                                args.samples)
     dcfg = DataConfig(min_faces=8, max_faces=48)
-    scores = {"MeshFIM": [], "Liepa": [], "Butterfly": [], "no edit": []}
+    scores = {**{k: [] for k in variants}, "Liepa": [], "Butterfly": [], "no edit": []}
+    diag = {k: {"ended": 0, "repeat": 0, "faces": 0} for k in variants}
     secs = {k: 0.0 for k in scores}
     paths = dev_meshes(Path(args.data), args.meshes)
     for i, p in enumerate(paths):
@@ -84,15 +103,20 @@ def main(argv=None):
             secs["Butterfly"] += time.perf_counter() - t
             scores["Butterfly"].append(score_sample(gt_u, mesh_u, target, context, bf.vertices, bf.faces,
                                                     seed=seed, gt_tree=tree))
-            if meshfim is not None:
+            for name, (rep, k) in variants.items():
                 t = time.perf_counter()
-                cands = meshfim.candidates(mesh_u, target, gt_u, k=args.samples, seed=seed)
-                secs["MeshFIM"] += time.perf_counter() - t
+                cands = rep.candidates(mesh_u, target, gt_u, k=k, seed=seed)
+                secs[name] += time.perf_counter() - t
                 best = cands[0].patch if cands else None
-                scores["MeshFIM"].append(score_sample(gt_u, mesh_u, target, context,
-                                                      np.zeros((0, 3)) if best is None else best.vertices,
-                                                      np.zeros((0, 3), np.int64) if best is None else best.faces,
-                                                      seed=seed, gt_tree=tree))
+                if best is not None:
+                    d = diag[name]
+                    d["ended"] += bool(best.info["ended"])
+                    d["repeat"] += repeats_a_face(best.faces)
+                    d["faces"] += len(best.faces)
+                scores[name].append(score_sample(gt_u, mesh_u, target, context,
+                                                 np.zeros((0, 3)) if best is None else best.vertices,
+                                                 np.zeros((0, 3), np.int64) if best is None else best.faces,
+                                                 seed=seed, gt_tree=tree))
         print(f"\r{i + 1}/{len(paths)} meshes", end="", flush=True)
     print()
     n = len(scores["no edit"])
@@ -105,6 +129,12 @@ def main(argv=None):
             continue
         row = aggregate(sc)
         print(f"| {name} | " + " | ".join(f"{row[c]:.2f}" for c in cols) + f" | {secs[name] / len(sc):.2f} |")
+    if variants:
+        print("\n| MeshFIM decoding | ended by [eos] % | repeats a face % | faces per patch |")
+        print("|---|---|---|---|")
+        for name, d in diag.items():
+            m = max(1, len(scores[name]))
+            print(f"| {name} | {100 * d['ended'] / m:.1f} | {100 * d['repeat'] / m:.1f} | {d['faces'] / m:.1f} |")
     ne = aggregate(scores["no edit"])
     print(f"\nno-edit reference: OvR {ne['OvR no-edit']:.2f}, A-Overflow {ne['A-Overflow no-edit']:.2f}")
 

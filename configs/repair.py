@@ -34,3 +34,14 @@ class RoundsConfig(Overridable):
     K: int = 8                    # MeshFIM candidates per region, judged by the gate
     liepa: bool = True            # the classical fill as a last resort
     seed: int = 0
+
+
+@dataclass(frozen=True)
+class SamplingConfig(Overridable):
+    """How MeshFIM candidates are drawn (ours; the paper samples K and lets the gate judge)."""
+    temperature: float = 0.8      # candidates after the first (the first is greedy)
+    top_p: float = 0.95
+    cover_boundary: bool = True   # "done" signal: [eos] only once every exposed boundary vertex is used
+    strict_order: bool = True     # each face strictly after the previous one: decoding cannot loop
+    face_budget: float = 3.0      # at most this many faces per target face ...
+    min_face_budget: int = 8      # ... and never fewer than this (capped by the model's max_tgt_faces)

@@ -6,30 +6,15 @@ from __future__ import annotations
 import numpy as np
 
 from polymesh import PolyMesh
-from polymesh.triangulate import triangle_normals, triangulate
+from polymesh.rays import RayScene
 
 
-class EmbreeUnavailable(RuntimeError):
-    pass
-
-
-class ReferenceSurface:
+class ReferenceSurface(RayScene):
     """A mesh (unit-sphere frame) behind an Embree BVH: the reference, for confirmation, or
     the mesh under test, for the sheet guard."""
 
     def __init__(self, mesh: PolyMesh):
-        import trimesh
-
-        try:
-            from trimesh.ray.ray_pyembree import RayMeshIntersector
-        except ImportError as exc:  # pragma: no cover - depends on the install
-            raise EmbreeUnavailable("Embree ray casting needs embreex: pip install embreex") from exc
-        tris, self.face_of = triangulate(mesh)
-        self.mesh = mesh
-        self.tris = tris
-        self.tm = trimesh.Trimesh(mesh.vertices, tris, process=False, validate=False)
-        self.intersector = RayMeshIntersector(self.tm, scale_to_box=False)
-        self.normals = triangle_normals(mesh)
+        super().__init__(mesh)
         self._rim_trees: dict = {}  # open-edge samples, by spacing
 
     def rim_distance(self, points: np.ndarray, spacing: float) -> np.ndarray:
@@ -53,19 +38,6 @@ class ReferenceSurface:
         if tree is None or len(points) == 0:
             return np.full(len(points), np.inf)
         return tree.query(points)[0]
-
-    def first_hits(self, origins: np.ndarray, dirs: np.ndarray):
-        """For each ray: (hit?, hit location (n, 3), reference triangle or -1)."""
-        n = len(dirs)
-        tri = np.full(n, -1, dtype=np.int64)
-        loc = np.full((n, 3), np.nan)
-        if n == 0:
-            return tri >= 0, loc, tri
-        locations, index_ray, index_tri = self.intersector.intersects_location(
-            origins, dirs, multiple_hits=False)
-        tri[index_ray] = index_tri
-        loc[index_ray] = locations
-        return tri >= 0, loc, tri
 
     def front_behind(self, points: np.ndarray, dirs: np.ndarray, gap: float) -> np.ndarray:
         """For each ray continuing from a surface point: is there a camera-facing surface less

@@ -87,6 +87,17 @@ def cmd_train(args) -> int:
     return 0
 
 
+def cmd_export(args) -> int:
+    from repair.fim.train import export_weights
+
+    if not Path(args.checkpoint).is_file():
+        print(f"meshfim export: no such checkpoint: {args.checkpoint}", file=sys.stderr)
+        return 2
+    out = export_weights(args.checkpoint, args.out, half=not args.fp32)
+    print(f"weights: {out} ({out.stat().st_size / 2 ** 20:.1f} MiB)", file=sys.stderr)
+    return 0
+
+
 def cmd_repair(args) -> int:
     import os
 
@@ -247,6 +258,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override a setting of configs/model.py, e.g. --set model.pointer=false")
     t.add_argument("--quiet", action="store_true", help="no progress line")
     t.set_defaults(func=cmd_train)
+
+    x = sub.add_parser("export", help="a checkpoint's weights only, fp16, for shipping or --weights")
+    x.add_argument("checkpoint")
+    x.add_argument("out")
+    x.add_argument("--fp32", action="store_true", help="keep fp32 weights")
+    x.set_defaults(func=cmd_export)
     return p
 
 

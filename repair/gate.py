@@ -24,7 +24,8 @@ from polymesh import PolyMesh
 from polymesh.graph import boundary_edges, nonmanifold_edges, region_boundary_vertices
 from polymesh.proximity import distance_to_triangles
 from polymesh.sampling import sample_surface
-from polymesh.triangulate import triangle_normals, triangulate
+from polymesh.rays import RayScene
+from polymesh.triangulate import triangulate
 
 
 @dataclass
@@ -54,19 +55,9 @@ class GateResult:
         return {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in self.__dict__.items()}
 
 
-class ReferenceNormals:
+class ReferenceNormals(RayScene):
     """The reference (unit-sphere frame) for the facing and on-reference tests: an Embree BVH
-    (trimesh + embreex) and exact distances."""
-
-    def __init__(self, reference: PolyMesh):
-        import trimesh
-        from trimesh.ray.ray_pyembree import RayMeshIntersector
-
-        self.mesh = reference
-        self.tris, _ = triangulate(reference)
-        self.normals = triangle_normals(reference)
-        tm = trimesh.Trimesh(reference.vertices, self.tris, process=False, validate=False)
-        self.rays = RayMeshIntersector(tm, scale_to_box=False)
+    and exact distances."""
 
     def facing(self, points: np.ndarray, normals: np.ndarray, radius: float, tol: float = 0.003) -> np.ndarray:
         """Look at the reference from just outside each point (offset `radius` along its normal,
@@ -79,7 +70,7 @@ class ReferenceNormals:
         if len(points) == 0:
             return out
         origins = points + normals * radius
-        loc, ray, tri = self.rays.intersects_location(origins, -normals, multiple_hits=True)
+        loc, ray, tri = self.all_hits(origins, -normals)
         if len(ray) == 0:
             return out
         t = np.einsum("ij,ij->i", loc - origins[ray], -normals[ray])
@@ -162,8 +153,10 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
     # a fill whose hole runs past the context touches them by construction
     seam = np.zeros(mesh.n_vertices + 1, bool)
     rim = np.zeros(mesh.n_vertices, bool)
-    rim[region_boundary_vertices(mesh, target)] = True
-    rim[boundary_edges(mesh).ravel()] = True
+    bd = region_boundary_vertices(mesh, target)
+    open_before = boundary_edges(mesh)
+    rim[bd] = True
+    rim[open_before.ravel()] = True
     sv = f[(f >= 0) & (f < mesh.n_vertices)]
     seam[sv[rim[sv]]] = True
     rest &= ~seam[np.where(mesh.faces >= 0, mesh.faces, mesh.n_vertices)].any(1)
@@ -183,14 +176,16 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
                                      + (f" + no-edit {100 * baseline:.1f}%" if cfg.relative_overflow else ""))
         return res, patch
     if cfg.require_boundary:
-        bd = region_boundary_vertices(mesh, target)
         res.unmatched = int(len(np.setdiff1d(bd, f[f >= 0])))
         if res.unmatched:
             res.ok, res.reason = False, f"{res.unmatched} boundary vertices not matched"
             return res, patch
-    for on, edges, field_, what in ((cfg.forbid_new_open, boundary_edges, "new_open", "open"),
-                                    (cfg.forbid_new_nonmanifold, nonmanifold_edges, "new_nonmanifold", "non-manifold")):
-        n_new = len(_edge_set(edges(merged)) - _edge_set(edges(mesh))) if on else 0
+    for on, edges, before, field_, what in (
+            (cfg.forbid_new_open, boundary_edges, open_before, "new_open", "open"),
+            (cfg.forbid_new_nonmanifold, nonmanifold_edges, None, "new_nonmanifold", "non-manifold")):
+        if before is None and on:
+            before = edges(mesh)
+        n_new = len(_edge_set(edges(merged)) - _edge_set(before)) if on else 0
         setattr(res, field_, n_new)
         if n_new:
             res.ok, res.reason = False, f"{n_new} new {what} edges"

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from configs import GateConfig
+from configs import GateConfig, SamplingConfig
 from polymesh import PolyMesh
 from polymesh.graph import region_boundary_vertices
 from polymesh.proximity import distance_to_triangles
@@ -40,7 +40,8 @@ class Scored:
 class MeshFIMRepairer:
     """Loads the model once (a Ray actor holds one); `candidates` gives ranked patches."""
 
-    def __init__(self, weights: str | Path | None = None, device: str = "cpu", threads: int | None = None):
+    def __init__(self, weights: str | Path | None = None, device: str = "cpu", threads: int | None = None,
+                 sampling: SamplingConfig = SamplingConfig()):
         import torch
 
         from .fim.sample import Sampler
@@ -53,13 +54,25 @@ class MeshFIMRepairer:
             raise FileNotFoundError(f"MeshFIM weights not found: {path}")
         self.model, self.cfgs, _ = load_checkpoint(path, device)
         self.model.eval()
-        self.sampler = Sampler(self.model)
+        self.sampling = sampling
+        self.sampler = Sampler(self.model, cover_boundary=sampling.cover_boundary,
+                               strict_order=sampling.strict_order)
         self.device = device
         self.path = path
 
+    def with_sampling(self, **kw) -> "MeshFIMRepairer":
+        """The same loaded model with other sampling settings (no reload)."""
+        from .fim.sample import Sampler
+
+        other = object.__new__(MeshFIMRepairer)
+        other.__dict__.update(self.__dict__)
+        other.sampling = self.sampling.override(**kw)
+        other.sampler = Sampler(self.model, cover_boundary=other.sampling.cover_boundary,
+                                strict_order=other.sampling.strict_order)
+        return other
+
     def candidates(self, mesh: PolyMesh, target: np.ndarray, reference: PolyMesh, k: int = 8,
-                   seed: int = 0, temperature: float = 0.8, top_p: float = 0.95,
-                   gate_cfg: GateConfig = GateConfig(), context: np.ndarray | None = None) -> list[Scored]:
+                   seed: int = 0, gate_cfg: GateConfig = GateConfig(), context: np.ndarray | None = None) -> list[Scored]:
         """Ranked candidate patches for `target` (all unit-sphere frame)."""
         import torch
 
@@ -74,11 +87,12 @@ class MeshFIMRepairer:
         ex, clouds = build_example(mesh, target, ctx, tcfg, dcfg, mcfg.n_queries, rng, augment=False,
                                    reference=reference, with_target=False)
         b = to_torch(collate([(ex, clouds)], tcfg.levels, with_labels=False, pointer=mcfg.pointer), self.device)
-        max_faces = min(mcfg.max_tgt_faces, max(8, 3 * len(target)))
+        sc = self.sampling
+        max_faces = min(mcfg.max_tgt_faces, max(sc.min_face_budget, int(sc.face_budget * len(target))))
         torch.manual_seed(seed)
         runs = self.sampler.generate(b, k=1, temperature=0.0, max_faces=max_faces, seed=seed)
         if k > 1:
-            runs += self.sampler.generate(b, k=k - 1, temperature=temperature, top_p=top_p,
+            runs += self.sampler.generate(b, k=k - 1, temperature=sc.temperature, top_p=sc.top_p,
                                           max_faces=max_faces, seed=seed + 1)
         bd = region_boundary_vertices(mesh, target)
         rest = np.ones(mesh.n_faces, bool)

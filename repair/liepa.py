@@ -153,16 +153,13 @@ def project_along(reference, points: np.ndarray, normal: np.ndarray, max_dist: f
     shell's far side is never chosen over its near one."""
     n = len(points)
     dirs = np.concatenate([np.tile(normal, (n, 1)), np.tile(-normal, (n, 1))])
-    origins = np.concatenate([points, points])
-    loc, ray, _ = reference.rays.intersects_location(origins, dirs, multiple_hits=False)
+    hit, loc, _ = reference.first_hits(np.concatenate([points, points]), dirs)
+    d = np.where(hit, np.linalg.norm(loc - np.concatenate([points, points]), axis=1), np.inf).reshape(2, n)
+    side = np.argmin(d, axis=0)                        # the nearer of the two directions
+    best = d[side, np.arange(n)]
+    ok = best <= max_dist
     out = points.copy()
-    best = np.full(n, np.inf)
-    for l, r in zip(loc, ray):
-        i = r % n
-        d = float(np.linalg.norm(l - points[i]))
-        if d < best[i] and d <= max_dist:
-            best[i] = d
-            out[i] = l
+    out[ok] = loc.reshape(2, n, 3)[side[ok], np.flatnonzero(ok)]
     return out
 
 

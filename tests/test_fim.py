@@ -241,6 +241,29 @@ def test_sampled_blocks_obey_the_grammar():
             assert all(v[0] == pad for v in blk.tolist()[len(real):])
 
 
+def test_done_signal_ends_only_after_every_boundary_vertex_is_used():
+    torch.manual_seed(4)
+    m = MeshFIM(SMALL).eval()
+    with torch.no_grad():
+        m.head.bias[-1] += 8.0       # an untrained model that wants [eos] right away
+    items, _ = one_batch(seed=5)
+    ex = items[0][0]
+    bt = to_torch(collate(items, 128, with_labels=False), "cpu")
+    bdry = {tuple(t) for t in ex.cand[ex.cand_bdry].tolist()}
+    assert len(bdry) >= 3
+    free = Sampler(m).generate(bt, k=4, temperature=1.0, max_faces=40, seed=1)
+    assert all(r["ended"] and len(r["blocks"]) == 1 for r in free)       # it stops at once
+    held = Sampler(m, cover_boundary=True).generate(bt, k=4, temperature=1.0, max_faces=40, seed=1)
+    for r in held:
+        used = set()
+        for blk in r["blocks"].tolist():
+            left = bdry - used
+            assert not left or tuple(blk[:3]) <= min(left)   # never past an unused boundary vertex
+            used |= {tuple(blk[i:i + 3]) for i in range(0, 12, 3)}
+        assert not r["ended"] or bdry <= used       # [eos] came only once all were used
+    assert sum(r["ended"] for r in held) >= 2
+
+
 # --- training ---------------------------------------------------------------------------------
 def test_tiny_model_overfits_one_sample():
     torch.manual_seed(0)
@@ -281,6 +304,22 @@ def test_resume_continues_the_same_loss_curve(tmp_path):
     assert "val_loss" in a[2] and np.isclose(a[2]["val_loss"], b[2]["val_loss"], rtol=1e-5)
     ck = torch.load(tmp_path / "b.pt", weights_only=True)
     assert ck["step"] == 6
+
+
+def test_exported_weights_are_the_fp16_rounding_and_load_into_the_model(small_ckpt, tmp_path):
+    from pipeline.cli import main
+    from repair.fim.train import load_checkpoint
+    assert main(["export", str(small_ckpt), str(tmp_path / "w.pt")]) == 0
+    full = torch.load(small_ckpt, weights_only=True)
+    w = torch.load(tmp_path / "w.pt", weights_only=True)
+    assert w["opt"] is None and w["step"] == full["step"] and w["configs"] == full["configs"]
+    assert all(v.dtype == torch.float16 for v in w["model"].values() if v.is_floating_point())
+    model, _, _ = load_checkpoint(tmp_path / "w.pt")
+    for k, v in model.state_dict().items():       # the fp32 model holds exactly the rounded weights
+        ref = full["model"][k]
+        assert v.dtype == ref.dtype
+        assert torch.equal(v, ref.half().to(ref.dtype) if ref.is_floating_point() else ref), k
+    assert main(["export", str(tmp_path / "missing.pt"), str(tmp_path / "x.pt")]) == 2
 
 
 def varied_corpus(folder, n=40, seed=0):

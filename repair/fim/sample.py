@@ -2,11 +2,15 @@
 of the hourglass, temperature / top-p, and grammar masks that only allow well-formed
 sequences:
 
-- [eos] only at the first slot of a block (a face boundary), after at least one face;
+- [eos] only at the first slot of a block (a face boundary), after at least one face, and (the
+  "done" signal, `cover_boundary`) only once every exposed boundary vertex of the context is
+  used by a generated face; a block may then not start past the lowest boundary vertex still
+  unused (faces come in the order of their lowest vertex, so that one could never be used);
 - PAD only at the 4th vertex (a triangle), which then pads the block to its end;
 - each block strictly after the previous one in token order (the canonical face order; a
   repeated face is impossible, so decoding cannot loop), each face starting at its lowest
-  vertex (every later vertex strictly after the first, in YXZ order), no vertex twice in a face;
+  vertex (every later vertex strictly after the first, in YXZ order), no vertex twice in a face
+  (`strict_order=False` drops the block order, for measuring what it buys);
 - a new vertex may not equal a candidate vertex: the pointer is the one way to name it.
 """
 from __future__ import annotations
@@ -31,6 +35,7 @@ class _Cand:
     forced: list = field(default_factory=list)     # tokens still forced (copy / padding)
     new: list = field(default_factory=list)        # new target vertex triples (pointer order)
     new_face: list = field(default_factory=list)   # face index that introduced each
+    used: set = field(default_factory=set)         # vertex triples of finished blocks
     done: bool = False
     ended: bool = False                            # reached [eos] (not cut by the face cap)
 
@@ -41,7 +46,8 @@ def _lex_ge(a, b, strict=False) -> bool:
 
 
 class Sampler:
-    def __init__(self, model: MeshFIM):
+    def __init__(self, model: MeshFIM, cover_boundary: bool = False, strict_order: bool = True):
+        self.cover_boundary, self.strict_order = cover_boundary, strict_order
         self.m = model.eval()
         self.cfg = model.cfg
         self.L = model.cfg.levels
@@ -64,15 +70,16 @@ class Sampler:
         return x
 
     # --- grammar ------------------------------------------------------------------------
-    def _allowed(self, c: _Cand, cand_tok: np.ndarray, n_ctx: int, n_slots: int):
-        """Boolean mask over [coordinate values, PAD, EOS, candidates] at the next slot."""
+    def _allowed(self, c: _Cand, cand_tok: np.ndarray, n_ctx: int, n_slots: int, bdry=frozenset()):
+        """Boolean mask over [coordinate values, PAD, EOS, candidates] at the next slot;
+        `bdry`: the boundary vertex triples that must be used before [eos]."""
         L, PAD, EOS = self.L, self.PAD, self.EOS
         s = len(c.cur)
         ok = np.zeros(L + 2 + n_slots, bool)
         if c.forced:
             ok[c.forced[0]] = True
             return ok
-        prev = c.blocks[-1] if c.blocks else None
+        prev = c.blocks[-1] if c.blocks and self.strict_order else None
         eq = prev is not None and list(c.cur) == list(prev[:s])
         v, k = divmod(s, 3)
         first = c.cur[0:3] if s >= 3 else None
@@ -98,11 +105,19 @@ class Sampler:
             for t in bad:
                 if tuple(t[:2]) == tuple(part):
                     coords[t[2]] = False
+        # the done signal, kept reachable: faces come in the order of their first (lowest)
+        # vertex, so a block may not start past the lowest boundary vertex still unused
+        hi = None
+        if self.cover_boundary and self.strict_order and s < 3:
+            left = bdry - c.used
+            hi = min(left) if left else None
+            if hi is not None and list(c.cur) == list(hi[:s]):
+                coords[hi[s] + 1:] = False
         ok[:L] = coords
         if s == 9:   # a triangle: [PAD PAD PAD] as one choice, compared as a triple
             ok[PAD] = not (eq and prev[9] >= L)
         if s == 0 and len(c.blocks) >= 1:
-            ok[EOS] = True
+            ok[EOS] = not (self.cover_boundary and not bdry <= c.used)
         if k == 0 and self.cfg.pointer:
             avail = list(range(n_ctx)) + [n_ctx + i for i, f in enumerate(c.new_face) if f < len(c.blocks)]
             for a in avail:
@@ -113,6 +128,8 @@ class Sampler:
                 if eq and not _lex_ge(t, prev[s:s + 3], strict=(s + 2 >= strict_at)):
                     continue
                 if v >= 1 and not t > tuple(first):
+                    continue
+                if hi is not None and s == 0 and t > hi:
                     continue
                 ok[L + 2 + a] = True
         return ok
@@ -165,6 +182,9 @@ class Sampler:
         h_last = h[:, -1].expand(k, -1)                     # state at [E_ctx]
         n_ctx = int(b["cand_valid"][0].sum()) if cfg.pointer else 0
         cand_tok = b["cand"][0, :n_ctx].cpu().numpy()
+        nc_all = int(b["cand_valid"][0].sum())              # distinct context triples (pointer or not)
+        all_tok = b["cand"][0, :nc_all].cpu().numpy()
+        bdry = frozenset(tuple(int(x) for x in t) for t in all_tok[b["cand_bdry"][0, :nc_all].cpu().numpy()])
         n_slots = n_ctx + 4 * max_faces
         keys = torch.zeros(k, n_slots, cfg.d_tok, device=dev, dtype=dtype)
         if cfg.pointer and n_ctx:
@@ -193,7 +213,7 @@ class Sampler:
                     if c.done:
                         chosen.append((self.PAD, False))
                         continue
-                    ok = self._allowed(c, cand_tok, n_ctx, n_slots)
+                    ok = self._allowed(c, cand_tok, n_ctx, n_slots, bdry)
                     if s % 3 != 0 or not cfg.pointer:
                         ok[self.L + 2:] = False
                     lg = logits[i].float().masked_fill(~torch.from_numpy(ok).to(dev), NEG)
@@ -232,6 +252,7 @@ class Sampler:
                 if c.done or len(c.cur) != SLOTS:
                     continue
                 c.blocks.append(list(c.cur))
+                c.used.update(tuple(c.cur[3 * vi:3 * vi + 3]) for vi in range(4))
                 for vi in range(4):
                     t = tuple(c.cur[3 * vi:3 * vi + 3])
                     if t[0] == self.PAD or c.copied[3 * vi]:

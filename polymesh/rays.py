@@ -1,0 +1,50 @@
+"""Ray casting against a polygon mesh with Embree (trimesh + embreex): the one BVH wrapper that
+detection (confirmation against the reference, the sheet guard) and repair (the facing test,
+projection of a fill onto the reference) share."""
+from __future__ import annotations
+
+import numpy as np
+
+from .mesh import PolyMesh
+from .triangulate import triangle_normals, triangulate
+
+
+class EmbreeUnavailable(RuntimeError):
+    pass
+
+
+class RayScene:
+    """A mesh behind an Embree BVH.  `tris` its render triangulation, `face_of` the polygon
+    face of each triangle, `normals` the triangles' unit normals."""
+
+    def __init__(self, mesh: PolyMesh):
+        import trimesh
+
+        try:
+            from trimesh.ray.ray_pyembree import RayMeshIntersector
+        except ImportError as exc:  # pragma: no cover - depends on the install
+            raise EmbreeUnavailable("Embree ray casting needs embreex: pip install embreex") from exc
+        self.mesh = mesh
+        self.tris, self.face_of = triangulate(mesh)
+        self.normals = triangle_normals(mesh)
+        self.tm = trimesh.Trimesh(mesh.vertices, self.tris, process=False, validate=False)
+        self.intersector = RayMeshIntersector(self.tm, scale_to_box=False)
+
+    def first_hits(self, origins: np.ndarray, dirs: np.ndarray):
+        """For each ray: (hit?, hit location (n, 3), triangle or -1)."""
+        n = len(dirs)
+        tri = np.full(n, -1, dtype=np.int64)
+        loc = np.full((n, 3), np.nan)
+        if n == 0:
+            return tri >= 0, loc, tri
+        locations, index_ray, index_tri = self.intersector.intersects_location(
+            origins, dirs, multiple_hits=False)
+        tri[index_ray] = index_tri
+        loc[index_ray] = locations
+        return tri >= 0, loc, tri
+
+    def all_hits(self, origins: np.ndarray, dirs: np.ndarray):
+        """Every hit of every ray: (locations (m, 3), ray index (m,), triangle (m,))."""
+        if len(dirs) == 0:
+            return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, np.int64)
+        return self.intersector.intersects_location(origins, dirs, multiple_hits=True)

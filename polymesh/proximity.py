@@ -46,22 +46,34 @@ def _closest_in_chunks(points: np.ndarray, tv: np.ndarray, chunk: int):
         yield slice(s, s + n), closest_points_on_triangles(rep, a, b, c).reshape(n, t, 3)
 
 
-def distance_to_triangles(points: np.ndarray, vertices: np.ndarray, tris: np.ndarray,
-                          max_dist: float = np.inf, chunk: int = 2_000_000) -> np.ndarray:
-    """Distance from each point to the nearest of the triangles (exact).  Triangles whose
-    bounding box is farther than `max_dist` from every point's bounding box are skipped, and
-    distances beyond `max_dist` may be reported as inf (use it when only "within d" matters)."""
+def closest_on_triangles(points: np.ndarray, vertices: np.ndarray, tris: np.ndarray,
+                         max_dist: float = np.inf, chunk: int = 2_000_000) -> tuple[np.ndarray, np.ndarray]:
+    """(distance (n,), closest point (n, 3)) from each point to the nearest of the triangles
+    (exact).  Triangles whose bounding box is farther than `max_dist` from every point's
+    bounding box are skipped, so beyond `max_dist` a point may get inf and NaN (use it when only
+    "within d" matters)."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    out = np.full(len(points), np.inf)
+    dist = np.full(len(points), np.inf)
+    near = np.full((len(points), 3), np.nan)
     if len(points) == 0 or len(tris) == 0:
-        return out
+        return dist, near
     tv = vertices[tris]                                   # (T, 3, 3)
     if np.isfinite(max_dist):
         lo, hi = points.min(0) - max_dist, points.max(0) + max_dist
         keep = (tv.min(1) <= hi).all(1) & (tv.max(1) >= lo).all(1)
         tv = tv[keep]
         if len(tv) == 0:
-            return out
+            return dist, near
     for sl, cp in _closest_in_chunks(points, tv, chunk):
-        out[sl] = np.linalg.norm(cp - points[sl, None], axis=2).min(1)
-    return out
+        d = np.linalg.norm(cp - points[sl, None], axis=2)
+        j = d.argmin(1)
+        dist[sl] = d[np.arange(len(j)), j]
+        near[sl] = cp[np.arange(len(j)), j]
+    return dist, near
+
+
+def distance_to_triangles(points: np.ndarray, vertices: np.ndarray, tris: np.ndarray,
+                          max_dist: float = np.inf, chunk: int = 2_000_000) -> np.ndarray:
+    """Distance from each point to the nearest of the triangles (exact); see
+    `closest_on_triangles` for `max_dist`."""
+    return closest_on_triangles(points, vertices, tris, max_dist, chunk)[0]

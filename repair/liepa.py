@@ -15,6 +15,7 @@ import numpy as np
 
 from polymesh import PolyMesh
 from polymesh.graph import directed_edges, edge_groups
+from polymesh.proximity import closest_on_triangles
 
 from .gate import Patch
 
@@ -122,44 +123,61 @@ def triangulate_loop(P: np.ndarray, adj: np.ndarray | None = None) -> np.ndarray
     return np.array(out, np.int64)
 
 
-def refine(vertices: np.ndarray, tris: np.ndarray, max_area: float, levels: int = 3):
-    """Split fill triangles larger than `max_area` at their centroid (1 -> 3), up to `levels`
-    times.  Edges are never split, so the rim stays exactly the loop (no T-junction).
+def refine(vertices: np.ndarray, tris: np.ndarray, max_edge: float, levels: int = 3):
+    """Red-green refinement of a fill: every interior edge longer than `max_edge` is split at
+    its midpoint (a triangle with 3 split edges becomes 4, with 2 becomes 3, with 1 becomes 2),
+    up to `levels` times.  Rim edges (used by one fill triangle: the loop) are never split, so
+    the fill stays welded to the loop with no T-junction; interior chords across the hole get
+    vertices that can then be moved onto the surface.  Winding is kept.
     Returns (new vertex coordinates (N, 3), triangles indexing vertices then the new ones)."""
     base = len(vertices)
-    pts = [vertices]
-    new = []
-    cur = tris
+    allv = np.asarray(vertices, dtype=np.float64)
+    cur = np.asarray(tris, dtype=np.int64).reshape(-1, 3)
     for _ in range(levels):
-        allv = np.concatenate(pts + ([np.array(new)] if new else []))
-        a, b, c = allv[cur[:, 0]], allv[cur[:, 1]], allv[cur[:, 2]]
-        area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
-        big = area > max_area
-        if not big.any():
+        e = np.stack([cur, np.roll(cur, -1, axis=1)], 2).reshape(-1, 2)        # (3T, 2): ab, bc, ca
+        key = np.sort(e, 1)
+        uniq, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+        inv = inv.reshape(-1)
+        length = np.linalg.norm(allv[uniq[:, 0]] - allv[uniq[:, 1]], axis=1)
+        split = (cnt >= 2) & (length > max_edge)
+        if not split.any():
             break
-        cen = (a[big] + b[big] + c[big]) / 3
-        ids = base + len(new) + np.arange(len(cen))
-        new.extend(cen.tolist())
-        t = cur[big]
-        split = np.concatenate([np.stack([t[:, 0], t[:, 1], ids], 1), np.stack([t[:, 1], t[:, 2], ids], 1),
-                                np.stack([t[:, 2], t[:, 0], ids], 1)])
-        cur = np.concatenate([cur[~big], split])
-    return np.array(new).reshape(-1, 3), cur
+        mid = np.full(len(uniq), -1, np.int64)
+        mid[split] = len(allv) + np.arange(int(split.sum()))
+        allv = np.concatenate([allv, allv[uniq[split]].mean(1)])
+        s = split[inv].reshape(-1, 3)                 # per triangle: ab, bc, ca split?
+        m = mid[inv].reshape(-1, 3)
+        # rotate each triangle so its split edges come first (1: ab; 2: ab and bc)
+        code = s.sum(1)
+        r = np.zeros(len(cur), np.int64)
+        one = code == 1
+        r[one] = np.argmax(s[one], 1)
+        two = code == 2
+        r[two] = (np.argmin(s[two], 1) + 1) % 3        # the unsplit edge becomes ca
+        idx = (r[:, None] + np.arange(3)) % 3
+        t = np.take_along_axis(cur, idx, 1)
+        mm = np.take_along_axis(m, idx, 1)
+        a, b, c = t[:, 0], t[:, 1], t[:, 2]
+        m0, m1, m2 = mm[:, 0], mm[:, 1], mm[:, 2]
+        out = [cur[code == 0]]
+        out += [np.stack([a, m0, c], 1)[one], np.stack([m0, b, c], 1)[one]]
+        out += [np.stack([a, m0, c], 1)[two], np.stack([m0, b, m1], 1)[two], np.stack([m0, m1, c], 1)[two]]
+        three = code == 3
+        out += [np.stack([a, m0, m2], 1)[three], np.stack([m0, b, m1], 1)[three],
+                np.stack([m2, m1, c], 1)[three], np.stack([m0, m1, m2], 1)[three]]
+        cur = np.concatenate(out)
+    return allv[base:], cur
 
 
-def project_along(reference, points: np.ndarray, normal: np.ndarray, max_dist: float) -> np.ndarray:
-    """Move each point to the nearest reference hit along +-normal (Embree), within max_dist;
-    points with no hit stay.  Along the fill's normal, not to the closest point: a thin
-    shell's far side is never chosen over its near one."""
-    n = len(points)
-    dirs = np.concatenate([np.tile(normal, (n, 1)), np.tile(-normal, (n, 1))])
-    hit, loc, _ = reference.first_hits(np.concatenate([points, points]), dirs)
-    d = np.where(hit, np.linalg.norm(loc - np.concatenate([points, points]), axis=1), np.inf).reshape(2, n)
-    side = np.argmin(d, axis=0)                        # the nearer of the two directions
-    best = d[side, np.arange(n)]
-    ok = best <= max_dist
+def project_onto(reference, points: np.ndarray, normal: np.ndarray, max_dist: float) -> np.ndarray:
+    """Move each point to its closest point on the reference triangles that face the fill's
+    side (normal . n > 0), within max_dist; points with none that near stay.  Facing
+    triangles only: a thin shell's far side is never chosen over its near one."""
+    facing = reference.normals @ normal > 0
+    d, near = closest_on_triangles(points, reference.mesh.vertices, reference.tris[facing], max_dist)
+    ok = d <= max_dist
     out = points.copy()
-    out[ok] = loc.reshape(2, n, 3)[side[ok], np.flatnonzero(ok)]
+    out[ok] = near[ok]
     return out
 
 
@@ -189,9 +207,20 @@ def fill_holes(mesh: PolyMesh, target: np.ndarray, reference=None) -> Patch | No
         # the fill's plane normal (area-weighted), for projecting along it
         a, b, c = V[fill[:, 0]], V[fill[:, 1]], V[fill[:, 2]]
         nrm = np.cross(b - a, c - a).sum(0)
-        new_v, fill = refine(V, fill, max_area=0.5 * edge ** 2)
+        new_v, fill = refine(V, fill, max_edge=1.5 * edge)
         if len(new_v) and np.linalg.norm(nrm) > 0:
-            new_v = project_along(reference, new_v, nrm / np.linalg.norm(nrm), max_dist=3 * edge)
+            nrm = nrm / np.linalg.norm(nrm)
+            reach = 3 * edge
+            new_v = project_onto(reference, new_v, nrm, reach)
+            # one pass of umbrella smoothing over the new vertices, then onto the surface again
+            allv = np.concatenate([V, new_v])
+            e = np.stack([fill, np.roll(fill, -1, axis=1)], 2).reshape(-1, 2)
+            e = e[e[:, 0] >= len(V)]
+            acc = np.zeros_like(new_v)
+            np.add.at(acc, e[:, 0] - len(V), allv[e[:, 1]])
+            deg = np.bincount(e[:, 0] - len(V), minlength=len(new_v))[:, None]
+            new_v = np.where(deg > 0, acc / np.maximum(deg, 1), new_v)
+            new_v = project_onto(reference, new_v, nrm, reach)
     k = max(mesh.faces.shape[1], 3)
     base = np.pad(mesh.faces[target], ((0, 0), (0, k - mesh.faces.shape[1])), constant_values=-1)
     fill = np.pad(fill, ((0, 0), (0, k - 3)), constant_values=-1)

@@ -144,3 +144,49 @@ def test_gate_never_closes_an_opening_the_reference_has_too():
     p = fill_holes(opened, t)
     res, _ = check(opened, t, c, p, normals)
     assert not res.ok and "off the reference" in res.reason and res.off_reference > 0.05
+
+
+def test_refine_splits_interior_chords_only_and_keeps_the_loop():
+    from repair.liepa import refine
+    ang = np.linspace(0, 2 * np.pi, 13)[:-1]
+    P = np.stack([np.cos(ang), np.sin(ang), np.zeros(12)], 1)
+    tri = triangulate_loop(P, np.tile([0, 0, 1.0], (12, 1)))
+    new_v, out = refine(P, tri, max_edge=0.6, levels=6)
+    allv = np.concatenate([P, new_v])
+    e = np.sort(np.stack([out, np.roll(out, -1, axis=1)], 2).reshape(-1, 2), 1)
+    uniq, cnt = np.unique(e, axis=0, return_counts=True)
+    loop = np.sort(np.stack([np.arange(12), (np.arange(12) + 1) % 12], 1), 1)
+    assert sorted(map(tuple, uniq[cnt == 1].tolist())) == sorted(map(tuple, loop.tolist()))  # rim = loop
+    assert (cnt <= 2).all()                                             # no T-junction, manifold
+    inner = uniq[cnt == 2]
+    assert np.linalg.norm(allv[inner[:, 0]] - allv[inner[:, 1]], axis=1).max() <= 0.6
+    n = np.cross(allv[out[:, 1]] - allv[out[:, 0]], allv[out[:, 2]] - allv[out[:, 0]])
+    assert (n[:, 2] > 0).all()                                          # winding kept
+    area = 0.5 * np.linalg.norm(n, axis=1).sum()
+    assert np.isclose(area, 0.5 * 12 * np.sin(2 * np.pi / 12))         # same surface, subdivided
+
+
+def test_liepa_fill_follows_a_curved_reference():
+    """A 13-face hole in a quad sphere, the reference a fine sphere: the flat fill cuts the
+    chord and the gate refuses it; with the reference its new vertices lie on it and it passes."""
+    from polymesh.proximity import distance_to_triangles
+    from polymesh.triangulate import triangulate
+    coarse = cube_sphere(12)
+    fine = cube_sphere(48)
+    fine_n = ReferenceNormals(fine)
+    hole = grow(coarse, [12 * 6 + 6], 2)
+    holed = remove_faces(coarse, hole)
+    rim = np.unique(coarse.faces[hole])
+    seeds = [i for i in range(holed.n_faces) if np.isin(holed.faces[i], rim).any()]
+    t = grow(holed, seeds, 1)
+    c = np.concatenate(bfs_rings(holed, t, 1)[1:])
+    flat, onref = fill_holes(holed, t), fill_holes(holed, t, fine_n)
+    assert len(flat.vertices) == 0 and len(onref.vertices) > 0
+    tris, _ = triangulate(fine)
+    d = distance_to_triangles(onref.vertices, fine.vertices, tris)
+    assert d.max() < 1e-6                                               # on the reference
+    assert not check(holed, t, c, flat, fine_n)[0].ok
+    res, w = check(holed, t, c, onref, fine_n)
+    assert res.ok, res.reason
+    out = apply(holed, [(t, w)])
+    assert len(boundary_edges(out)) == 0

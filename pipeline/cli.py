@@ -163,8 +163,9 @@ def cmd_infill(args) -> int:
     if Path(args.out).resolve() == Path(args.mesh).resolve():
         print("meshfim infill: --out must not be the input mesh", file=sys.stderr)
         return 2
-    from repair.infill import InfillError, MeshFIMRepairer, infill
+    from repair.infill import InfillError, MeshFIMRepairer, check_target, infill
     try:
+        check_target(mesh, faces)           # before the model loads: a bad target fails fast
         rep = MeshFIMRepairer(args.weights)
         out, best = infill(mesh, faces, ref, rep, k=args.samples, seed=args.seed)
         save(out, args.out)

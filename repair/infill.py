@@ -84,6 +84,8 @@ class MeshFIMRepairer:
         target = np.unique(np.asarray(target, dtype=np.int64))
         rng = np.random.default_rng(seed)
         ctx = context_of(mesh, target, dcfg.w, dcfg.max_ctx_faces) if context is None else context
+        if len(ctx) == 0:        # a whole separate part: nothing to infill from
+            return []
         ex, clouds = build_example(mesh, target, ctx, tcfg, dcfg, mcfg.n_queries, rng, augment=False,
                                    reference=reference, with_target=False)
         b = to_torch(collate([(ex, clouds)], tcfg.levels, with_labels=False, pointer=mcfg.pointer), self.device)
@@ -121,16 +123,11 @@ class InfillError(ValueError):
     """A target that cannot be infilled (one line, for the command's exit code 2)."""
 
 
-def infill(mesh: PolyMesh, target, reference: PolyMesh, repairer: MeshFIMRepairer | None = None,
-           k: int = 8, seed: int = 0) -> tuple[PolyMesh, Scored]:
-    """Replace `target` (face ids, the file's order) by the best of k MeshFIM candidates.
-
-    Input coordinates in and out: every face outside the target and every input vertex is kept
-    exactly (same coordinates, same order); the patch's new vertices and faces are appended."""
+def check_target(mesh: PolyMesh, target) -> np.ndarray:
+    """The target as sorted unique face ids, or an InfillError saying what is wrong with it."""
     from polymesh.graph import is_connected
-    from polymesh.transform import Similarity, used_vertices
 
-    from .gate import apply
+    from .fim.data import context_of
 
     target = np.asarray(target, dtype=np.int64).reshape(-1)
     if len(target) == 0:
@@ -143,6 +140,22 @@ def infill(mesh: PolyMesh, target, reference: PolyMesh, repairer: MeshFIMRepaire
         raise InfillError("the target is the whole mesh: there is no context to infill from")
     if not is_connected(mesh, target):
         raise InfillError("the target faces are not one connected region (over shared edges)")
+    if len(context_of(mesh, target, 1, mesh.n_faces)) == 0:
+        raise InfillError("the target is a whole separate part of the mesh: there is no context to infill from")
+    return target
+
+
+def infill(mesh: PolyMesh, target, reference: PolyMesh, repairer: MeshFIMRepairer | None = None,
+           k: int = 8, seed: int = 0) -> tuple[PolyMesh, Scored]:
+    """Replace `target` (face ids, the file's order) by the best of k MeshFIM candidates.
+
+    Input coordinates in and out: every face outside the target and every input vertex is kept
+    exactly (same coordinates, same order); the patch's new vertices and faces are appended."""
+    from polymesh.transform import Similarity, used_vertices
+
+    from .gate import apply
+
+    target = check_target(mesh, target)
     repairer = repairer or MeshFIMRepairer()
     frame = Similarity.unit_sphere(np.concatenate([used_vertices(reference), used_vertices(mesh)]))
     mesh_u, ref_u = frame.apply_mesh(mesh), frame.apply_mesh(reference)

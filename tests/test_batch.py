@@ -154,3 +154,19 @@ def test_meshfim_infill_keeps_every_other_face_and_vertex(small_ckpt, tmp_path):
     faces.write_text("[10, 99999]")
     assert main(["infill", str(src), "--ref", str(SAMPLES / "refs" / "well_clean.ply"), "--faces", str(faces),
                  "--out", str(tmp_path / "x.obj"), "--weights", str(small_ckpt)]) == 2
+
+
+def test_infill_of_a_whole_separate_part_is_a_one_line_error(tmp_path, capsys):
+    from conftest import cube_sphere
+    from pipeline.cli import main
+    from polymesh import PolyMesh, save
+    a, b = cube_sphere(3), cube_sphere(3)
+    two = PolyMesh(np.concatenate([a.vertices, b.vertices + 3.0]),
+                   np.concatenate([a.faces, b.faces + a.n_vertices]))
+    save(two, tmp_path / "two.obj")
+    (tmp_path / "faces.json").write_text(json.dumps(list(range(a.n_faces, two.n_faces))))
+    rc = main(["infill", str(tmp_path / "two.obj"), "--ref", str(tmp_path / "two.obj"),
+               "--faces", str(tmp_path / "faces.json"), "--out", str(tmp_path / "x.obj")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and not (tmp_path / "x.obj").exists()
+    assert len(err) == 1 and "separate part" in err[0]

@@ -61,7 +61,9 @@ def main(argv=None):
         variants["MeshFIM"] = (base, args.samples)
         if args.ablate:
             variants["MeshFIM, K = 1"] = (base, 1)
-            variants["MeshFIM, no done signal"] = (base.with_sampling(cover_boundary=False), args.samples)
+            variants["MeshFIM, no stop when closed"] = (base.with_sampling(stop_when_closed=False), args.samples)
+            variants["MeshFIM, no done signal"] = (base.with_sampling(cover_boundary=False, stop_when_closed=False),
+                                                   args.samples)
             variants["MeshFIM, block order off (can loop)"] = (base.with_sampling(strict_order=False),
                                                                 args.samples)
     dcfg = DataConfig(min_faces=8, max_faces=48)

@@ -42,6 +42,7 @@ class SamplingConfig(Overridable):
     temperature: float = 0.8      # candidates after the first (the first is greedy)
     top_p: float = 0.95
     cover_boundary: bool = True   # "done" signal: [eos] only once every exposed boundary vertex is used
+    stop_when_closed: bool = True # ... and [eos] forced once the patch closes the hole exactly
     strict_order: bool = True     # each face strictly after the previous one: decoding cannot loop
     face_budget: float = 3.0      # at most this many faces per target face ...
     min_face_budget: int = 8      # ... and never fewer than this (capped by the model's max_tgt_faces)

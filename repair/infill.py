@@ -56,7 +56,7 @@ class MeshFIMRepairer:
         self.model.eval()
         self.sampling = sampling
         self.sampler = Sampler(self.model, cover_boundary=sampling.cover_boundary,
-                               strict_order=sampling.strict_order)
+                               strict_order=sampling.strict_order, stop_when_closed=sampling.stop_when_closed)
         self.device = device
         self.path = path
 
@@ -68,7 +68,8 @@ class MeshFIMRepairer:
         other.__dict__.update(self.__dict__)
         other.sampling = self.sampling.override(**kw)
         other.sampler = Sampler(self.model, cover_boundary=other.sampling.cover_boundary,
-                                strict_order=other.sampling.strict_order)
+                                strict_order=other.sampling.strict_order,
+                                stop_when_closed=other.sampling.stop_when_closed)
         return other
 
     def candidates(self, mesh: PolyMesh, target: np.ndarray, reference: PolyMesh, k: int = 8,

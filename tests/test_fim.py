@@ -264,6 +264,27 @@ def test_done_signal_ends_only_after_every_boundary_vertex_is_used():
     assert sum(r["ended"] for r in held) >= 2
 
 
+@pytest.mark.parametrize("tri", [False, True])
+def test_the_true_target_closes_the_rim_and_no_part_of_it_does(tri):
+    from repair.fim.sample import closes_hole, edge_counts
+    mesh = cube_sphere(5)
+    if tri:
+        mesh = PolyMesh(mesh.vertices, np.concatenate([mesh.faces[:, [0, 1, 2]], mesh.faces[:, [0, 2, 3]]]))
+    from polymesh.graph import grow
+    target = grow(mesh, [40], 1 if not tri else 2)
+    frame = Frame.region(mesh.vertices[np.unique(mesh.faces[target])], TokenizerConfig(bits=8))
+    ex, _ = region_example(mesh, target, frame)
+    items = [(ex, {k: np.zeros((128, 3), np.float32) for k in ("pc_gt", "pc_lp", "q", "q_lp")})]
+    bt = to_torch(collate(items, 256, with_labels=False), "cpu")
+    pad, _ = special_tokens(256)
+    rim = Sampler(MeshFIM(SMALL.override(levels=256)), stop_when_closed=True)._rim(bt)
+    bd = region_boundary_vertices(mesh, target)
+    assert len(rim) == len(bd)                     # one closed rim loop: as many edges as vertices
+    assert closes_hole(edge_counts(ex.tgt, pad), rim)
+    for i in range(len(ex.tgt)):
+        assert not closes_hole(edge_counts(np.delete(ex.tgt, i, 0), pad), rim)
+
+
 # --- training ---------------------------------------------------------------------------------
 def test_tiny_model_overfits_one_sample():
     torch.manual_seed(0)
@@ -364,3 +385,24 @@ def test_paper_preset_is_the_papers_scale():
     n = sum(p.numel() for p in m.parameters())
     assert 5e8 < n < 1.5e9          # the same code at the paper's size (hundreds of millions)
     assert cfgs["data"].max_faces == 1200 and cfgs["data"].w == 3 and cfgs["data"].delta == 0.002
+
+
+def test_shipped_weights_load_and_predict_unseen_meshes_far_better_than_chance():
+    """The default model (repair/weights/meshfim-tiny.pt) loads with weights_only=True, stays
+    small, and on samples from the bundled meshes (never trained on) its loss is a fraction of
+    an untrained model's."""
+    from repair.fim.train import evaluate, load_checkpoint
+    from repair.infill import DEFAULT_WEIGHTS
+    from repair.fim.data import StepDataset
+    from conftest import SAMPLES
+    assert DEFAULT_WEIGHTS.stat().st_size < 32 * 2 ** 20
+    model, cfgs, ck = load_checkpoint(DEFAULT_WEIGHTS)
+    assert ck["opt"] is None and ck["step"] >= 1000
+    mc = cfgs["model"]
+    ds = StepDataset(sorted((SAMPLES / "meshes").glob("*.obj")), cfgs["tokenizer"], cfgs["data"], 16,
+                     mc.n_queries, mc.max_tgt_faces, seed=123, pointer=mc.pointer)
+    batches = [ds[i] for i in range(2)]
+    torch.manual_seed(0)
+    trained = evaluate(model, batches, torch.device("cpu"), False)
+    untrained = evaluate(MeshFIM(mc), batches, torch.device("cpu"), False)
+    assert untrained > 4.5 and trained < 0.5 * untrained

@@ -6,6 +6,8 @@ sequences:
   "done" signal, `cover_boundary`) only once every exposed boundary vertex of the context is
   used by a generated face; a block may then not start past the lowest boundary vertex still
   unused (faces come in the order of their lowest vertex, so that one could never be used);
+- [eos] forced (`stop_when_closed`) once the faces so far close the hole exactly: every rim
+  edge used once, every other edge of the patch twice;
 - PAD only at the 4th vertex (a triangle), which then pads the block to its end;
 - each block strictly after the previous one in token order (the canonical face order; a
   repeated face is impossible, so decoding cannot loop), each face starting at its lowest
@@ -36,8 +38,38 @@ class _Cand:
     new: list = field(default_factory=list)        # new target vertex triples (pointer order)
     new_face: list = field(default_factory=list)   # face index that introduced each
     used: set = field(default_factory=set)         # vertex triples of finished blocks
+    edges: dict = field(default_factory=dict)      # edge (frozenset of 2 triples) -> faces using it
+    closed: bool = False                           # the blocks so far close the hole exactly
     done: bool = False
     ended: bool = False                            # reached [eos] (not cut by the face cap)
+
+
+def _block_edges(blk, pad: int, boundary=None) -> list:
+    """A block's edges as frozensets of two vertex triples (its polygon, PAD slots dropped);
+    with `boundary` (a flag per vertex slot), only edges between two flagged vertices."""
+    vs = [(tuple(blk[3 * i:3 * i + 3]), boundary[i] if boundary else True)
+          for i in range(4) if blk[3 * i] != pad]
+    out = []
+    for i, (a, fa) in enumerate(vs):
+        b, fb = vs[(i + 1) % len(vs)]
+        if fa and fb and a != b:
+            out.append(frozenset((a, b)))
+    return out
+
+
+def edge_counts(blocks, pad: int) -> dict:
+    """Edge (frozenset of two triples) -> how many of the blocks use it."""
+    out: dict = {}
+    for blk in blocks:
+        for e in _block_edges(list(blk), pad):
+            out[e] = out.get(e, 0) + 1
+    return out
+
+
+def closes_hole(edges: dict, rim: frozenset) -> bool:
+    """Faces with these edge counts close the hole exactly: every rim edge used once, every
+    other edge twice (a watertight patch welded to the rim)."""
+    return bool(rim) and rim <= edges.keys() and all(n == (1 if e in rim else 2) for e, n in edges.items())
 
 
 def _lex_ge(a, b, strict=False) -> bool:
@@ -46,8 +78,10 @@ def _lex_ge(a, b, strict=False) -> bool:
 
 
 class Sampler:
-    def __init__(self, model: MeshFIM, cover_boundary: bool = False, strict_order: bool = True):
+    def __init__(self, model: MeshFIM, cover_boundary: bool = False, strict_order: bool = True,
+                 stop_when_closed: bool = False):
         self.cover_boundary, self.strict_order = cover_boundary, strict_order
+        self.stop_when_closed = stop_when_closed
         self.m = model.eval()
         self.cfg = model.cfg
         self.L = model.cfg.levels
@@ -78,6 +112,9 @@ class Sampler:
         ok = np.zeros(L + 2 + n_slots, bool)
         if c.forced:
             ok[c.forced[0]] = True
+            return ok
+        if s == 0 and c.closed and self.stop_when_closed:
+            ok[EOS] = True                  # the hole is closed: any further face would overlap
             return ok
         prev = c.blocks[-1] if c.blocks and self.strict_order else None
         eq = prev is not None and list(c.cur) == list(prev[:s])
@@ -182,6 +219,7 @@ class Sampler:
         h_last = h[:, -1].expand(k, -1)                     # state at [E_ctx]
         n_ctx = int(b["cand_valid"][0].sum()) if cfg.pointer else 0
         cand_tok = b["cand"][0, :n_ctx].cpu().numpy()
+        rim = self._rim(b) if self.stop_when_closed else frozenset()
         nc_all = int(b["cand_valid"][0].sum())              # distinct context triples (pointer or not)
         all_tok = b["cand"][0, :nc_all].cpu().numpy()
         bdry = frozenset(tuple(int(x) for x in t) for t in all_tok[b["cand_bdry"][0, :nc_all].cpu().numpy()])
@@ -253,6 +291,10 @@ class Sampler:
                     continue
                 c.blocks.append(list(c.cur))
                 c.used.update(tuple(c.cur[3 * vi:3 * vi + 3]) for vi in range(4))
+                if self.stop_when_closed:
+                    for e in _block_edges(c.cur, self.PAD):
+                        c.edges[e] = c.edges.get(e, 0) + 1
+                    c.closed = closes_hole(c.edges, rim)
                 for vi in range(4):
                     t = tuple(c.cur[3 * vi:3 * vi + 3])
                     if t[0] == self.PAD or c.copied[3 * vi]:
@@ -270,6 +312,17 @@ class Sampler:
                 r["logits"] = torch.stack(logs[i]) if logs[i] else torch.zeros(0)
             out.append(r)
         return out
+
+    def _rim(self, b: dict) -> frozenset:
+        """The hole's rim in token space: edges between two boundary vertices that one context
+        face uses (the other side was the target)."""
+        ctx = b["ctx"][0][b["ctx_valid"][0]].cpu().numpy()
+        bd = b["ctx_bdry"][0][b["ctx_valid"][0]].cpu().numpy()
+        count: dict = {}
+        for blk, fl in zip(ctx.tolist(), bd.tolist()):
+            for e in _block_edges(blk, self.PAD, [fl[3 * i] for i in range(4)]):
+                count[e] = count.get(e, 0) + 1
+        return frozenset(e for e, n in count.items() if n == 1)
 
     @staticmethod
     def _pick(lg: torch.Tensor, temperature: float, top_p: float, gen) -> int:

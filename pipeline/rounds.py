@@ -24,7 +24,7 @@ from polymesh import PolyMesh
 from polymesh.transform import Similarity, used_vertices
 from repair import gate as gate_mod
 from repair.flip import flip_back
-from repair.liepa import fill_holes
+from repair.liepa import fill_candidates
 
 
 @dataclass
@@ -139,6 +139,5 @@ def _propose(name, mesh_u, target, context, ref_u, ref_normals, gate_cfg, cfg, m
         p = flip_back(mesh_u, target, ref_normals, gate_cfg.facing_radius)
         return None if p is None else [p]
     if name == "liepa":
-        p = fill_holes(mesh_u, target, ref_normals)
-        return None if p is None else [p]
+        return fill_candidates(mesh_u, target, ref_normals) or None
     raise KeyError(f"unknown repairer {name!r} (meshfim, flip, liepa)")

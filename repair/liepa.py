@@ -4,8 +4,10 @@ angle (between the new triangles and with the mesh faces along the loop), then t
 No vertex is added, so the fill is welded exactly to the loop.
 
 Two uses:
-- `fill_holes`: the repair pipeline's last resort.  The patch is the target unchanged plus the
-  triangles that close every open loop running along it (a hole at the region).
+- `fill_holes` / `fill_candidates`: the repair pipeline's last resort.  The patch is the target
+  unchanged plus the triangles that close every open loop running along it (a hole at the
+  region); with a reference the fill is refined and moved onto it, in two ways, and the gate
+  picks the first of the candidates that passes.
 - `fill_region`: the local-editing baseline.  The target is removed and the exposed loops
   filled (the "Liepa hole filling of the removed region" of the paper's comparison).
 """
@@ -181,7 +183,37 @@ def project_onto(reference, points: np.ndarray, normal: np.ndarray, max_dist: fl
     return out
 
 
-def fill_holes(mesh: PolyMesh, target: np.ndarray, reference=None) -> Patch | None:
+def project_along(reference, points: np.ndarray, normal: np.ndarray, max_dist: float) -> np.ndarray:
+    """Move each point to the nearer reference hit along +-normal (Embree), within max_dist;
+    points with no hit that near stay."""
+    n = len(points)
+    both = np.concatenate([points, points])
+    hit, loc, _ = reference.first_hits(both, np.concatenate([np.tile(normal, (n, 1)), np.tile(-normal, (n, 1))]))
+    d = np.where(hit, np.linalg.norm(loc - both, axis=1), np.inf).reshape(2, n)
+    side = np.argmin(d, axis=0)
+    ok = d[side, np.arange(n)] <= max_dist
+    out = points.copy()
+    out[ok] = loc.reshape(2, n, 3)[side[ok], np.flatnonzero(ok)]
+    return out
+
+
+PROJECTIONS = ("closest", "normal", "none")
+
+
+def fill_candidates(mesh: PolyMesh, target: np.ndarray, reference) -> list[Patch]:
+    """The hole fills the gate chooses among, in this order: refined and moved to the closest
+    facing reference point; refined and moved along the fill's normal (better where sheets
+    lie close together); the plain fill, no new vertex."""
+    out = []
+    for how in PROJECTIONS:
+        p = fill_holes(mesh, target, reference if how != "none" else None, how)
+        if p is None:
+            return []
+        out.append(p)
+    return out
+
+
+def fill_holes(mesh: PolyMesh, target: np.ndarray, reference=None, projection: str = "closest") -> Patch | None:
     """The target unchanged plus fills of the open loops (holes) that run along it: every loop
     of open edges with at least one edge on a target face.  With a `reference` (a
     ReferenceNormals), the fill is refined to the rim's edge length and its new vertices are
@@ -211,7 +243,8 @@ def fill_holes(mesh: PolyMesh, target: np.ndarray, reference=None) -> Patch | No
         if len(new_v) and np.linalg.norm(nrm) > 0:
             nrm = nrm / np.linalg.norm(nrm)
             reach = 3 * edge
-            new_v = project_onto(reference, new_v, nrm, reach)
+            project = project_onto if projection == "closest" else project_along
+            new_v = project(reference, new_v, nrm, reach)
             # one pass of umbrella smoothing over the new vertices, then onto the surface again
             allv = np.concatenate([V, new_v])
             e = np.stack([fill, np.roll(fill, -1, axis=1)], 2).reshape(-1, 2)
@@ -220,12 +253,13 @@ def fill_holes(mesh: PolyMesh, target: np.ndarray, reference=None) -> Patch | No
             np.add.at(acc, e[:, 0] - len(V), allv[e[:, 1]])
             deg = np.bincount(e[:, 0] - len(V), minlength=len(new_v))[:, None]
             new_v = np.where(deg > 0, acc / np.maximum(deg, 1), new_v)
-            new_v = project_onto(reference, new_v, nrm, reach)
+            new_v = project(reference, new_v, nrm, reach)
     k = max(mesh.faces.shape[1], 3)
     base = np.pad(mesh.faces[target], ((0, 0), (0, k - mesh.faces.shape[1])), constant_values=-1)
     fill = np.pad(fill, ((0, 0), (0, k - 3)), constant_values=-1)
     return Patch(new_v, np.concatenate([base, fill]), "liepa",
-                 {"filled_loops": len(keep), "fill_faces": int(len(fill)), "new_vertices": int(len(new_v))})
+                 {"filled_loops": len(keep), "fill_faces": int(len(fill)), "new_vertices": int(len(new_v)),
+                  "projection": projection if reference is not None else "none"})
 
 
 def fill_region(mesh: PolyMesh, target: np.ndarray) -> Patch | None:

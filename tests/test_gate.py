@@ -8,7 +8,7 @@ from configs import GateConfig
 from polymesh.graph import bfs_rings, boundary_edges, grow
 from repair.flip import flip_back
 from repair.gate import Patch, ReferenceNormals, apply, check
-from repair.liepa import fill_holes, fill_region, triangulate_loop
+from repair.liepa import fill_candidates, fill_holes, fill_region, triangulate_loop
 
 from conftest import cube_sphere, flip_faces, remove_faces
 
@@ -190,3 +190,9 @@ def test_liepa_fill_follows_a_curved_reference():
     assert res.ok, res.reason
     out = apply(holed, [(t, w)])
     assert len(boundary_edges(out)) == 0
+    cands = fill_candidates(holed, t, fine_n)
+    assert [p.info["projection"] for p in cands] == ["closest", "normal", "none"]
+    along = cands[1]
+    assert np.array_equal(along.faces, onref.faces)                      # same fill, other projection
+    assert distance_to_triangles(along.vertices, fine.vertices, tris).max() < 1e-6
+    assert check(holed, t, c, along, fine_n)[0].ok

@@ -18,6 +18,7 @@ import numpy as np
 from polymesh import PolyMesh
 from polymesh.graph import directed_edges, edge_groups
 from polymesh.proximity import closest_on_triangles
+from polymesh.sampling import sample_surface
 
 from .gate import Patch
 
@@ -203,22 +204,49 @@ PROJECTIONS = ("closest", "normal", "none")
 def fill_candidates(mesh: PolyMesh, target: np.ndarray, reference) -> list[Patch]:
     """The hole fills the gate chooses among, in this order: refined and moved to the closest
     facing reference point; refined and moved along the fill's normal (better where sheets
-    lie close together); the plain fill, no new vertex."""
+    lie close together); the plain fill, no new vertex.  A variant that leaves every loop open
+    (all off the reference) is not a candidate."""
     out = []
     for how in PROJECTIONS:
-        p = fill_holes(mesh, target, reference if how != "none" else None, how)
-        if p is None:
-            return []
-        out.append(p)
+        p = fill_holes(mesh, target, reference, how)
+        if p is not None:
+            out.append(p)
     return out
 
 
-def fill_holes(mesh: PolyMesh, target: np.ndarray, reference=None, projection: str = "closest") -> Patch | None:
+def _fit(V: np.ndarray, tris: np.ndarray, loop: np.ndarray, reference, projection: str):
+    """One loop's fill refined to the rim's edge length and moved onto the reference (one
+    umbrella-smoothing pass in between).  Returns (new vertices, triangles)."""
+    rim = np.stack([loop, np.roll(loop, -1)], 1)
+    edge = np.linalg.norm(V[rim[:, 0]] - V[rim[:, 1]], axis=1).mean()
+    a, b, c = V[tris[:, 0]], V[tris[:, 1]], V[tris[:, 2]]
+    nrm = np.cross(b - a, c - a).sum(0)             # the fill's area-weighted normal
+    new_v, fill = refine(V, tris, max_edge=1.5 * edge)
+    if not len(new_v) or np.linalg.norm(nrm) == 0:
+        return new_v, fill
+    nrm = nrm / np.linalg.norm(nrm)
+    reach = 3 * edge
+    project = project_onto if projection == "closest" else project_along
+    new_v = project(reference, new_v, nrm, reach)
+    allv = np.concatenate([V, new_v])
+    e = np.stack([fill, np.roll(fill, -1, axis=1)], 2).reshape(-1, 2)
+    e = e[e[:, 0] >= len(V)]
+    acc = np.zeros_like(new_v)
+    np.add.at(acc, e[:, 0] - len(V), allv[e[:, 1]])
+    deg = np.bincount(e[:, 0] - len(V), minlength=len(new_v))[:, None]
+    new_v = np.where(deg > 0, acc / np.maximum(deg, 1), new_v)
+    return project(reference, new_v, nrm, reach), fill
+
+
+def fill_holes(mesh: PolyMesh, target: np.ndarray, reference=None, projection: str = "closest",
+               gap: float = 0.01, max_off: float = 0.05) -> Patch | None:
     """The target unchanged plus fills of the open loops (holes) that run along it: every loop
     of open edges with at least one edge on a target face.  With a `reference` (a
-    ReferenceNormals), the fill is refined to the rim's edge length and its new vertices are
-    moved onto the reference, so the fill follows the surface it replaces.  The gate then
-    rejects a fill that is not on the reference, so an intended opening is never closed."""
+    ReferenceNormals), each loop's fill is refined to the rim's edge length and its new
+    vertices moved onto the reference (`projection` closest / normal; none keeps the plain
+    fill), and a loop whose fill lies off the reference (more than `max_off` of it farther
+    than `gap`) is left open: that is an opening the reference has too (a barrel's mouth), not
+    a hole.  None when no loop is left to fill."""
     target = np.unique(np.asarray(target, dtype=np.int64))
     he, fo = _open_halfedges(mesh)
     if len(he) == 0:
@@ -228,38 +256,29 @@ def fill_holes(mesh: PolyMesh, target: np.ndarray, reference=None, projection: s
     tris, loops = fill_loops(mesh, he, fo)
     on_target = set(he[inside[fo]].ravel().tolist())
     keep = [(t, lp) for t, lp in zip(tris, loops) if on_target.intersection(lp)]
-    if not keep:
+    V = mesh.vertices
+    fills, news, n_new, skipped = [], [], 0, 0
+    for t, lp in keep:
+        new_v, f = (np.zeros((0, 3)), t) if reference is None or projection == "none" else \
+            _fit(V, t, np.asarray(lp), reference, projection)
+        if reference is not None:
+            pts, _ = sample_surface(PolyMesh(np.concatenate([V, new_v]), f), 200, np.random.default_rng(0))
+            if len(pts) and (reference.distance(pts, gap) > gap).mean() > max_off:
+                skipped += 1
+                continue
+        fills.append(np.where(f >= len(V), f + n_new, f))
+        news.append(new_v)
+        n_new += len(new_v)
+    if not fills:
         return None
-    fill = np.concatenate([t for t, _ in keep])
-    new_v = np.zeros((0, 3))
-    if reference is not None:
-        V = mesh.vertices
-        rim = np.concatenate([np.stack([lp, np.roll(lp, -1)], 1) for _, lp in keep])
-        edge = np.linalg.norm(V[rim[:, 0]] - V[rim[:, 1]], axis=1).mean()
-        # the fill's plane normal (area-weighted), for projecting along it
-        a, b, c = V[fill[:, 0]], V[fill[:, 1]], V[fill[:, 2]]
-        nrm = np.cross(b - a, c - a).sum(0)
-        new_v, fill = refine(V, fill, max_edge=1.5 * edge)
-        if len(new_v) and np.linalg.norm(nrm) > 0:
-            nrm = nrm / np.linalg.norm(nrm)
-            reach = 3 * edge
-            project = project_onto if projection == "closest" else project_along
-            new_v = project(reference, new_v, nrm, reach)
-            # one pass of umbrella smoothing over the new vertices, then onto the surface again
-            allv = np.concatenate([V, new_v])
-            e = np.stack([fill, np.roll(fill, -1, axis=1)], 2).reshape(-1, 2)
-            e = e[e[:, 0] >= len(V)]
-            acc = np.zeros_like(new_v)
-            np.add.at(acc, e[:, 0] - len(V), allv[e[:, 1]])
-            deg = np.bincount(e[:, 0] - len(V), minlength=len(new_v))[:, None]
-            new_v = np.where(deg > 0, acc / np.maximum(deg, 1), new_v)
-            new_v = project(reference, new_v, nrm, reach)
+    fill = np.concatenate(fills)
+    new_v = np.concatenate(news)
     k = max(mesh.faces.shape[1], 3)
     base = np.pad(mesh.faces[target], ((0, 0), (0, k - mesh.faces.shape[1])), constant_values=-1)
     fill = np.pad(fill, ((0, 0), (0, k - 3)), constant_values=-1)
     return Patch(new_v, np.concatenate([base, fill]), "liepa",
-                 {"filled_loops": len(keep), "fill_faces": int(len(fill)), "new_vertices": int(len(new_v)),
-                  "projection": projection if reference is not None else "none"})
+                 {"filled_loops": len(fills), "left_open": skipped, "fill_faces": int(len(fill)),
+                  "new_vertices": int(len(new_v)), "projection": projection if reference is not None else "none"})
 
 
 def fill_region(mesh: PolyMesh, target: np.ndarray) -> Patch | None:

@@ -144,6 +144,28 @@ def test_gate_never_closes_an_opening_the_reference_has_too():
     p = fill_holes(opened, t)
     res, _ = check(opened, t, c, p, normals)
     assert not res.ok and "off the reference" in res.reason and res.off_reference > 0.05
+    assert fill_holes(opened, t, normals) is None and fill_candidates(opened, t, normals) == []
+
+
+def test_a_hole_is_filled_and_an_opening_beside_it_left_open():
+    """Both loops run along the target; the reference has the opening but not the hole."""
+    full = cube_sphere(12)
+    opening = grow(full, [12 * 6 + 3], 1)
+    reference = remove_faces(full, opening)
+    hole = grow(full, [12 * 6 + 8], 1)
+    damaged = remove_faces(full, np.concatenate([opening, hole]))
+    ref_n = ReferenceNormals(reference)
+    rim = np.unique(full.faces[np.concatenate([opening, hole])])
+    seeds = [i for i in range(damaged.n_faces) if np.isin(damaged.faces[i], rim).any()]
+    t = grow(damaged, seeds, 1)
+    assert fill_holes(damaged, t).info["filled_loops"] == 2
+    p = fill_holes(damaged, t, ref_n)
+    assert p.info["filled_loops"] == 1 and p.info["left_open"] == 1
+    c = np.concatenate(bfs_rings(damaged, t, 1)[1:])
+    res, w = check(damaged, t, c, p, ref_n)
+    assert res.ok, res.reason
+    out = apply(damaged, [(t, w)])
+    assert len(boundary_edges(out)) == len(boundary_edges(reference))   # the opening's rim only
 
 
 def test_refine_splits_interior_chords_only_and_keeps_the_loop():
@@ -191,7 +213,7 @@ def test_liepa_fill_follows_a_curved_reference():
     out = apply(holed, [(t, w)])
     assert len(boundary_edges(out)) == 0
     cands = fill_candidates(holed, t, fine_n)
-    assert [p.info["projection"] for p in cands] == ["closest", "normal", "none"]
+    assert [p.info["projection"] for p in cands] == ["closest", "normal"]   # the flat one is off it
     along = cands[1]
     assert np.array_equal(along.faces, onref.faces)                      # same fill, other projection
     assert distance_to_triangles(along.vertices, fine.vertices, tris).max() < 1e-6

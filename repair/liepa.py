@@ -23,6 +23,9 @@ from polymesh.sampling import sample_surface
 from .gate import Patch
 
 MAX_LOOP = 200   # loops longer than this are not filled (O(n^3))
+# interior fill edges longer than one of these times the rim's mean edge are split (up to 3
+# times); each loop gets the coarsest of them whose fill lies on the reference
+REFINE_EDGES = (1.5, 0.75, 0.5)
 
 
 def _open_halfedges(mesh: PolyMesh):
@@ -214,14 +217,14 @@ def fill_candidates(mesh: PolyMesh, target: np.ndarray, reference) -> list[Patch
     return out
 
 
-def _fit(V: np.ndarray, tris: np.ndarray, loop: np.ndarray, reference, projection: str):
+def _fit(V: np.ndarray, tris: np.ndarray, loop: np.ndarray, reference, projection: str, factor: float):
     """One loop's fill refined to the rim's edge length and moved onto the reference (one
     umbrella-smoothing pass in between).  Returns (new vertices, triangles)."""
     rim = np.stack([loop, np.roll(loop, -1)], 1)
     edge = np.linalg.norm(V[rim[:, 0]] - V[rim[:, 1]], axis=1).mean()
     a, b, c = V[tris[:, 0]], V[tris[:, 1]], V[tris[:, 2]]
     nrm = np.cross(b - a, c - a).sum(0)             # the fill's area-weighted normal
-    new_v, fill = refine(V, tris, max_edge=1.5 * edge)
+    new_v, fill = refine(V, tris, max_edge=factor * edge)
     if not len(new_v) or np.linalg.norm(nrm) == 0:
         return new_v, fill
     nrm = nrm / np.linalg.norm(nrm)
@@ -258,12 +261,22 @@ def fill_holes(mesh: PolyMesh, target: np.ndarray, reference=None, projection: s
     keep = [(t, lp) for t, lp in zip(tris, loops) if on_target.intersection(lp)]
     V = mesh.vertices
     fills, news, n_new, skipped = [], [], 0, 0
+    def off(new_v, f) -> bool:
+        pts, _ = sample_surface(PolyMesh(np.concatenate([V, new_v]), f), 200, np.random.default_rng(0))
+        return bool(len(pts)) and (reference.distance(pts, gap) > gap).mean() > max_off
+
     for t, lp in keep:
-        new_v, f = (np.zeros((0, 3)), t) if reference is None or projection == "none" else \
-            _fit(V, t, np.asarray(lp), reference, projection)
-        if reference is not None:
-            pts, _ = sample_surface(PolyMesh(np.concatenate([V, new_v]), f), 200, np.random.default_rng(0))
-            if len(pts) and (reference.distance(pts, gap) > gap).mean() > max_off:
+        if reference is None or projection == "none":
+            new_v, f = np.zeros((0, 3)), t
+            if reference is not None and off(new_v, f):
+                skipped += 1
+                continue
+        else:
+            for factor in REFINE_EDGES:          # the coarsest fill that follows the reference
+                new_v, f = _fit(V, t, np.asarray(lp), reference, projection, factor)
+                if not off(new_v, f):
+                    break
+            else:
                 skipped += 1
                 continue
         fills.append(np.where(f >= len(V), f + n_new, f))

@@ -135,22 +135,22 @@ def test_meshfim_repairer_runs_in_the_rounds_and_the_gate_judges_it(small_ckpt):
     assert np.array_equal(res.mesh.vertices[:mesh.n_vertices], mesh.vertices)
 
 
-def test_meshfim_infill_keeps_every_other_face_and_vertex(small_ckpt, tmp_path):
+def test_meshfim_infill_with_the_shipped_weights_keeps_every_other_face_and_vertex(small_ckpt, tmp_path, capsys):
     from pipeline.cli import main
     faces = tmp_path / "faces.json"
     faces.write_text("[10, 11, 12]")
     src = SAMPLES / "meshes" / "well_clean.obj"
     out = tmp_path / "edited.obj"
     rc = main(["infill", str(src), "--ref", str(SAMPLES / "refs" / "well_clean.ply"), "--faces", str(faces),
-               "--out", str(out), "--samples", "2", "--weights", str(small_ckpt)])
+               "--out", str(out), "--samples", "8"])          # the default model, out of the box
+    line = capsys.readouterr().out.strip().splitlines()
+    assert rc == 0 and len(line) == 1 and line[0].startswith("faces in 3, faces out ")
     mesh, got = load(src), load(out)
-    if rc == 0:
-        keep = np.setdiff1d(np.arange(mesh.n_faces), [10, 11, 12])
-        k = mesh.faces.shape[1]
-        assert np.array_equal(got.faces[:len(keep), :k], mesh.faces[keep])
-        assert np.array_equal(got.vertices[:mesh.n_vertices], mesh.vertices)
-    else:
-        assert rc == 2 and not out.exists()       # "produced no face" is a clean, one-line failure
+    keep = np.setdiff1d(np.arange(mesh.n_faces), [10, 11, 12])
+    k = mesh.faces.shape[1]
+    assert np.array_equal(got.faces[:len(keep), :k], mesh.faces[keep])
+    assert np.array_equal(got.vertices[:mesh.n_vertices], mesh.vertices)
+    assert got.n_faces > len(keep)
     faces.write_text("[10, 99999]")
     assert main(["infill", str(src), "--ref", str(SAMPLES / "refs" / "well_clean.ply"), "--faces", str(faces),
                  "--out", str(tmp_path / "x.obj"), "--weights", str(small_ckpt)]) == 2

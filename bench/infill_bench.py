@@ -14,7 +14,8 @@ computed against the clean mesh:
                                            [--ablate]
 
 --ablate adds MeshFIM rows that each change one decoding choice of the default (K = 1; no
-done signal; block order off, so decoding can loop), with three diagnostics per row: regions
+done signal, i.e. neither cover_boundary nor stop_when_closed; block order off, so decoding
+can loop), with three diagnostics per row: regions
 whose patch ended by [eos], patches that repeat a face, and faces per patch.
 """
 from __future__ import annotations
@@ -61,7 +62,6 @@ def main(argv=None):
         variants["MeshFIM"] = (base, args.samples)
         if args.ablate:
             variants["MeshFIM, K = 1"] = (base, 1)
-            variants["MeshFIM, no stop when closed"] = (base.with_sampling(stop_when_closed=False), args.samples)
             variants["MeshFIM, no done signal"] = (base.with_sampling(cover_boundary=False, stop_when_closed=False),
                                                    args.samples)
             variants["MeshFIM, block order off (can loop)"] = (base.with_sampling(strict_order=False),

@@ -235,6 +235,8 @@ def test_sampled_blocks_obey_the_grammar():
     for r in Sampler(m).generate(bt, k=4, temperature=1.0, max_faces=10, seed=1):
         rows = [tuple(x) for x in r["blocks"].tolist()]
         assert rows == sorted(rows) and len(set(rows)) == len(rows)   # strictly increasing
+        sets = {frozenset(tuple(b[i:i + 3]) for i in range(0, 12, 3) if b[i] != pad) for b in rows}
+        assert len(sets) == len(rows)                                 # no face twice, reversed or not
         for blk in r["blocks"].reshape(-1, 4, 3):
             real = [tuple(v) for v in blk.tolist() if v[0] != pad]
             assert len(real) >= 3 and len(set(real)) == len(real) and real[0] == min(real)

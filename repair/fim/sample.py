@@ -10,7 +10,8 @@ sequences:
   edge used once, every other edge of the patch twice;
 - PAD only at the 4th vertex (a triangle), which then pads the block to its end;
 - each block strictly after the previous one in token order (the canonical face order; a
-  repeated face is impossible, so decoding cannot loop), each face starting at its lowest
+  repeated face is impossible, so decoding cannot loop), no face on the vertex set of an
+  earlier face (the same face reversed or rotated), each face starting at its lowest
   vertex (every later vertex strictly after the first, in YXZ order), no vertex twice in a face
   (`strict_order=False` drops the block order, for measuring what it buys);
 - a new vertex may not equal a candidate vertex: the pointer is the one way to name it.
@@ -38,6 +39,7 @@ class _Cand:
     new: list = field(default_factory=list)        # new target vertex triples (pointer order)
     new_face: list = field(default_factory=list)   # face index that introduced each
     used: set = field(default_factory=set)         # vertex triples of finished blocks
+    facesets: set = field(default_factory=set)     # vertex sets of finished blocks (frozensets)
     edges: dict = field(default_factory=dict)      # edge (frozenset of 2 triples) -> faces using it
     closed: bool = False                           # the blocks so far close the hole exactly
     done: bool = False
@@ -150,9 +152,16 @@ class Sampler:
             hi = min(left) if left else None
             if hi is not None and list(c.cur) == list(hi[:s]):
                 coords[hi[s] + 1:] = False
+        # no face on the vertex set of an earlier one (a face twice, or reversed, is a loop too)
+        if v == 3 and k == 2:
+            for fs in c.facesets:
+                if len(fs) == 4 and set(face_verts) < fs:
+                    (r,) = fs - set(face_verts)
+                    if tuple(r[:2]) == tuple(part):
+                        coords[r[2]] = False
         ok[:L] = coords
         if s == 9:   # a triangle: [PAD PAD PAD] as one choice, compared as a triple
-            ok[PAD] = not (eq and prev[9] >= L)
+            ok[PAD] = not (eq and prev[9] >= L) and frozenset(face_verts) not in c.facesets
         if s == 0 and len(c.blocks) >= 1:
             ok[EOS] = not (self.cover_boundary and not bdry <= c.used)
         if k == 0 and self.cfg.pointer:
@@ -167,6 +176,8 @@ class Sampler:
                 if v >= 1 and not t > tuple(first):
                     continue
                 if hi is not None and s == 0 and t > hi:
+                    continue
+                if v == 3 and frozenset(face_verts + [t]) in c.facesets:
                     continue
                 ok[L + 2 + a] = True
         return ok
@@ -291,6 +302,8 @@ class Sampler:
                     continue
                 c.blocks.append(list(c.cur))
                 c.used.update(tuple(c.cur[3 * vi:3 * vi + 3]) for vi in range(4))
+                c.facesets.add(frozenset(tuple(c.cur[3 * vi:3 * vi + 3]) for vi in range(4)
+                                         if c.cur[3 * vi] != self.PAD))
                 if self.stop_when_closed:
                     for e in _block_edges(c.cur, self.PAD):
                         c.edges[e] = c.edges.get(e, 0) + 1

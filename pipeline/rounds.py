@@ -139,5 +139,6 @@ def _propose(name, mesh_u, target, context, ref_u, ref_normals, gate_cfg, cfg, m
         p = flip_back(mesh_u, target, ref_normals, gate_cfg.facing_radius)
         return None if p is None else [p]
     if name == "liepa":
-        return fill_candidates(mesh_u, target, ref_normals) or None
+        return fill_candidates(mesh_u, target, ref_normals, gate_cfg.reference_gap,
+                               gate_cfg.max_off_reference) or None
     raise KeyError(f"unknown repairer {name!r} (meshfim, flip, liepa)")

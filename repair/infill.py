@@ -55,8 +55,7 @@ class MeshFIMRepairer:
         self.model, self.cfgs, _ = load_checkpoint(path, device)
         self.model.eval()
         self.sampling = sampling
-        self.sampler = Sampler(self.model, cover_boundary=sampling.cover_boundary,
-                               strict_order=sampling.strict_order, stop_when_closed=sampling.stop_when_closed)
+        self.sampler = Sampler.from_config(self.model, sampling)
         self.device = device
         self.path = path
 
@@ -67,9 +66,7 @@ class MeshFIMRepairer:
         other = object.__new__(MeshFIMRepairer)
         other.__dict__.update(self.__dict__)
         other.sampling = self.sampling.override(**kw)
-        other.sampler = Sampler(self.model, cover_boundary=other.sampling.cover_boundary,
-                                strict_order=other.sampling.strict_order,
-                                stop_when_closed=other.sampling.stop_when_closed)
+        other.sampler = Sampler.from_config(self.model, other.sampling)
         return other
 
     def candidates(self, mesh: PolyMesh, target: np.ndarray, reference: PolyMesh, k: int = 8,

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from configs import GateConfig
 from polymesh import PolyMesh
 from polymesh.graph import directed_edges, edge_groups
 from polymesh.proximity import closest_on_triangles
@@ -204,14 +205,17 @@ def project_along(reference, points: np.ndarray, normal: np.ndarray, max_dist: f
 PROJECTIONS = ("closest", "normal", "none")
 
 
-def fill_candidates(mesh: PolyMesh, target: np.ndarray, reference) -> list[Patch]:
+def fill_candidates(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfig.reference_gap,
+                    max_off: float = GateConfig.max_off_reference) -> list[Patch]:
     """The hole fills the gate chooses among, in this order: refined and moved to the closest
     facing reference point; refined and moved along the fill's normal (better where sheets
     lie close together); the plain fill, no new vertex.  A variant that leaves every loop open
-    (all off the reference) is not a candidate."""
+    (all off the reference) is not a candidate.  The loops are found and triangulated once."""
+    target = np.unique(np.asarray(target, dtype=np.int64))
+    loops = _target_loops(mesh, target)
     out = []
     for how in PROJECTIONS:
-        p = fill_holes(mesh, target, reference, how)
+        p = _fill(mesh, target, loops, reference, how, gap, max_off)
         if p is not None:
             out.append(p)
     return out
@@ -241,8 +245,20 @@ def _fit(V: np.ndarray, tris: np.ndarray, loop: np.ndarray, reference, projectio
     return project(reference, new_v, nrm, reach), fill
 
 
+def _target_loops(mesh: PolyMesh, target: np.ndarray) -> list:
+    """(Liepa triangles, loop vertex ids) of every open loop with an edge on a target face."""
+    he, fo = _open_halfedges(mesh)
+    if len(he) == 0:
+        return []
+    inside = np.zeros(mesh.n_faces, bool)
+    inside[target] = True
+    tris, loops = fill_loops(mesh, he, fo)
+    on_target = set(he[inside[fo]].ravel().tolist())
+    return [(t, lp) for t, lp in zip(tris, loops) if on_target.intersection(lp)]
+
+
 def fill_holes(mesh: PolyMesh, target: np.ndarray, reference=None, projection: str = "closest",
-               gap: float = 0.01, max_off: float = 0.05) -> Patch | None:
+               gap: float = GateConfig.reference_gap, max_off: float = GateConfig.max_off_reference) -> Patch | None:
     """The target unchanged plus fills of the open loops (holes) that run along it: every loop
     of open edges with at least one edge on a target face.  With a `reference` (a
     ReferenceNormals), each loop's fill is refined to the rim's edge length and its new
@@ -251,16 +267,15 @@ def fill_holes(mesh: PolyMesh, target: np.ndarray, reference=None, projection: s
     than `gap`) is left open: that is an opening the reference has too (a barrel's mouth), not
     a hole.  None when no loop is left to fill."""
     target = np.unique(np.asarray(target, dtype=np.int64))
-    he, fo = _open_halfedges(mesh)
-    if len(he) == 0:
-        return None
-    inside = np.zeros(mesh.n_faces, bool)
-    inside[target] = True
-    tris, loops = fill_loops(mesh, he, fo)
-    on_target = set(he[inside[fo]].ravel().tolist())
-    keep = [(t, lp) for t, lp in zip(tris, loops) if on_target.intersection(lp)]
+    return _fill(mesh, target, _target_loops(mesh, target), reference, projection, gap, max_off)
+
+
+def _fill(mesh: PolyMesh, target: np.ndarray, keep: list, reference, projection: str, gap: float,
+          max_off: float) -> Patch | None:
+    """fill_holes on loops already found (`_target_loops`)."""
     V = mesh.vertices
     fills, news, n_new, skipped = [], [], 0, 0
+
     def off(new_v, f) -> bool:
         pts, _ = sample_surface(PolyMesh(np.concatenate([V, new_v]), f), 200, np.random.default_rng(0))
         return bool(len(pts)) and (reference.distance(pts, gap) > gap).mean() > max_off

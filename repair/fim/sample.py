@@ -89,6 +89,12 @@ class Sampler:
         self.L = model.cfg.levels
         self.PAD, self.EOS = model.PAD, model.EOS
 
+    @classmethod
+    def from_config(cls, model: MeshFIM, sc) -> "Sampler":
+        """A sampler with the grammar switches of a `configs.SamplingConfig`."""
+        return cls(model, cover_boundary=sc.cover_boundary, strict_order=sc.strict_order,
+                   stop_when_closed=sc.stop_when_closed)
+
     # --- caches -------------------------------------------------------------------------
     @staticmethod
     def _caches(blocks, B, T, device, dtype):
@@ -228,11 +234,11 @@ class Sampler:
                 yc = blk(yc, mask=tm[None, None], cache=c, pos=0)
             tpos = SLOTS * Fc
         h_last = h[:, -1].expand(k, -1)                     # state at [E_ctx]
-        n_ctx = int(b["cand_valid"][0].sum()) if cfg.pointer else 0
-        cand_tok = b["cand"][0, :n_ctx].cpu().numpy()
-        rim = self._rim(b) if self.stop_when_closed else frozenset()
         nc_all = int(b["cand_valid"][0].sum())              # distinct context triples (pointer or not)
         all_tok = b["cand"][0, :nc_all].cpu().numpy()
+        n_ctx = nc_all if cfg.pointer else 0
+        cand_tok = all_tok[:n_ctx]
+        rim = self._rim(b) if self.stop_when_closed else frozenset()
         bdry = frozenset(tuple(int(x) for x in t) for t in all_tok[b["cand_bdry"][0, :nc_all].cpu().numpy()])
         n_slots = n_ctx + 4 * max_faces
         keys = torch.zeros(k, n_slots, cfg.d_tok, device=dev, dtype=dtype)

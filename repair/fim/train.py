@@ -82,17 +82,17 @@ def load_checkpoint(path, device="cpu") -> tuple[MeshFIM, dict, dict]:
     return model, cfgs, ck
 
 
-def export_weights(src, dst, half: bool = True, extra: dict | None = None) -> Path:
+def export_weights(src, dst, half: bool = True) -> Path:
     """The shippable form of a checkpoint: weights only (no optimizer state), fp16 by default
     (half the bytes; a fp32 model loads them by rounding nothing further), with the step, the
-    configs and `extra` (e.g. the run's losses) kept.  Written atomically."""
+    configs and the checkpoint's `extra` kept.  Written atomically."""
     ck = torch.load(src, map_location="cpu", weights_only=True)
     sd = {k: (v.half() if half and v.is_floating_point() else v) for k, v in ck["model"].items()}
     dst = Path(dst)
     dst.parent.mkdir(parents=True, exist_ok=True)
     tmp = dst.with_name(dst.name + ".tmp")
     torch.save({"model": sd, "opt": None, "step": ck["step"], "configs": ck["configs"],
-                "extra": {**ck.get("extra", {}), **(extra or {})}}, tmp)
+                "extra": ck.get("extra", {})}, tmp)
     os.replace(tmp, dst)
     return dst
 

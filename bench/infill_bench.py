@@ -15,7 +15,7 @@ computed against the clean mesh:
 
 --ablate adds MeshFIM rows that each change one decoding choice of the default (K = 1; no
 done signal, i.e. neither cover_boundary nor stop_when_closed; block order off, so decoding
-can loop), with three diagnostics per row: regions
+can loop; new vertices not held to the reference surface), with three diagnostics per row: regions
 whose patch ended by [eos], patches that repeat a face, and faces per patch.
 """
 from __future__ import annotations
@@ -66,6 +66,8 @@ def main(argv=None):
                                                    args.samples)
             variants["MeshFIM, block order off (can loop)"] = (base.with_sampling(strict_order=False),
                                                                 args.samples)
+            variants["MeshFIM, not held to the reference"] = (base.with_sampling(on_reference=False),
+                                                               args.samples)
     dcfg = DataConfig(min_faces=8, max_faces=48)
     scores = {**{k: [] for k in variants}, "Liepa": [], "Butterfly": [], "no edit": []}
     diag = {k: {"ended": 0, "repeat": 0, "faces": 0} for k in variants}

@@ -44,5 +44,7 @@ class SamplingConfig(Overridable):
     cover_boundary: bool = True   # "done" signal: [eos] only once every exposed boundary vertex is used
     stop_when_closed: bool = True # ... and [eos] forced once the patch closes the hole exactly
     strict_order: bool = True     # each face strictly after the previous one: decoding cannot loop
+    on_reference: bool = True     # new vertices only in cells the reference surface crosses, then onto it
+    reference_margin: float = 0.25  # ... within the region's box grown by this share of its size
     face_budget: float = 3.0      # at most this many faces per target face ...
     min_face_budget: int = 8      # ... and never fewer than this (capped by the model's max_tgt_faces)

@@ -1,10 +1,11 @@
 """One region in, candidate patches out: MeshFIM on a target region of a mesh.
 
 The target is removed, its 3-ring context tokenized in the region's frame, K candidates are
-sampled in one batch (the first greedy, the rest with temperature / top-p), decoded with the
-weld in token space (context vertices are reused exactly), and ranked by a stated score:
-boundary vertices matched (more is better), then overflow onto the rest of the mesh, then the
-one-way Chamfer distance from the patch to the reference.
+sampled in one batch (the first greedy, the rest with temperature / top-p), new vertices held
+to the reference surface (repair/fim/surface.py), decoded with the weld in token space (context
+vertices are reused exactly), and ranked by a stated score: boundary vertices matched (more is
+better), then overflow onto the rest of the mesh above the gate's theta_ovf or not (the gate's
+own test), then the one-way Chamfer distance from the patch to the reference, then overflow.
 """
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ from polymesh.proximity import distance_to_triangles
 from polymesh.sampling import sample_surface
 from polymesh.triangulate import triangulate
 
+from .fim.surface import onto_surface
 from .gate import Patch, overflow_ratio
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "meshfim-tiny.pt"
@@ -32,9 +34,10 @@ class Scored:
     boundary: int
     overflow: float
     chamfer: float
+    overflows: bool = False       # overflow above the gate's theta_ovf (the gate would reject it)
 
     def key(self):
-        return (-self.matched, self.overflow, self.chamfer)
+        return (-self.matched, self.overflows, self.chamfer, self.overflow)
 
 
 class MeshFIMRepairer:
@@ -69,6 +72,18 @@ class MeshFIMRepairer:
         other.sampler = Sampler.from_config(self.model, other.sampling)
         return other
 
+    def _surface(self, mesh: PolyMesh, target, ctx, reference: PolyMesh, ex):
+        """The reference's token cells near the region (target and context, box grown by
+        `reference_margin`); context triples added for a model that names them by value."""
+        from .fim.surface import SurfaceCells
+
+        f = mesh.faces[np.concatenate([target, ctx])]
+        p = mesh.vertices[np.unique(f[f >= 0])]
+        lo, hi = p.min(0), p.max(0)
+        grow = self.sampling.reference_margin * float((hi - lo).max()) + 2 * ex.frame.step()
+        extra = None if self.cfgs["model"].pointer else ex.frame.quantize(p)
+        return SurfaceCells.of(reference, ex.frame, lo - grow, hi + grow, extra)
+
     def candidates(self, mesh: PolyMesh, target: np.ndarray, reference: PolyMesh, k: int = 8,
                    seed: int = 0, gate_cfg: GateConfig = GateConfig(), context: np.ndarray | None = None) -> list[Scored]:
         """Ranked candidate patches for `target` (all unit-sphere frame)."""
@@ -89,11 +104,12 @@ class MeshFIMRepairer:
         b = to_torch(collate([(ex, clouds)], tcfg.levels, with_labels=False, pointer=mcfg.pointer), self.device)
         sc = self.sampling
         max_faces = min(mcfg.max_tgt_faces, max(sc.min_face_budget, int(sc.face_budget * len(target))))
+        surface = self._surface(mesh, target, ctx, reference, ex) if sc.on_reference else None
         torch.manual_seed(seed)
-        runs = self.sampler.generate(b, k=1, temperature=0.0, max_faces=max_faces, seed=seed)
+        runs = self.sampler.generate(b, k=1, temperature=0.0, max_faces=max_faces, seed=seed, surface=surface)
         if k > 1:
             runs += self.sampler.generate(b, k=k - 1, temperature=sc.temperature, top_p=sc.top_p,
-                                          max_faces=max_faces, seed=seed + 1)
+                                          max_faces=max_faces, seed=seed + 1, surface=surface)
         bd = region_boundary_vertices(mesh, target)
         rest = np.ones(mesh.n_faces, bool)
         rest[target] = False
@@ -105,6 +121,8 @@ class MeshFIMRepairer:
             nv, faces = decode(r["blocks"], ex, mesh.vertices)
             if len(faces) == 0:
                 continue
+            if surface is not None:
+                nv = onto_surface(nv, reference, ex.frame.step())
             p = Patch(nv, faces, "meshfim", {"candidate": i, "ended": bool(r["ended"]), "faces": int(len(faces))})
             pm = PolyMesh(np.concatenate([mesh.vertices, nv]), faces)
             pts, _ = sample_surface(pm, 500, np.random.default_rng(seed))
@@ -112,7 +130,7 @@ class MeshFIMRepairer:
                 continue
             ovf = overflow_ratio(pts, K, gate_cfg.eps_ovf)
             ch = float(distance_to_triangles(pts[:200], reference.vertices, r_tris).mean())
-            out.append(Scored(p, int(np.isin(bd, faces).sum()), len(bd), ovf, ch))
+            out.append(Scored(p, int(np.isin(bd, faces).sum()), len(bd), ovf, ch, ovf > gate_cfg.theta_ovf))
         out.sort(key=Scored.key)
         return out
 

@@ -408,3 +408,61 @@ def test_shipped_weights_load_and_predict_unseen_meshes_far_better_than_chance()
     trained = evaluate(model, batches, torch.device("cpu"), False)
     untrained = evaluate(MeshFIM(mc), batches, torch.device("cpu"), False)
     assert untrained > 4.5 and trained < 0.5 * untrained
+
+
+# --- held to the reference surface (repair/fim/surface.py) ------------------------------------
+def test_surface_cells_are_cells_the_surface_crosses_and_cover_its_area():
+    from polymesh.proximity import distance_to_triangles
+    from polymesh.sampling import sample_surface
+    from polymesh.triangulate import triangulate
+    from repair.fim.surface import SurfaceCells
+    from repair.fim.tokenizer import _lex_key
+    ref = cube_sphere(4, radius=0.9)
+    fr = Frame.unit(TOK)
+    lo, hi = np.array([-1.0, -1.0, 0.2]), np.array([1.0, 1.0, 1.0])
+    cells = SurfaceCells.of(ref, fr, lo, hi)
+    keys = set(cells.keys.tolist())
+    pts, _ = sample_surface(ref, 200_000, 0)
+    pts = pts[((pts >= lo) & (pts <= hi)).all(1)]
+    hit = np.isin(_lex_key(fr.quantize(pts), 128), cells.keys)
+    assert hit.mean() >= 0.995                                              # all but slivers
+    L = 128
+    tok = np.stack([cells.keys // (L * L), (cells.keys // L) % L, cells.keys % L], 1)
+    d = distance_to_triangles(fr.dequantize(tok), ref.vertices, triangulate(ref)[0])
+    assert d.max() <= np.sqrt(3) / 2 * fr.step() + 1e-9                     # and only crossed cells
+    walked = {(y * L + x) * L + z for y in np.flatnonzero(cells.allowed([]))
+              for x in np.flatnonzero(cells.allowed([y])) for z in np.flatnonzero(cells.allowed([y, x]))}
+    assert walked == keys                                                   # the masks name exactly them
+
+
+def test_sampler_holds_every_new_vertex_to_the_surface_cells():
+    from repair.fim.surface import SurfaceCells
+    from repair.fim.tokenizer import _lex_key
+    torch.manual_seed(4)
+    m = MeshFIM(SMALL).eval()
+    items, _ = one_batch(seed=5)
+    ex = items[0][0]
+    bt = to_torch(collate(items, 128, with_labels=False), "cpu")
+    ref = cube_sphere(6)
+    cells = SurfaceCells.of(ref, ex.frame, np.full(3, -1.1), np.full(3, 1.1))
+    keys = set(cells.keys.tolist())
+    pad, _ = special_tokens(128)
+    ctx = {tuple(t) for t in ex.cand.tolist()}
+
+    def new_vertices(runs):
+        out = [tuple(v) for r in runs for v in r["blocks"].reshape(-1, 3).tolist() if v[0] != pad]
+        return [v for v in out if v not in ctx]
+
+    free = new_vertices(Sampler(m).generate(bt, k=4, temperature=1.0, max_faces=10, seed=1))
+    held = new_vertices(Sampler(m).generate(bt, k=4, temperature=1.0, max_faces=10, seed=1, surface=cells))
+    assert free and any(_lex_key(np.array(v), 128) not in keys for v in free)  # untrained: anywhere
+    assert held and all(int(_lex_key(np.array(v), 128)) in keys for v in held)
+
+
+def test_onto_surface_moves_only_points_within_one_cell_and_lands_them_on_it():
+    from repair.fim.surface import onto_surface
+    ref = PolyMesh(np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], float), np.array([[0, 1, 2, 3]]))
+    p = np.array([[0.1, 0.2, 0.004], [0.3, -0.5, -0.007], [0.0, 0.0, 0.02], [2.0, 0.0, 0.0]])
+    q = onto_surface(p, ref, 0.01)
+    assert np.allclose(q[:2], p[:2] * [1, 1, 0], atol=1e-12)
+    assert np.array_equal(q[2:], p[2:])

@@ -14,7 +14,8 @@ sequences:
   earlier face (the same face reversed or rotated), each face starting at its lowest
   vertex (every later vertex strictly after the first, in YXZ order), no vertex twice in a face
   (`strict_order=False` drops the block order, for measuring what it buys);
-- a new vertex may not equal a candidate vertex: the pointer is the one way to name it.
+- a new vertex may not equal a candidate vertex: the pointer is the one way to name it;
+- with `surface` (repair/fim/surface.py), a new vertex only in a cell the reference crosses.
 """
 from __future__ import annotations
 
@@ -112,9 +113,11 @@ class Sampler:
         return x
 
     # --- grammar ------------------------------------------------------------------------
-    def _allowed(self, c: _Cand, cand_tok: np.ndarray, n_ctx: int, n_slots: int, bdry=frozenset()):
+    def _allowed(self, c: _Cand, cand_tok: np.ndarray, n_ctx: int, n_slots: int, bdry=frozenset(),
+                 surface=None):
         """Boolean mask over [coordinate values, PAD, EOS, candidates] at the next slot;
-        `bdry`: the boundary vertex triples that must be used before [eos]."""
+        `bdry`: the boundary vertex triples that must be used before [eos]; `surface`: the
+        SurfaceCells new vertices must lie in."""
         L, PAD, EOS = self.L, self.PAD, self.EOS
         s = len(c.cur)
         ok = np.zeros(L + 2 + n_slots, bool)
@@ -165,6 +168,8 @@ class Sampler:
                     (r,) = fs - set(face_verts)
                     if tuple(r[:2]) == tuple(part):
                         coords[r[2]] = False
+        if surface is not None:
+            coords &= surface.allowed(part)
         ok[:L] = coords
         if s == 9:   # a triangle: [PAD PAD PAD] as one choice, compared as a triple
             ok[PAD] = not (eq and prev[9] >= L) and frozenset(face_verts) not in c.facesets
@@ -191,10 +196,11 @@ class Sampler:
     # --- decoding -----------------------------------------------------------------------
     @torch.no_grad()
     def generate(self, b: dict, k: int = 1, temperature: float = 0.0, top_p: float = 1.0,
-                 max_faces: int | None = None, seed: int = 0, record: bool = False):
+                 max_faces: int | None = None, seed: int = 0, record: bool = False, surface=None):
         """b: a collated batch of ONE example (no labels).  Returns a list of k dicts with
         'blocks' (n, 12) int tokens and 'ended' (reached [eos]); with record=True also the
-        logits at every step (for the cached-vs-full test)."""
+        logits at every step (for the cached-vs-full test); `surface`: SurfaceCells that new
+        vertices are held to (None: anywhere)."""
         m, cfg = self.m, self.cfg
         dev = b["ctx"].device
         gen = torch.Generator(device="cpu").manual_seed(seed)
@@ -268,7 +274,7 @@ class Sampler:
                     if c.done:
                         chosen.append((self.PAD, False))
                         continue
-                    ok = self._allowed(c, cand_tok, n_ctx, n_slots, bdry)
+                    ok = self._allowed(c, cand_tok, n_ctx, n_slots, bdry, surface)
                     if s % 3 != 0 or not cfg.pointer:
                         ok[self.L + 2:] = False
                     lg = logits[i].float().masked_fill(~torch.from_numpy(ok).to(dev), NEG)

@@ -1,0 +1,107 @@
+"""Holding new vertices to the reference surface (ours, on top of the paper's decoding).
+
+MeshFIM names a new vertex by three quantized coordinates (y, x, z).  The model sees the
+reference only through a coarse point cloud, so on its own it may put a vertex in a cell that
+the reference surface never passes through.  `SurfaceCells` is the set of quantization cells
+(token triples) that the reference surface crosses near the region (the cells of a lattice on
+it a third of a cell apart: every one crossed, and all of them but slivers); the sampler masks every
+coordinate of a new vertex to those cells, one coordinate at a time (the y values whose slab
+holds a cell, then the x values of that row, then the z values of that column), so the model's
+own distribution decides among on-surface cells only.  `onto_surface` then dequantizes each new
+vertex to the closest reference point instead of its cell center, when that point is within one
+cell (the part of the error the quantization made).  Pointer copies of context vertices are
+untouched, so the weld to the boundary stays exact.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from polymesh import PolyMesh
+from polymesh.proximity import closest_on_triangles
+from polymesh.triangulate import triangulate
+
+from .tokenizer import Frame, _lex_key
+
+MAX_LATTICE = 256      # lattice divisions per triangle edge at most (a huge triangle is sampled coarser)
+SPACING = 3           # lattice points per cell edge: the cells a lattice point falls in (>= 99.5% of the area)
+
+
+def _lattice(m: int) -> np.ndarray:
+    """Barycentric weights (P, 3) of the points i/m, j/m (i + j <= m) of a triangle."""
+    i, j = np.meshgrid(np.arange(m + 1), np.arange(m + 1), indexing="ij")
+    keep = i + j <= m
+    a, b = i[keep] / m, j[keep] / m
+    return np.stack([1 - a - b, a, b], 1)
+
+
+def surface_points(vertices: np.ndarray, tris: np.ndarray, spacing: float) -> np.ndarray:
+    """Points on the triangles, no two lattice neighbours farther apart than `spacing`."""
+    if len(tris) == 0:
+        return np.zeros((0, 3))
+    corners = vertices[tris]                                        # (T, 3, 3)
+    edge = np.linalg.norm(corners - corners[:, [1, 2, 0]], axis=2).max(1)
+    m = np.clip(np.ceil(edge / spacing).astype(np.int64), 1, MAX_LATTICE)
+    out = []
+    for mi in np.unique(m):
+        w = _lattice(int(mi))
+        out.append(np.einsum("pk,tkd->tpd", w, corners[m == mi]).reshape(-1, 3))
+    return np.concatenate(out)
+
+
+class SurfaceCells:
+    """Sorted lexicographic keys of token cells the reference surface crosses."""
+
+    def __init__(self, keys: np.ndarray, levels: int):
+        self.keys = np.unique(np.asarray(keys, dtype=np.int64))
+        self.L = levels
+        self._first = np.zeros(levels, bool)
+        self._first[self.keys // (levels * levels)] = True
+
+    @classmethod
+    def of(cls, reference: PolyMesh, frame: Frame, lo: np.ndarray, hi: np.ndarray,
+           extra_tokens: np.ndarray | None = None) -> "SurfaceCells":
+        """The cells of `reference` (same frame as the mesh) inside the box [lo, hi], plus the
+        cells of `extra_tokens` (token triples that must stay nameable, e.g. context vertices
+        of a model without the pointer)."""
+        tris, _ = triangulate(reference)
+        V = reference.vertices
+        c = V[tris] if len(tris) else np.zeros((0, 3, 3))
+        inside = (c.max(1) >= lo).all(1) & (c.min(1) <= hi).all(1)
+        pts = surface_points(V, tris[inside], frame.step() / SPACING)
+        pts = pts[((pts >= lo) & (pts <= hi)).all(1)]
+        keys = [_lex_key(frame.quantize(pts), frame.levels)]
+        if extra_tokens is not None and len(extra_tokens):
+            keys.append(_lex_key(np.asarray(extra_tokens).reshape(-1, 3), frame.levels))
+        return cls(np.concatenate(keys), frame.levels)
+
+    def __len__(self) -> int:
+        return len(self.keys)
+
+    def allowed(self, part) -> np.ndarray:
+        """Boolean mask over the L values of the next coordinate, given the vertex's
+        coordinates so far (`part`: 0, 1 or 2 tokens)."""
+        L = self.L
+        if len(part) == 0:
+            return self._first
+        if len(part) == 1:
+            lo, width, div = int(part[0]) * L * L, L * L, L
+        else:
+            lo, width, div = (int(part[0]) * L + int(part[1])) * L, L, 1
+        a, b = np.searchsorted(self.keys, [lo, lo + width])
+        m = np.zeros(L, bool)
+        m[(self.keys[a:b] // div) % L] = True
+        return m
+
+
+def onto_surface(points: np.ndarray, reference: PolyMesh, max_move: float) -> np.ndarray:
+    """Each point moved to its closest point on the reference when that is within `max_move`
+    (one quantization cell); the others unchanged."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(points) == 0:
+        return points
+    tris, _ = triangulate(reference)
+    d, q = closest_on_triangles(points, reference.vertices, tris, max_dist=max_move)
+    near = np.isfinite(d) & (d <= max_move)
+    out = points.copy()
+    out[near] = q[near]
+    return out

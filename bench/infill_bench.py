@@ -15,8 +15,8 @@ computed against the clean mesh:
 
 --ablate adds MeshFIM rows that each change one decoding choice of the default (K = 1; no
 done signal, i.e. neither cover_boundary nor stop_when_closed; block order off, so decoding
-can loop; new vertices not held to the reference surface), with three diagnostics per row: regions
-whose patch ended by [eos], patches that repeat a face, and faces per patch.
+can loop; new vertices not held to the reference surface), with four diagnostics per row: regions
+whose patch ended by [eos], patches that repeat a face, faces and new vertices per patch.
 """
 from __future__ import annotations
 
@@ -30,6 +30,7 @@ from scipy.spatial import cKDTree
 from bench.detection_bench import dev_meshes
 from configs import DataConfig
 from polymesh import PolyMesh, load
+from polymesh.graph import region_boundary_vertices
 from polymesh.sampling import sample_surface
 from polymesh.transform import Similarity
 from repair.fim.data import context_of, sample_target
@@ -70,7 +71,8 @@ def main(argv=None):
                                                                args.samples)
     dcfg = DataConfig(min_faces=8, max_faces=48)
     scores = {**{k: [] for k in variants}, "Liepa": [], "Butterfly": [], "no edit": []}
-    diag = {k: {"ended": 0, "repeat": 0, "faces": 0} for k in variants}
+    diag = {k: {"ended": 0, "repeat": 0, "faces": 0, "new": 0} for k in variants}
+    interior = 0           # target vertices off the boundary, summed over regions
     secs = {k: 0.0 for k in scores}
     paths = dev_meshes(Path(args.data), args.meshes)
     for i, p in enumerate(paths):
@@ -91,6 +93,8 @@ def main(argv=None):
             else:
                 continue
             seed = 100 * i + j
+            tv = np.unique(mesh_u.faces[target][mesh_u.faces[target] >= 0])
+            interior += len(np.setdiff1d(tv, region_boundary_vertices(mesh_u, target)))
             t = time.perf_counter()
             scores["no edit"].append(score_sample(gt_u, mesh_u, target, context, np.zeros((0, 3)),
                                                   mesh_u.faces[target], seed=seed, gt_tree=tree))
@@ -117,6 +121,7 @@ def main(argv=None):
                     d["ended"] += bool(best.info["ended"])
                     d["repeat"] += repeats_a_face(best.faces)
                     d["faces"] += len(best.faces)
+                    d["new"] += len(best.vertices)
                 scores[name].append(score_sample(gt_u, mesh_u, target, context,
                                                  np.zeros((0, 3)) if best is None else best.vertices,
                                                  np.zeros((0, 3), np.int64) if best is None else best.faces,
@@ -134,11 +139,13 @@ def main(argv=None):
         row = aggregate(sc)
         print(f"| {name} | " + " | ".join(f"{row[c]:.2f}" for c in cols) + f" | {secs[name] / len(sc):.2f} |")
     if variants:
-        print("\n| MeshFIM decoding | ended by [eos] % | repeats a face % | faces per patch |")
-        print("|---|---|---|---|")
+        print("\n| MeshFIM decoding | ended by [eos] % | repeats a face % | faces per patch | new vertices per patch |")
+        print("|---|---|---|---|---|")
         for name, d in diag.items():
             m = max(1, len(scores[name]))
-            print(f"| {name} | {100 * d['ended'] / m:.1f} | {100 * d['repeat'] / m:.1f} | {d['faces'] / m:.1f} |")
+            print(f"| {name} | {100 * d['ended'] / m:.1f} | {100 * d['repeat'] / m:.1f} | {d['faces'] / m:.1f} "
+                  f"| {d['new'] / m:.1f} |")
+        print(f"(the targets: {interior / max(1, n):.1f} vertices off the boundary per region)")
     ne = aggregate(scores["no edit"])
     print(f"\nno-edit reference: OvR {ne['OvR no-edit']:.2f}, A-Overflow {ne['A-Overflow no-edit']:.2f}")
 

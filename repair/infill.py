@@ -129,7 +129,7 @@ class MeshFIMRepairer:
             if len(pts) == 0:
                 continue
             ovf = overflow_ratio(pts, K, gate_cfg.eps_ovf)
-            ch = float(distance_to_triangles(pts[:200], reference.vertices, r_tris).mean())
+            ch = float(distance_to_triangles(pts, reference.vertices, r_tris).mean())
             out.append(Scored(p, int(np.isin(bd, faces).sum()), len(bd), ovf, ch, ovf > gate_cfg.theta_ovf))
         out.sort(key=Scored.key)
         return out

@@ -2,9 +2,10 @@
 
 Each round detects (Alg. 1), stops when no broken point is found or at most tau_fp (a likely
 false positive), extracts regions (Alg. 2), and for each region tries the repairers in order
-(MeshFIM with K candidates, flip-back, the Liepa fill) until one patch passes the gate
-(Alg. 3).  All accepted patches of a round are merged at once (targets are disjoint), so face
-ids of a round all refer to the mesh that round started from.  A region nothing repairs stays
+(MeshFIM with K candidates, then the same with their cracks sealed; flip-back; the Liepa
+fill) until one patch passes the gate (Alg. 3).  All accepted patches of a round are merged at
+once (targets are disjoint), so face ids of a round all refer to the mesh that round started
+from.  A region nothing repairs stays
 as it was.  After the last round one more detection says whether the mesh is repaired.
 
 Input coordinates are kept: work happens in one unit-sphere frame fixed from the input, and
@@ -25,6 +26,7 @@ from polymesh.transform import Similarity, used_vertices
 from repair import gate as gate_mod
 from repair.flip import flip_back
 from repair.liepa import fill_candidates
+from repair.seal import seal
 
 
 @dataclass
@@ -133,8 +135,10 @@ def _propose(name, mesh_u, target, context, ref_u, ref_normals, gate_cfg, cfg, m
     if name == "meshfim":
         if meshfim is None:
             return None
-        cands = meshfim.candidates(mesh_u, target, ref_u, k=cfg.K, seed=seed, gate_cfg=gate_cfg)
-        return [c.patch for c in cands] or None
+        cands = [c.patch for c in meshfim.candidates(mesh_u, target, ref_u, k=cfg.K, seed=seed, gate_cfg=gate_cfg)]
+        if cfg.seal:       # the gate tries every plain patch first
+            cands += [p for p in (seal(mesh_u, target, c) for c in cands) if p is not None]
+        return cands or None
     if name == "flip":
         p = flip_back(mesh_u, target, ref_normals, gate_cfg.facing_radius)
         return None if p is None else [p]

@@ -1,0 +1,49 @@
+"""Sealing the cracks a generated patch leaves (ours; the pipeline's MeshFIM + Liepa hybrid).
+
+A MeshFIM patch may use every boundary vertex and still not close the rim exactly: a rim edge
+or a seam between two of its own faces stays open, and the gate rightly refuses the new open
+edges.  `seal` closes each such crack, a loop of edges open in the merged mesh that the input
+did not have open, with Liepa's minimum-area triangulation (repair/liepa.py) and no new
+vertex, and returns the patch plus those triangles.  The gate still judges the result like any
+other candidate; a crack that is not a simple loop is left, and the gate refuses it.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from polymesh import PolyMesh
+
+from .gate import Patch
+from .liepa import _open_halfedges, fill_loops
+
+
+def _pad(faces: np.ndarray, k: int) -> np.ndarray:
+    faces = np.asarray(faces, dtype=np.int64).reshape(len(faces), -1)
+    return np.pad(faces, ((0, 0), (0, k - faces.shape[1])), constant_values=-1)
+
+
+def seal(mesh: PolyMesh, target: np.ndarray, patch: Patch) -> Patch | None:
+    """`patch` (for `target` of `mesh`) with its cracks triangulated; None when it leaves no
+    crack (nothing to add) or none could be closed."""
+    target = np.unique(np.asarray(target, dtype=np.int64))
+    if len(patch.faces) == 0:
+        return None
+    keep = np.ones(mesh.n_faces, bool)
+    keep[target] = False
+    k = max(mesh.faces.shape[1], np.asarray(patch.faces).shape[1], 3)
+    V = np.concatenate([mesh.vertices, np.asarray(patch.vertices, dtype=np.float64).reshape(-1, 3)])
+    merged = PolyMesh(V, np.concatenate([_pad(mesh.faces[keep], k), _pad(patch.faces, k)]))
+    he, fo = _open_halfedges(merged)
+    if len(he) == 0:
+        return None
+    was_open, _ = _open_halfedges(mesh)
+    old = {tuple(sorted(e)) for e in was_open.tolist()}
+    crack = np.array([tuple(sorted(e)) not in old for e in he.tolist()], bool)
+    if not crack.any():
+        return None
+    tris, loops = fill_loops(merged, he[crack], fo[crack])
+    if not tris:
+        return None
+    fill = np.concatenate(tris)
+    info = {**patch.info, "sealed_loops": len(loops), "seal_faces": int(len(fill))}
+    return Patch(patch.vertices, np.concatenate([_pad(patch.faces, k), _pad(fill, k)]), patch.repairer, info)

@@ -5,8 +5,8 @@ false positive), extracts regions (Alg. 2), and for each region tries the repair
 (MeshFIM with K candidates, then the same with their cracks sealed; flip-back; the Liepa
 fill) until one patch passes the gate (Alg. 3).  All accepted patches of a round are merged at
 once (targets are disjoint), so face ids of a round all refer to the mesh that round started
-from.  A region nothing repairs stays
-as it was.  After the last round one more detection says whether the mesh is repaired.
+from.  A region nothing repairs stays as it was.  After the last round one more detection
+says whether the mesh is repaired.
 
 Input coordinates are kept: work happens in one unit-sphere frame fixed from the input, and
 only new vertices are mapped back; every untouched vertex and face is bit-identical.

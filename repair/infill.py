@@ -21,7 +21,6 @@ from polymesh.proximity import distance_to_triangles
 from polymesh.sampling import sample_surface
 from polymesh.triangulate import triangulate
 
-from .fim.surface import onto_surface
 from .gate import Patch, overflow_ratio
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "meshfim-tiny.pt"
@@ -122,7 +121,7 @@ class MeshFIMRepairer:
             if len(faces) == 0:
                 continue
             if surface is not None:
-                nv = onto_surface(nv, reference, ex.frame.step())
+                nv = surface.onto(nv, ex.frame.step())
             p = Patch(nv, faces, "meshfim", {"candidate": i, "ended": bool(r["ended"]), "faces": int(len(faces))})
             pm = PolyMesh(np.concatenate([mesh.vertices, nv]), faces)
             pts, _ = sample_surface(pm, 500, np.random.default_rng(seed))

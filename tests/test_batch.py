@@ -156,6 +156,30 @@ def test_meshfim_infill_with_the_shipped_weights_keeps_every_other_face_and_vert
                  "--out", str(tmp_path / "x.obj"), "--weights", str(small_ckpt)]) == 2
 
 
+def test_shipped_model_puts_every_new_vertex_on_the_reference():
+    from polymesh.graph import grow
+    from polymesh.proximity import distance_to_triangles
+    from polymesh.transform import Similarity
+    from polymesh.triangulate import triangulate
+    from repair.infill import MeshFIMRepairer
+    mesh = load(SAMPLES / "meshes" / "well_clean.obj")
+    ref = load(SAMPLES / "refs" / "well_clean.ply")
+    fr = Similarity.unit_sphere(np.concatenate([ref.vertices, mesh.vertices]))
+    mesh_u, ref_u = fr.apply_mesh(mesh), fr.apply_mesh(ref)
+    target = grow(mesh_u, [10], 1)
+    tris, _ = triangulate(ref_u)
+    rep = MeshFIMRepairer()
+
+    def new_vertices(r):
+        c = r.candidates(mesh_u, target, ref_u, k=4, seed=0)
+        return np.concatenate([x.patch.vertices for x in c] + [np.zeros((0, 3))])
+
+    held = new_vertices(rep)
+    assert len(held) and distance_to_triangles(held, ref_u.vertices, tris).max() < 1e-9
+    free = new_vertices(rep.with_sampling(on_reference=False))
+    assert len(free) and distance_to_triangles(free, ref_u.vertices, tris).max() > 1e-3
+
+
 def test_infill_of_a_whole_separate_part_is_a_one_line_error(tmp_path, capsys):
     from conftest import cube_sphere
     from pipeline.cli import main

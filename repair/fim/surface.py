@@ -51,11 +51,13 @@ def surface_points(vertices: np.ndarray, tris: np.ndarray, spacing: float) -> np
 class SurfaceCells:
     """Sorted lexicographic keys of token cells the reference surface crosses."""
 
-    def __init__(self, keys: np.ndarray, levels: int):
+    def __init__(self, keys: np.ndarray, levels: int, vertices: np.ndarray | None = None,
+                 tris: np.ndarray | None = None):
         self.keys = np.unique(np.asarray(keys, dtype=np.int64))
         self.L = levels
         self._first = np.zeros(levels, bool)
         self._first[self.keys // (levels * levels)] = True
+        self.vertices, self.tris = vertices, tris        # the reference triangles near the region
 
     @classmethod
     def of(cls, reference: PolyMesh, frame: Frame, lo: np.ndarray, hi: np.ndarray,
@@ -66,13 +68,17 @@ class SurfaceCells:
         tris, _ = triangulate(reference)
         V = reference.vertices
         c = V[tris] if len(tris) else np.zeros((0, 3, 3))
-        inside = (c.max(1) >= lo).all(1) & (c.min(1) <= hi).all(1)
-        pts = surface_points(V, tris[inside], frame.step() / SPACING)
+        near = tris[(c.max(1) >= lo).all(1) & (c.min(1) <= hi).all(1)]
+        pts = surface_points(V, near, frame.step() / SPACING)
         pts = pts[((pts >= lo) & (pts <= hi)).all(1)]
         keys = [_lex_key(frame.quantize(pts), frame.levels)]
         if extra_tokens is not None and len(extra_tokens):
             keys.append(_lex_key(np.asarray(extra_tokens).reshape(-1, 3), frame.levels))
-        return cls(np.concatenate(keys), frame.levels)
+        return cls(np.concatenate(keys), frame.levels, V, near)
+
+    def onto(self, points: np.ndarray, max_move: float) -> np.ndarray:
+        """`onto_surface` on the reference triangles near the region."""
+        return onto_surface(points, PolyMesh(self.vertices, self.tris), max_move)
 
     def __len__(self) -> int:
         return len(self.keys)

@@ -74,6 +74,20 @@ def fill_loops(mesh: PolyMesh, halfedges: np.ndarray, faces_of: np.ndarray) -> t
     return tris, loops
 
 
+def fill_new_openings(before: PolyMesh, after: PolyMesh) -> tuple[list, list]:
+    """fill_loops on the edges open in `after` that `before` had closed (vertex ids shared):
+    the rim a removal exposed, or the cracks a patch left."""
+    he, fo = _open_halfedges(after)
+    if len(he) == 0:
+        return [], []
+    was_open, _ = _open_halfedges(before)
+    old = set(map(tuple, np.sort(was_open, 1).tolist()))
+    new = np.array([tuple(e) not in old for e in np.sort(he, 1).tolist()], bool)
+    if not new.any():
+        return [], []
+    return fill_loops(after, he[new], fo[new])
+
+
 def _unit(v):
     n = np.linalg.norm(v, axis=-1, keepdims=True)
     return v / np.where(n > 0, n, 1)
@@ -315,14 +329,7 @@ def fill_region(mesh: PolyMesh, target: np.ndarray) -> Patch | None:
     keep = np.ones(mesh.n_faces, bool)
     keep[target] = False
     rest = PolyMesh(mesh.vertices, mesh.faces[keep])
-    he, fo = _open_halfedges(rest)
-    # exposed rim: open in the rest, but not open in the mesh
-    he_all, _ = _open_halfedges(mesh)
-    was_open = set(map(tuple, np.sort(he_all, 1).tolist()))
-    sel = np.array([tuple(e) not in was_open for e in np.sort(he, 1).tolist()], bool) if len(he) else np.zeros(0, bool)
-    if not sel.any():
-        return None
-    tris, _ = fill_loops(rest, he[sel], fo[sel])
+    tris, _ = fill_new_openings(mesh, rest)      # the exposed rim
     if not tris:
         return None
     fill = np.concatenate(tris)

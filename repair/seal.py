@@ -14,7 +14,7 @@ import numpy as np
 from polymesh import PolyMesh
 
 from .gate import Patch
-from .liepa import _open_halfedges, fill_loops
+from .liepa import fill_new_openings
 
 
 def _pad(faces: np.ndarray, k: int) -> np.ndarray:
@@ -33,15 +33,7 @@ def seal(mesh: PolyMesh, target: np.ndarray, patch: Patch) -> Patch | None:
     k = max(mesh.faces.shape[1], np.asarray(patch.faces).shape[1], 3)
     V = np.concatenate([mesh.vertices, np.asarray(patch.vertices, dtype=np.float64).reshape(-1, 3)])
     merged = PolyMesh(V, np.concatenate([_pad(mesh.faces[keep], k), _pad(patch.faces, k)]))
-    he, fo = _open_halfedges(merged)
-    if len(he) == 0:
-        return None
-    was_open, _ = _open_halfedges(mesh)
-    old = {tuple(sorted(e)) for e in was_open.tolist()}
-    crack = np.array([tuple(sorted(e)) not in old for e in he.tolist()], bool)
-    if not crack.any():
-        return None
-    tris, loops = fill_loops(merged, he[crack], fo[crack])
+    tris, loops = fill_new_openings(mesh, merged)
     if not tris:
         return None
     fill = np.concatenate(tris)

@@ -71,7 +71,7 @@ class MeshFIMRepairer:
         other.sampler = Sampler.from_config(self.model, other.sampling)
         return other
 
-    def _surface(self, mesh: PolyMesh, target, ctx, reference: PolyMesh, ex):
+    def _surface(self, mesh: PolyMesh, target, ctx, reference: PolyMesh, r_tris, ex):
         """The reference's token cells near the region (target and context, box grown by
         `reference_margin`); context triples added for a model that names them by value."""
         from .fim.surface import SurfaceCells
@@ -81,7 +81,7 @@ class MeshFIMRepairer:
         lo, hi = p.min(0), p.max(0)
         grow = self.sampling.reference_margin * float((hi - lo).max()) + 2 * ex.frame.step()
         extra = None if self.cfgs["model"].pointer else ex.frame.quantize(p)
-        return SurfaceCells.of(reference, ex.frame, lo - grow, hi + grow, extra)
+        return SurfaceCells.of(reference, ex.frame, lo - grow, hi + grow, extra, r_tris)
 
     def candidates(self, mesh: PolyMesh, target: np.ndarray, reference: PolyMesh, k: int = 8,
                    seed: int = 0, gate_cfg: GateConfig = GateConfig(), context: np.ndarray | None = None) -> list[Scored]:
@@ -103,7 +103,8 @@ class MeshFIMRepairer:
         b = to_torch(collate([(ex, clouds)], tcfg.levels, with_labels=False, pointer=mcfg.pointer), self.device)
         sc = self.sampling
         max_faces = min(mcfg.max_tgt_faces, max(sc.min_face_budget, int(sc.face_budget * len(target))))
-        surface = self._surface(mesh, target, ctx, reference, ex) if sc.on_reference else None
+        r_tris, _ = triangulate(reference)
+        surface = self._surface(mesh, target, ctx, reference, r_tris, ex) if sc.on_reference else None
         torch.manual_seed(seed)
         runs = self.sampler.generate(b, k=1, temperature=0.0, max_faces=max_faces, seed=seed, surface=surface)
         if k > 1:
@@ -114,7 +115,6 @@ class MeshFIMRepairer:
         rest[target] = False
         rest[ctx] = False
         K = PolyMesh(mesh.vertices, mesh.faces[rest])
-        r_tris, _ = triangulate(reference)
         out = []
         for i, r in enumerate(runs):
             nv, faces = decode(r["blocks"], ex, mesh.vertices)

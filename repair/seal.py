@@ -13,29 +13,21 @@ import numpy as np
 
 from polymesh import PolyMesh
 
-from .gate import Patch
+from .gate import Patch, apply
 from .liepa import fill_new_openings
-
-
-def _pad(faces: np.ndarray, k: int) -> np.ndarray:
-    faces = np.asarray(faces, dtype=np.int64).reshape(len(faces), -1)
-    return np.pad(faces, ((0, 0), (0, k - faces.shape[1])), constant_values=-1)
 
 
 def seal(mesh: PolyMesh, target: np.ndarray, patch: Patch) -> Patch | None:
     """`patch` (for `target` of `mesh`) with its cracks triangulated; None when it leaves no
     crack (nothing to add) or none could be closed."""
-    target = np.unique(np.asarray(target, dtype=np.int64))
     if len(patch.faces) == 0:
         return None
-    keep = np.ones(mesh.n_faces, bool)
-    keep[target] = False
-    k = max(mesh.faces.shape[1], np.asarray(patch.faces).shape[1], 3)
-    V = np.concatenate([mesh.vertices, np.asarray(patch.vertices, dtype=np.float64).reshape(-1, 3)])
-    merged = PolyMesh(V, np.concatenate([_pad(mesh.faces[keep], k), _pad(patch.faces, k)]))
-    tris, loops = fill_new_openings(mesh, merged)
+    tris, loops = fill_new_openings(mesh, apply(mesh, [(target, patch)]))
     if not tris:
         return None
     fill = np.concatenate(tris)
+    k = max(patch.faces.shape[1], 3)
+    faces = np.concatenate([np.pad(patch.faces, ((0, 0), (0, k - patch.faces.shape[1])), constant_values=-1),
+                            np.pad(fill, ((0, 0), (0, k - 3)), constant_values=-1)])
     info = {**patch.info, "sealed_loops": len(loops), "seal_faces": int(len(fill))}
-    return Patch(patch.vertices, np.concatenate([_pad(patch.faces, k), _pad(fill, k)]), patch.repairer, info)
+    return Patch(patch.vertices, faces, patch.repairer, info)

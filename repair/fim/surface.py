@@ -51,8 +51,7 @@ def surface_points(vertices: np.ndarray, tris: np.ndarray, spacing: float) -> np
 class SurfaceCells:
     """Sorted lexicographic keys of token cells the reference surface crosses."""
 
-    def __init__(self, keys: np.ndarray, levels: int, vertices: np.ndarray | None = None,
-                 tris: np.ndarray | None = None):
+    def __init__(self, keys: np.ndarray, levels: int, vertices: np.ndarray, tris: np.ndarray):
         self.keys = np.unique(np.asarray(keys, dtype=np.int64))
         self.L = levels
         self._first = np.zeros(levels, bool)
@@ -61,11 +60,13 @@ class SurfaceCells:
 
     @classmethod
     def of(cls, reference: PolyMesh, frame: Frame, lo: np.ndarray, hi: np.ndarray,
-           extra_tokens: np.ndarray | None = None) -> "SurfaceCells":
+           extra_tokens: np.ndarray | None = None, tris: np.ndarray | None = None) -> "SurfaceCells":
         """The cells of `reference` (same frame as the mesh) inside the box [lo, hi], plus the
         cells of `extra_tokens` (token triples that must stay nameable, e.g. context vertices
-        of a model without the pointer)."""
-        tris, _ = triangulate(reference)
+        of a model without the pointer); `tris`: the reference triangulated, if the caller
+        has it."""
+        if tris is None:
+            tris, _ = triangulate(reference)
         V = reference.vertices
         c = V[tris] if len(tris) else np.zeros((0, 3, 3))
         near = tris[(c.max(1) >= lo).all(1) & (c.min(1) <= hi).all(1)]
@@ -78,10 +79,7 @@ class SurfaceCells:
 
     def onto(self, points: np.ndarray, max_move: float) -> np.ndarray:
         """`onto_surface` on the reference triangles near the region."""
-        return onto_surface(points, PolyMesh(self.vertices, self.tris), max_move)
-
-    def __len__(self) -> int:
-        return len(self.keys)
+        return _onto(points, self.vertices, self.tris, max_move)
 
     def allowed(self, part) -> np.ndarray:
         """Boolean mask over the L values of the next coordinate, given the vertex's
@@ -102,11 +100,14 @@ class SurfaceCells:
 def onto_surface(points: np.ndarray, reference: PolyMesh, max_move: float) -> np.ndarray:
     """Each point moved to its closest point on the reference when that is within `max_move`
     (one quantization cell); the others unchanged."""
+    return _onto(points, reference.vertices, triangulate(reference)[0], max_move)
+
+
+def _onto(points: np.ndarray, vertices: np.ndarray, tris: np.ndarray, max_move: float) -> np.ndarray:
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if len(points) == 0:
         return points
-    tris, _ = triangulate(reference)
-    d, q = closest_on_triangles(points, reference.vertices, tris, max_dist=max_move)
+    d, q = closest_on_triangles(points, vertices, tris, max_dist=max_move)
     near = np.isfinite(d) & (d <= max_move)
     out = points.copy()
     out[near] = q[near]

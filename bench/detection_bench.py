@@ -89,8 +89,10 @@ def run_mesh(args):
     for kind, n, clean, ref, mesh, defect in variants(index, path, sigma):
         for name, overrides in configs.items():
             cfg = DetectConfig().override(**overrides)
-            det = detect(mesh, ref, cfg)
+            det = detect(mesh, ref, cfg, measure_all=True)
             results = {name: det.clusters}
+            if cfg.support_filter:
+                results[name + "+nofilter"] = det.unfiltered
             if cfg.coverage:
                 bf = det.source == BACKFACE
                 results[name + "+nocov"] = cluster_points(det.points[bf], cfg.eps_cls, cfg.tau_bp,
@@ -102,7 +104,8 @@ def run_mesh(args):
                             "spurious": int(len(h) - sum(h)),
                             # per cluster: points, distinct views, reaches the defect
                             "clusters": [[int(c.size), int(len(np.unique(det.view[c.members]))), bool(x),
-                                          round(float(c.support), 4) if vname == name else None]
+                                          None if vname.endswith("+nocov") else round(float(c.support), 4),
+                                          None if vname.endswith("+nocov") else round(float(c.local_support), 4)]
                                          for c, x in zip(clusters, h)],
                             "timings": det.timings if vname == name else None})
     return out
@@ -170,7 +173,8 @@ def trade_table(rows: list[dict], field: int, name: str, thresholds, sizes=(10, 
 def tables(rows: list[dict]) -> str:
     """The report, then the trade-offs of cluster size against views and against support."""
     return "\n".join([report(rows), trade_table(rows, 1, "views", (1, 2, 3, 4, 5, 6, 8)),
-                      trade_table(rows, 3, "support", (0.0, 0.01, 0.02, 0.03, 0.05, 0.1))])
+                      trade_table(rows, 3, "support", (0.0, 0.01, 0.02, 0.03, 0.05, 0.1)),
+                      trade_table(rows, 4, "local support", (0.0, 0.05, 0.1, 0.15, 0.2, 0.3, 0.4))])
 
 
 def main(argv=None):

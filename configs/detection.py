@@ -38,9 +38,17 @@ class DetectConfig(Overridable):
     # Opening (3x3, this many times) of each view's confirmed pixels (ours): removes the
     # 1-2 pixel bands where a jittered mesh and its reference disagree at rims and silhouettes.
     confirm_open: int = 0
-    # A cluster needs this share of the pixels showing its reference triangles (facing the
-    # camera, over all views) confirmed (ours; 0 = the paper).
-    min_support: float = 0.0
+    # Support filter (ours; False = the paper: every DBSCAN cluster of tau_bp points counts).
+    # A cluster is kept when it has at least big_cluster points, or a support of min_support
+    # (the share of the pixels showing its reference triangles, facing the camera, over all
+    # views, that confirmed), or a local support of min_local_support (the same share counted
+    # inside its own voxels of side local_voxel).  A defect is confirmed wherever it shows;
+    # the disagreement of a mesh that is not exactly its reference shows in a thin band.
+    support_filter: bool = True
+    big_cluster: int = 100
+    min_support: float = 0.02
+    min_local_support: float = 0.3
+    local_voxel: float = 0.01
     # A cluster must be seen from this many distinct views (ours; 1 = the paper).
     min_views: int = 1
     # Coverage test (beyond the paper): the reference is seen at a pixel where the mesh shows

@@ -26,6 +26,7 @@ class Cluster:
     normals: np.ndarray | None = None  # (n, 3) mean reference normal per voxel point
     hole: np.ndarray | None = None     # (n,) voxel point lies where the mesh surface is missing
     support: float = 1.0               # confirmed share of the reference pixels under it (detect)
+    local_support: float = 1.0         # the same, counted in the cluster's own voxels (detect)
 
 
 def cluster_points(points: np.ndarray, eps: float, tau_bp: int, voxel: float,

@@ -50,6 +50,7 @@ class Detection:
     clusters: list[Cluster]
     candidates: int                  # candidate pixels before confirmation
     timings: dict = field(default_factory=dict)
+    unfiltered: list[Cluster] = field(default_factory=list)  # the clusters before the support filter
 
     @property
     def n_broken(self) -> int:
@@ -124,9 +125,57 @@ def _open_per_view(ok: np.ndarray, pix: np.ndarray, key: np.ndarray, size: int, 
     return out
 
 
+def _voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
+    """One int64 per point: its voxel on a grid of side `voxel` (unit-sphere frame)."""
+    k = np.floor(points / voxel).astype(np.int64) + (1 << 20)
+    return (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
+
+
+def _local_support(clusters, points, ref_tri, rast, cams, ref_surface, cfg) -> None:
+    """Each cluster's local support (ours): of all the pixels, over every view, in which the
+    reference is seen facing the camera inside the cluster's own voxels (side local_voxel),
+    the share that confirmed a broken point.  A real defect is confirmed wherever it shows;
+    the disagreement of a mesh that is not exactly its reference shows as a thin band in a
+    few views, inside voxels that every other view sees unbroken.  One more pass of the
+    reference's raster, only for meshes with clusters, only over the triangles under them."""
+    keys, owner = [], []
+    for i, c in enumerate(clusters):
+        k = np.unique(_voxel_keys(points[c.members], cfg.local_voxel))
+        keys.append(k)
+        owner.append(np.full(len(k), i))
+    keys, owner = np.concatenate(keys), np.concatenate(owner)
+    order = np.argsort(keys, kind="stable")
+    keys, owner = keys[order], owner[order]
+    under = np.zeros(len(ref_surface.tris) + 1, dtype=bool)  # by raster id (triangle + 1)
+    under[np.unique(ref_tri[np.concatenate([c.members for c in clusters])]) + 1] = True
+    seen = np.zeros(len(clusters), dtype=np.int64)
+    for cam in cams:
+        rimg = rast.render("ref", cam, cfg.eps_dot)
+        rid = rimg[:, 0].astype(np.int64)
+        pix = np.flatnonzero((rid > 0) & under[np.maximum(rid, 0)])
+        if len(pix) == 0:
+            continue
+        d = cam.pixel_rays(pix)
+        facing = np.einsum("ij,ij->i", ref_surface.normals[rid[pix] - 1], d) < -cfg.ref_facing
+        pix, d = pix[facing], d[facing]
+        k = _voxel_keys(cam.eye + d * rimg[pix, 1, None].astype(np.float64), cfg.local_voxel)
+        at = np.minimum(np.searchsorted(keys, k), len(keys) - 1)
+        hit = keys[at] == k
+        seen += np.bincount(owner[at[hit]], minlength=len(clusters))
+    for c, s in zip(clusters, seen):
+        c.local_support = float(min(1.0, c.size / s)) if s else 1.0
+
+
+def supported(c: Cluster, cfg: DetectConfig) -> bool:
+    """The support filter's verdict on one cluster (see DetectConfig.support_filter)."""
+    return c.size >= cfg.big_cluster or c.support >= cfg.min_support or c.local_support >= cfg.min_local_support
+
+
 def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig(),
-           reference_surface: ReferenceSurface | None = None) -> Detection:
-    """Run Alg. 1 on `mesh` against `reference` (both in input coordinates)."""
+           reference_surface: ReferenceSurface | None = None, measure_all: bool = False) -> Detection:
+    """Run Alg. 1 on `mesh` against `reference` (both in input coordinates).  With
+    `measure_all`, every cluster's local support is computed, not only where the filter
+    needs it (benchmarks)."""
     t0 = time.perf_counter()
     transform = Similarity.unit_sphere(np.concatenate([used_vertices(reference), used_vertices(mesh)]))
     mesh_u = transform.apply_mesh(mesh)
@@ -248,9 +297,19 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
         # wherever it shows; a seam in a thin band of it)
         seen = footprint[np.unique(ref_tri[c.members])].sum()
         c.support = float(c.size / seen) if seen else 1.0
-    if cfg.min_support > 0:
-        clusters = [c for c in clusters if c.support >= cfg.min_support]
+    unfiltered = clusters
+    weak = [c for c in clusters if c.size < cfg.big_cluster and c.support < cfg.min_support]
+    if cfg.support_filter and use_ref_raster and weak:
+        _local_support(weak, points, ref_tri, rast, cams, ref_surface, cfg)
+    if cfg.support_filter:
+        clusters = [c for c in clusters if supported(c, cfg)]
     t_cluster = time.perf_counter() - t
     timings = {"setup": t_setup, "render": t_render, "raycast": t_ray, "cluster": t_cluster,
                "total": time.perf_counter() - t0}
-    return Detection(transform, mesh_u, points, source, view, normal, hole, clusters, n_cand, timings)
+    if measure_all and use_ref_raster:   # untimed: figures for the benchmark's trade-off tables
+        done = {id(c) for c in weak} if cfg.support_filter else set()
+        rest = [c for c in unfiltered if id(c) not in done]
+        if rest:
+            _local_support(rest, points, ref_tri, rast, cams, ref_surface, cfg)
+    return Detection(transform, mesh_u, points, source, view, normal, hole, clusters, n_cand, timings,
+                     unfiltered)

@@ -53,3 +53,15 @@ def triangle_normals(mesh: PolyMesh) -> np.ndarray:
 def face_areas(mesh: PolyMesh) -> np.ndarray:
     tris, face_of = triangulate(mesh)
     return np.bincount(face_of, weights=triangle_areas(mesh.vertices, tris), minlength=mesh.n_faces)
+
+
+def face_widths(mesh: PolyMesh) -> np.ndarray:
+    """Each face's narrowest extent: the least height, over its triangles, of a triangle over
+    its longest edge.  Small for a sliver, whose normal a tiny vertex offset can turn over."""
+    tris, face_of = triangulate(mesh)
+    v = mesh.vertices[tris]
+    longest = np.linalg.norm(v - np.roll(v, -1, axis=1), axis=2).max(axis=1)
+    height = 2 * triangle_areas(mesh.vertices, tris) / np.maximum(longest, 1e-300)
+    out = np.full(mesh.n_faces, np.inf)
+    np.minimum.at(out, face_of, height)
+    return out

@@ -80,6 +80,17 @@ class ReferenceNormals(RayScene):
         against = np.zeros(len(points), bool)
         agree[ray[at][d > 0]] = True
         against[ray[at][d < 0]] = True
+        # Embree's repeated casts step a little past each hit before looking for the next, so
+        # of a two-sided sheet written as two layers a hair apart only the outer one is seen
+        # from outside: look once more from just inside, where the same-facing layer is hit
+        # first.  (Of two exactly coincident layers Embree reports one, either way.)
+        look = np.flatnonzero(against & ~agree)
+        if len(look):
+            hit, loc2, tri2 = self.first_hits(points[look] - normals[look] * radius, normals[look])
+            t2 = np.einsum("ij,ij->i", loc2 - points[look] + normals[look] * radius, normals[look])
+            same = hit & (np.abs(t2 - radius) <= tol)
+            same[same] = np.einsum("ij,ij->i", self.normals[tri2[same]], normals[look][same]) > 0
+            agree[look[same]] = True
         return np.where(agree, 1, np.where(against, -1, 0))
 
     def distance(self, points: np.ndarray, max_dist: float) -> np.ndarray:

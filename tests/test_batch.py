@@ -16,9 +16,10 @@ import pytest
 from pipeline.batch import repair_batch
 from pipeline.rounds import repair_mesh
 from polymesh import load
-from configs import RoundsConfig
+from configs import DetectConfig, RoundsConfig
+from detection.views import fibonacci_sphere
 
-from conftest import ROOT, SAMPLES
+from conftest import ROOT, SAMPLES, flip_faces
 
 FAST = ["--repairers", "flip,liepa", "--quiet"]
 
@@ -59,6 +60,22 @@ def test_rounds_repair_the_flipped_sample_and_touch_nothing_else():
     out_f = res.mesh.faces
     assert res.faces_added == res.faces_changed
     assert set(map(tuple, np.sort(out_f[kept:], 1).tolist())) <= set(map(tuple, np.sort(mesh.faces, 1).tolist()))
+
+
+def test_a_flip_no_view_sees_is_found_by_the_facing_test_and_flipped_back(sphere):
+    # One view: face a faces it, face b is on the far side where no pixel can see it.
+    det_cfg = DetectConfig(N_v=1)
+    view = fibonacci_sphere(1)[0]
+    along = sphere.face_centroids() @ view
+    a, b = int(np.argmax(along)), int(np.argmin(along))
+    bad = flip_faces(sphere, [a, b])
+    cycles = lambda m: {tuple(np.roll(f, -int(np.argmin(f))).tolist()) for f in m.faces}
+    res = repair_mesh(bad, sphere, det_cfg, cfg=RoundsConfig(repairers=("flip",)))
+    assert res.status == "repaired" and res.rounds[0]["inside_out_faces"] == 2
+    assert cycles(res.mesh) == cycles(sphere)              # both wound as the clean mesh again
+    off = repair_mesh(bad, sphere, det_cfg, cfg=RoundsConfig(repairers=("flip",), facing_seeds=False))
+    assert off.status == "repaired"                        # by the paper's criterion ...
+    assert cycles(off.mesh) == cycles(flip_faces(sphere, [b]))   # ... with b still inside out
 
 
 @pytest.mark.slow

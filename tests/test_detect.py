@@ -158,12 +158,36 @@ def test_flip_in_a_two_sided_sheet_needs_only_the_mesh_side_guard():
     assert 64 + 27 in g.target
 
 
-def test_support_of_a_real_defect_is_high_and_min_support_filters(sphere):
+def test_support_of_a_real_defect_is_high_and_the_filter_keeps_only_what_is_supported(sphere):
     bad = flip_faces(sphere, 40)
     ref = subdivide_reference(sphere)
-    det = detect(bad, ref, DetectConfig(min_support=0.0))
+    det = detect(bad, ref, measure_all=True)
     (c,) = det.clusters
     # most pixels showing the reference under a flipped face confirm it (grazing views and
-    # pixels at its edges do not)
-    assert 0.3 < c.support <= 1.0
-    assert detect(bad, ref, DetectConfig(min_support=min(1.0, c.support * 1.01))).clusters == []
+    # pixels at its edges do not), counted by triangle and inside the cluster's own voxels
+    assert 0.3 < c.support <= 1.0 and 0.5 < c.local_support <= 1.0
+    # any one criterion keeps it; failing all three drops it
+    none = dict(big_cluster=c.size + 1, min_support=c.support * 1.01, min_local_support=c.local_support * 1.01)
+    assert detect(bad, ref, DetectConfig(**none)).clusters == []
+    for k in none:
+        kept = detect(bad, ref, DetectConfig(**{**none, k: DetectConfig().__getattribute__(k) * 0}))
+        assert len(kept.clusters) == 1
+    assert len(detect(bad, ref, DetectConfig(**none, support_filter=False)).clusters) == 1
+
+
+def test_the_support_filter_drops_the_thin_bands_of_a_jittered_clean_mesh():
+    # A real dev mesh, jittered by 1e-3 of its radius against its subdivided self: the
+    # paper's clusters are bands where the two disagree by a fraction of a pixel.
+    mesh = load(SAMPLES / "meshes" / "well_clean.obj")
+    rng = np.random.default_rng(3)
+    ref = subdivide_reference(mesh)
+    found = None
+    for _ in range(6):
+        noisy = jitter(mesh, 2e-3, rng)
+        det = detect(noisy, ref, measure_all=True)
+        if det.unfiltered:
+            found = det
+            break
+    assert found is not None, "no jittered copy disagreed with its reference"
+    assert found.clusters == []
+    assert all(c.size < 100 and c.support < 0.02 and c.local_support < 0.3 for c in found.unfiltered)

@@ -183,3 +183,12 @@ def test_sampling_is_area_weighted_and_on_the_surface():
 def test_samples_load_with_quads():
     m = load(SAMPLES / "meshes" / "terrace_hole.obj")
     assert (m.face_sizes == 4).sum() > 100
+
+
+def test_face_widths_are_the_narrowest_triangle_heights():
+    from polymesh.triangulate import face_widths
+
+    v = np.array([[0, 0, 0], [2, 0, 0], [2, 1, 0], [0, 1, 0], [1, 0.01, 0]], float)
+    m = PolyMesh(v, np.array([[0, 1, 2, 3], [0, 1, 4, -1]]))
+    # the 2 x 1 quad's fan triangles have height 2 / sqrt(5) over their diagonal; the sliver 0.01
+    assert np.allclose(face_widths(m), [2 / np.sqrt(5), 0.01])

@@ -49,6 +49,13 @@ class DetectConfig(Overridable):
     min_support: float = 0.02
     min_local_support: float = 0.3
     local_voxel: float = 0.01
+    # Inside-out faces (ours): the faces the reference sees wound the other way (the gate's
+    # facing test, polymesh/facing.py, rays from facing_radius outside 7 points of each
+    # triangle), if at least facing_min_width wide (a sliver's normal is noise), are defects
+    # too: one cluster per connected group that no raster cluster already covers.
+    facing: bool = True
+    facing_radius: float = 0.01
+    facing_min_width: float = 0.005
     # A cluster must be seen from this many distinct views (ours; 1 = the paper).
     min_views: int = 1
     # Coverage test (beyond the paper): the reference is seen at a pixel where the mesh shows

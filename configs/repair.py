@@ -34,8 +34,6 @@ class RoundsConfig(Overridable):
     K: int = 8                    # MeshFIM candidates per region, judged by the gate
     seal: bool = True             # ... then the same with their cracks closed by Liepa (ours, repair/seal.py)
     liepa: bool = True            # the classical fill as a last resort
-    facing_seeds: bool = True     # faces the gate's facing test finds inside out seed regions too (ours)
-    facing_min_width: float = 0.005  # ... if at least this wide (unit sphere; polymesh.triangulate.face_widths)
     seed: int = 0
 
 

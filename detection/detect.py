@@ -12,6 +12,10 @@ Ours, each a switch in configs/detection.py, measured in bench/detection_bench.p
   reference must face the camera (ref_facing) and a back face must be seen as such
   (back_facing), not edge-on; two-sided sheets and folded slivers whose depth order a small
   offset swapped (sheet guards); rims where one ends a little short of the other (rim_gap);
+- the support filter: a cluster counts when it is big, or well confirmed over the pixels
+  that show the reference under it (thin bands of disagreement are not);
+- inside-out faces: faces the reference sees wound the other way (the gate's facing test)
+  are defects too, even where too few pixels show them;
 - a raster pre-filter that sends to Embree only rays where the reference's own raster shows a
   camera-facing surface.
 Each confirmed point is also classified: a hole (the mesh surface is missing there) or a flip
@@ -24,11 +28,14 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from configs import DetectConfig
-from polymesh import PolyMesh, Similarity
+
+from polymesh import PolyMesh, Similarity, graph
+from polymesh.facing import inverted_faces
 from polymesh.transform import used_vertices
-from polymesh.triangulate import triangle_normals
+from polymesh.triangulate import face_widths, triangle_normals
 
 from .cluster import Cluster, cluster_points
 from .confirm import ReferenceSurface
@@ -164,6 +171,28 @@ def _local_support(clusters, points, ref_tri, rast, cams, ref_surface, cfg) -> N
         seen += np.bincount(owner[at[hit]], minlength=len(clusters))
     for c, s in zip(clusters, seen):
         c.local_support = float(min(1.0, c.size / s)) if s else 1.0
+
+
+def _inside_out(mesh_u: PolyMesh, ref_surface: ReferenceSurface, clusters: list[Cluster],
+                cfg: DetectConfig) -> list[Cluster]:
+    """Clusters of the faces the reference sees wound the other way (ours, `cfg.facing`):
+    one per connected group of them, not within eps_cls of a raster cluster's points.  Its
+    size is the number of facing samples on it (7 per triangle)."""
+    bad = np.flatnonzero(inverted_faces(mesh_u, ref_surface, cfg.facing_radius)
+                         & (face_widths(mesh_u) >= cfg.facing_min_width))
+    if len(bad) == 0:
+        return []
+    centroids = mesh_u.face_centroids()
+    tree = cKDTree(np.concatenate([c.points for c in clusters])) if clusters else None
+    tris_per_face = np.maximum(mesh_u.face_sizes - 2, 1)
+    out = []
+    for comp in graph.connected_components(mesh_u, bad):
+        pts = centroids[comp]
+        if tree is not None and np.isfinite(tree.query(pts, distance_upper_bound=cfg.eps_cls)[0]).any():
+            continue
+        out.append(Cluster(int(7 * tris_per_face[comp].sum()), pts.mean(0), pts, np.ones(len(pts)),
+                           np.zeros(0, dtype=np.int64), None, np.zeros(len(pts), dtype=bool), source="facing"))
+    return out
 
 
 def supported(c: Cluster, cfg: DetectConfig) -> bool:
@@ -303,6 +332,10 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
         _local_support(weak, points, ref_tri, rast, cams, ref_surface, cfg)
     if cfg.support_filter:
         clusters = [c for c in clusters if supported(c, cfg)]
+    if cfg.facing:
+        inside = _inside_out(mesh_u, ref_surface, clusters, cfg)
+        clusters = clusters + inside
+        unfiltered = unfiltered + inside
     t_cluster = time.perf_counter() - t
     timings = {"setup": t_setup, "render": t_render, "raycast": t_ray, "cluster": t_cluster,
                "total": time.perf_counter() - t0}

@@ -1,8 +1,7 @@
 """Alg. 4, iterative repair of one mesh.
 
 Each round detects (Alg. 1), stops when no broken point is found or at most tau_fp (a likely
-false positive), extracts regions (Alg. 2) around the detected clusters and around the faces
-the reference sees inside out (ours, `RoundsConfig.facing_seeds`), and for each region tries the repairers in order
+false positive), extracts regions (Alg. 2), and for each region tries the repairers in order
 (MeshFIM with K candidates, then the same with their cracks sealed; flip-back; the Liepa
 fill) until one patch passes the gate (Alg. 3).  All accepted patches of a round are merged at
 once (targets are disjoint), so face ids of a round all refer to the mesh that round started
@@ -22,9 +21,8 @@ import numpy as np
 from configs import DetectConfig, GateConfig, RegionConfig, RoundsConfig
 from detection.detect import detect
 from detection.regions import extract_regions
-from polymesh import PolyMesh, graph
+from polymesh import PolyMesh
 from polymesh.transform import Similarity, used_vertices
-from polymesh.triangulate import face_widths
 from repair import gate as gate_mod
 from repair.flip import flip_back
 from repair.liepa import fill_candidates
@@ -65,7 +63,8 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
         det = detect(cur, reference, det_cfg)
         secs["detect"] += time.perf_counter() - t
         n_points = int(sum(c.size for c in det.clusters))
-        rec = {"round": r, "broken_points": n_points, "clusters": len(det.clusters), "regions": [],
+        rec = {"round": r, "broken_points": n_points, "clusters": len(det.clusters),
+               "inside_out_clusters": sum(c.source == "facing" for c in det.clusters), "regions": [],
                "detect_s": round(time.perf_counter() - t, 3)}
         rounds.append(rec)
         if n_points == 0 or n_points <= cfg.tau_fp:
@@ -76,17 +75,7 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
             rec["verdict"] = "still broken"
             break
         cur_u = frame.apply_mesh(cur)
-        seeds = list(det.clusters)
-        if cfg.facing_seeds:
-            # Faces the reference sees inside out seed regions too (ours): a flip that shows in
-            # few pixels, or only edge-on, still fails the gate's own facing test.
-            # Slivers are left out: a vertex offset far below their length turns their normal.
-            inside_out = np.flatnonzero(gate_mod.inverted_faces(cur_u, ref_normals, gate_cfg.facing_radius)
-                                        & (face_widths(cur_u) >= cfg.facing_min_width))
-            centroids = cur_u.face_centroids()
-            seeds += [centroids[c] for c in graph.connected_components(cur_u, inside_out)]
-            rec["inside_out_faces"] = int(len(inside_out))
-        groups = extract_regions(cur_u, seeds, reg_cfg)
+        groups = extract_regions(cur_u, det.clusters, reg_cfg)
         accepted = []
         for gi, grp in enumerate(groups):
             target, context = np.asarray(grp.target), np.asarray(grp.context)
@@ -116,7 +105,8 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
                 entry["tried"].append({"repairer": name, "candidates": len(patches),
                                        "result": "accepted" if best is not None and best.ok else
                                        (best.reason if best is not None else "no candidate"),
-                                       "gate": best.to_json() if best is not None else None})
+                                       "gate": best.to_json() if best is not None else None,
+                                       "reasons": [v.reason for v in verdicts if not v.ok]})
                 if best is not None and best.ok:
                     entry["fixed_by"] = name
                     entry["faces_out"] = int(len(accepted[-1][1].faces))

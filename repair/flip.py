@@ -8,7 +8,9 @@ import numpy as np
 
 from polymesh import PolyMesh
 
-from .gate import Patch, ReferenceNormals, inverted_faces
+from polymesh.facing import inverted_faces
+
+from .gate import Patch, ReferenceNormals
 
 
 def flip_back(mesh: PolyMesh, target: np.ndarray, ref: ReferenceNormals, radius: float) -> Patch | None:

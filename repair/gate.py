@@ -24,6 +24,7 @@ from polymesh import PolyMesh
 from polymesh.graph import boundary_edges, nonmanifold_edges, region_boundary_vertices
 from polymesh.proximity import distance_to_triangles
 from polymesh.sampling import sample_surface
+from polymesh.facing import inverted_faces
 from polymesh.rays import RayScene
 from polymesh.triangulate import triangulate
 
@@ -58,40 +59,6 @@ class GateResult:
 class ReferenceNormals(RayScene):
     """The reference (unit-sphere frame) for the facing and on-reference tests: an Embree BVH
     and exact distances."""
-
-    def facing(self, points: np.ndarray, normals: np.ndarray, radius: float, tol: float = 0.003) -> np.ndarray:
-        """Look at the reference from just outside each point (offset `radius` along its normal,
-        ray towards -normal) and keep the hits at the point's own depth (within `tol`): +1
-        where one of them faces the same way, -1 where they all face the other way (the
-        point's face is inside out), 0 where the reference is not there.  Judging hits at the
-        point's depth, not the first hit, keeps thin walls and two-sided sheets (coincident
-        opposite faces) from being misread."""
-        out = np.zeros(len(points), np.int64)
-        if len(points) == 0:
-            return out
-        origins = points + normals * radius
-        loc, ray, tri = self.all_hits(origins, -normals)
-        if len(ray) == 0:
-            return out
-        t = np.einsum("ij,ij->i", loc - origins[ray], -normals[ray])
-        at = np.abs(t - radius) <= tol
-        d = np.einsum("ij,ij->i", self.normals[tri[at]], normals[ray[at]])
-        agree = np.zeros(len(points), bool)
-        against = np.zeros(len(points), bool)
-        agree[ray[at][d > 0]] = True
-        against[ray[at][d < 0]] = True
-        # Embree's repeated casts step a little past each hit before looking for the next, so
-        # of a two-sided sheet written as two layers a hair apart only the outer one is seen
-        # from outside: look once more from just inside, where the same-facing layer is hit
-        # first.  (Of two exactly coincident layers Embree reports one, either way.)
-        look = np.flatnonzero(against & ~agree)
-        if len(look):
-            hit, loc2, tri2 = self.first_hits(points[look] - normals[look] * radius, normals[look])
-            t2 = np.einsum("ij,ij->i", loc2 - points[look] + normals[look] * radius, normals[look])
-            same = hit & (np.abs(t2 - radius) <= tol)
-            same[same] = np.einsum("ij,ij->i", self.normals[tri2[same]], normals[look][same]) > 0
-            agree[look[same]] = True
-        return np.where(agree, 1, np.where(against, -1, 0))
 
     def distance(self, points: np.ndarray, max_dist: float) -> np.ndarray:
         return distance_to_triangles(points, self.mesh.vertices, self.tris, max_dist=max_dist)
@@ -224,24 +191,3 @@ def overflow_ratio(points: np.ndarray, K: PolyMesh, eps: float) -> float:
 
 
 # fixed barycentric sample points: a face gets the same verdict whichever set it is judged in
-_BARY = np.array([[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3],
-                  [0.45, 0.45, 0.10], [0.10, 0.45, 0.45], [0.45, 0.10, 0.45]])
-
-
-def inverted_faces(mesh: PolyMesh, ref: ReferenceNormals, radius: float) -> np.ndarray:
-    """Faces (boolean per face) where samples seeing the reference turned the other way
-    outnumber those seeing it the same way two to one: a face inside out against the
-    reference (see ReferenceNormals.facing).  Deterministic per face."""
-    tris, face_of = triangulate(mesh)
-    v = mesh.vertices
-    a, b, c = v[tris[:, 0]], v[tris[:, 1]], v[tris[:, 2]]
-    n_tri = np.cross(b - a, c - a)
-    norm = np.linalg.norm(n_tri, axis=1, keepdims=True)
-    n_tri = n_tri / np.where(norm > 0, norm, 1)
-    m = len(_BARY)
-    pts = (_BARY[None, :, 0, None] * a[:, None] + _BARY[None, :, 1, None] * b[:, None]
-           + _BARY[None, :, 2, None] * c[:, None])
-    vote = ref.facing(pts.reshape(-1, 3), np.repeat(n_tri, m, 0), radius).reshape(len(tris), m)
-    agree = np.bincount(face_of, (vote > 0).sum(1), minlength=mesh.n_faces)
-    against = np.bincount(face_of, (vote < 0).sum(1), minlength=mesh.n_faces)
-    return (against > 0) & (against > 2 * agree)

@@ -63,6 +63,7 @@ def test_rounds_repair_the_flipped_sample_and_touch_nothing_else():
 
 
 def test_a_flip_no_view_sees_is_found_by_the_facing_test_and_flipped_back(sphere):
+    # (detection's inside-out faces, DetectConfig.facing)
     # One view: face a faces it, face b is on the far side where no pixel can see it.
     det_cfg = DetectConfig(N_v=1)
     view = fibonacci_sphere(1)[0]
@@ -71,9 +72,9 @@ def test_a_flip_no_view_sees_is_found_by_the_facing_test_and_flipped_back(sphere
     bad = flip_faces(sphere, [a, b])
     cycles = lambda m: {tuple(np.roll(f, -int(np.argmin(f))).tolist()) for f in m.faces}
     res = repair_mesh(bad, sphere, det_cfg, cfg=RoundsConfig(repairers=("flip",)))
-    assert res.status == "repaired" and res.rounds[0]["inside_out_faces"] == 2
+    assert res.status == "repaired" and res.rounds[0]["inside_out_clusters"] == 1   # a is a raster cluster
     assert cycles(res.mesh) == cycles(sphere)              # both wound as the clean mesh again
-    off = repair_mesh(bad, sphere, det_cfg, cfg=RoundsConfig(repairers=("flip",), facing_seeds=False))
+    off = repair_mesh(bad, sphere, det_cfg.override(facing=False), cfg=RoundsConfig(repairers=("flip",)))
     assert off.status == "repaired"                        # by the paper's criterion ...
     assert cycles(off.mesh) == cycles(flip_faces(sphere, [b]))   # ... with b still inside out
 

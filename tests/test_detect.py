@@ -167,12 +167,16 @@ def test_support_of_a_real_defect_is_high_and_the_filter_keeps_only_what_is_supp
     # pixels at its edges do not), counted by triangle and inside the cluster's own voxels
     assert 0.3 < c.support <= 1.0 and 0.5 < c.local_support <= 1.0
     # any one criterion keeps it; failing all three drops it
-    none = dict(big_cluster=c.size + 1, min_support=c.support * 1.01, min_local_support=c.local_support * 1.01)
+    none = dict(big_cluster=c.size + 1, min_support=c.support * 1.01, min_local_support=c.local_support * 1.01,
+                facing=False)
     assert detect(bad, ref, DetectConfig(**none)).clusters == []
-    for k in none:
+    for k in ("big_cluster", "min_support", "min_local_support"):
         kept = detect(bad, ref, DetectConfig(**{**none, k: DetectConfig().__getattribute__(k) * 0}))
         assert len(kept.clusters) == 1
     assert len(detect(bad, ref, DetectConfig(**none, support_filter=False)).clusters) == 1
+    # the facing test finds the same face on its own when the raster cluster is filtered out
+    (f,) = detect(bad, ref, DetectConfig(**{**none, "facing": True})).clusters
+    assert f.source == "facing" and extract_regions(det.mesh_unit, [f])[0].target.tolist().count(40) == 1
 
 
 def test_the_support_filter_drops_the_thin_bands_of_a_jittered_clean_mesh():

@@ -23,12 +23,12 @@ ARTIFACTS = ROOT / "test-artifacts"
 
 
 @pytest.mark.slow
-def test_editor_in_headless_chromium(tmp_path, small_ckpt):
+def test_editor_in_headless_chromium(tmp_path):
     assert Path("/usr/bin/chromium").exists(), "install Debian's chromium (.ci/run does)"
     assert (THREE / "build" / "three.module.js").exists(), "run npm install (.ci/run does)"
     src = tmp_path / "well.obj"
     shutil.copy(SAMPLES / "meshes" / "well_clean.obj", src)
-    session = Session(src, SAMPLES / "refs" / "well_clean.ply", weights=str(small_ckpt))
+    session = Session(src, SAMPLES / "refs" / "well_clean.ply")    # the shipped weights
     mesh0 = session.mesh
     srv = serve(session)
     threading.Thread(target=srv.serve_forever, daemon=True).start()
@@ -67,7 +67,12 @@ def test_editor_in_headless_chromium(tmp_path, small_ckpt):
     assert out["context3"]["context"] == sel.context_ring(mesh0, t, 3).tolist()
     # regenerate, accept, undo, redo, save; the saved file keeps every face outside the target
     assert out["regenerate"].startswith("patch:"), out["regenerate"]
+    assert out["status"] == {"accept": "accepted", "undo": "undone", "redo": "redone"}
     assert out["accept"]["undo"] == 1 and out["undo"]["redo"] == 1
+    # the page draws the mesh the server holds after each step
+    edited = load(tmp_path / "well.edited.obj")
+    assert out["shownAccepted"] == out["shownRedone"] == {"faces": edited.n_faces, "drawn": True}
+    assert out["shownUndone"] == {"faces": mesh0.n_faces, "drawn": True}
     assert out["save"].startswith("saved ")
     saved = load(tmp_path / "well.edited.obj")
     keep = np.setdiff1d(np.arange(mesh0.n_faces), out["selectionBeforeRegenerate"])

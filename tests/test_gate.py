@@ -220,18 +220,18 @@ def test_liepa_fill_follows_a_curved_reference():
     assert check(holed, t, c, along, fine_n)[0].ok
 
 
-@pytest.mark.parametrize("outer", ["reversed", "same"])
+@pytest.mark.parametrize("outer", ["reversed", "same", "coincident"])
 def test_facing_sees_both_layers_of_a_two_sided_sheet(outer):
-    # A reference sheet plus its reversed copy 1e-7 above or below it (closer than Embree steps) (own vertices, as an
+    # A reference sheet plus its reversed copy 1e-7 above or below it (closer than Embree steps) or on it (own vertices, as an
     # exporter writes a two-sided leaf): neither winding of a mesh face on it is inside out.
     from conftest import grid_plane
     from polymesh import PolyMesh
-    from repair.gate import inverted_faces
+    from polymesh.facing import inverted_faces
 
     sheet = grid_plane(4)
     n = sheet.n_vertices
     back = np.array([np.r_[f[f >= 0][::-1] + n, f[f < 0]] for f in sheet.faces])
-    lift = np.array([0.0, 0.0, 1e-7 if outer == "reversed" else -1e-7])
+    lift = np.array([0.0, 0.0, {"reversed": 1e-7, "same": -1e-7, "coincident": 0.0}[outer]])
     two_sided = ReferenceNormals(PolyMesh(np.concatenate([sheet.vertices, sheet.vertices + lift]),
                                           np.concatenate([sheet.faces, back])))
     flipped = flip_faces(sheet, np.arange(sheet.n_faces))

@@ -64,7 +64,7 @@ function makeView(container, geometry) {
   const front = new THREE.Mesh(geometry, new THREE.MeshLambertMaterial({ vertexColors: true, side: THREE.FrontSide, flatShading: true }));
   const back = new THREE.Mesh(geometry, new THREE.MeshBasicMaterial({ color: 0x7a1414, side: THREE.BackSide }));
   scene.add(front, back, new THREE.AmbientLight(0xffffff, 0.55));
-  return { renderer, scene, front, container };
+  return { renderer, scene, front, back, container };
 }
 
 // --- the page ----------------------------------------------------------------------------
@@ -249,7 +249,8 @@ async function main() {
   applyState(await api('/api/state'));
   $('width').value = String((await api('/api/state')).width);
   status(`${L.nFaces} faces; paint with the left button`);
-  window.meshfim = { state, pickAt, ready: true };
+  window.meshfim = { state, pickAt, ready: true,
+                     shown: () => ({ faces: L.nFaces, drawn: left.scene.children.includes(left.front) && left.front.geometry === L.geometry }) };
 }
 
 main().catch((e) => status('error: ' + e.message));

@@ -1,0 +1,76 @@
+"""The facing test: is a surface point wound the way the reference is there?  Shared by the
+gate (no patch face turned away from the reference), the flip-back repairer, and detection's
+inside-out faces."""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .mesh import PolyMesh
+from .proximity import closest_points_on_triangles
+from .rays import RayScene
+from .triangulate import triangulate
+
+
+def facing(scene: RayScene, points: np.ndarray, normals: np.ndarray, radius: float, tol: float = 0.003) -> np.ndarray:
+    """Look at the reference from just outside each point (offset `radius` along its normal,
+    ray towards -normal) and keep the hits at the point's own depth (within `tol`): +1
+    where one of them faces the same way, -1 where they all face the other way (the
+    point's face is inside out), 0 where the reference is not there.  Judging hits at the
+    point's depth, not the first hit, keeps thin walls and two-sided sheets (coincident
+    opposite faces) from being misread."""
+    out = np.zeros(len(points), np.int64)
+    if len(points) == 0:
+        return out
+    origins = points + normals * radius
+    loc, ray, tri = scene.all_hits(origins, -normals)
+    if len(ray) == 0:
+        return out
+    t = np.einsum("ij,ij->i", loc - origins[ray], -normals[ray])
+    at = np.abs(t - radius) <= tol
+    d = np.einsum("ij,ij->i", scene.normals[tri[at]], normals[ray[at]])
+    agree = np.zeros(len(points), bool)
+    against = np.zeros(len(points), bool)
+    agree[ray[at][d > 0]] = True
+    against[ray[at][d < 0]] = True
+    # Embree's repeated casts step a little past each hit before looking for the next, and
+    # of coincident surfaces it reports one: of a two-sided sheet written as two layers, the
+    # point's own layer may never be seen.  Where only the opposite layer was, look for a
+    # parallel, same-facing reference triangle within `tol` of the point (exact distances
+    # to the 16 triangles with the nearest centroids).
+    look = np.flatnonzero(against & ~agree)
+    if len(look):
+        k = min(16, len(scene.tris))
+        tv = scene.mesh.vertices[scene.tris]
+        tree = scene.mesh.cached("facing_centroid_tree", lambda: cKDTree(tv.mean(axis=1)))
+        cand = tree.query(points[look], k=k)[1].reshape(len(look), k)
+        rep = np.repeat(points[look], k, axis=0)
+        flat = cand.reshape(-1)
+        d = np.linalg.norm(closest_points_on_triangles(rep, tv[flat, 0], tv[flat, 1], tv[flat, 2]) - rep,
+                           axis=1).reshape(len(look), k)
+        same = np.einsum("ikj,ij->ik", scene.normals[cand], normals[look]) > 0.9   # a parallel layer
+        agree[look[((d <= tol) & same).any(axis=1)]] = True
+    return np.where(agree, 1, np.where(against, -1, 0))
+
+
+_BARY = np.array([[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3],
+                  [0.45, 0.45, 0.10], [0.10, 0.45, 0.45], [0.45, 0.10, 0.45]])
+
+
+def inverted_faces(mesh: PolyMesh, scene: RayScene, radius: float) -> np.ndarray:
+    """Faces (boolean per face) where samples seeing the reference turned the other way
+    outnumber those seeing it the same way two to one: a face inside out against the
+    reference (see `facing`).  Deterministic per face."""
+    tris, face_of = triangulate(mesh)
+    v = mesh.vertices
+    a, b, c = v[tris[:, 0]], v[tris[:, 1]], v[tris[:, 2]]
+    n_tri = np.cross(b - a, c - a)
+    norm = np.linalg.norm(n_tri, axis=1, keepdims=True)
+    n_tri = n_tri / np.where(norm > 0, norm, 1)
+    m = len(_BARY)
+    pts = (_BARY[None, :, 0, None] * a[:, None] + _BARY[None, :, 1, None] * b[:, None]
+           + _BARY[None, :, 2, None] * c[:, None])
+    vote = facing(scene, pts.reshape(-1, 3), np.repeat(n_tri, m, 0), radius).reshape(len(tris), m)
+    agree = np.bincount(face_of, (vote > 0).sum(1), minlength=mesh.n_faces)
+    against = np.bincount(face_of, (vote < 0).sum(1), minlength=mesh.n_faces)
+    return (against > 0) & (against > 2 * agree)

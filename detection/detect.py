@@ -31,7 +31,6 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from configs import DetectConfig
-
 from polymesh import PolyMesh, Similarity, graph
 from polymesh.facing import inverted_faces
 from polymesh.transform import used_vertices
@@ -341,7 +340,7 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
                "total": time.perf_counter() - t0}
     if measure_all and use_ref_raster:   # untimed: figures for the benchmark's trade-off tables
         done = {id(c) for c in weak} if cfg.support_filter else set()
-        rest = [c for c in unfiltered if id(c) not in done]
+        rest = [c for c in unfiltered if id(c) not in done and c.source == "raster"]
         if rest:
             _local_support(rest, points, ref_tri, rast, cams, ref_surface, cfg)
     return Detection(transform, mesh_u, points, source, view, normal, hole, clusters, n_cand, timings,

@@ -88,7 +88,7 @@ def check_one(mesh_path: Path, ref_path: Path | None, rel: str,
             warnings.append(f"{nm} non-manifold edges (checked anyway)")
         det = detect(mesh, ref, det_cfg)
         groups = extract_regions(det.mesh_unit, det.clusters, reg_cfg)
-        clusters = [{"size": int(c.size), "center": det.transform.invert(c.center).tolist()}
+        clusters = [{"size": int(c.size), "center": det.transform.invert(c.center).tolist(), "source": c.source}
                     for c in det.clusters]
         status = "defective" if det.clusters else "clean"
         return CheckResult(rel, status, None, clusters, [g.to_json() for g in groups],

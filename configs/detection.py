@@ -74,3 +74,6 @@ class DetectConfig(Overridable):
 class RegionConfig:
     w_B: int = 3     # target grown by this many BFS rings around the seed faces
     w_ctx: int = 1   # context: BFS rings around the target's boundary
+    # Ours: a hole cluster also seeds the faces whose open edge passes within rim_gap of its
+    # points (the hole's rim), not only the nearest faces (0 = the paper); eps_cls by default.
+    rim_gap: float = 0.05

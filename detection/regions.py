@@ -54,6 +54,24 @@ def nearest_faces(mesh: PolyMesh, points: np.ndarray, k: int = 16, normals: np.n
     return face_of[best]
 
 
+def rim_faces(mesh: PolyMesh, points: np.ndarray, gap: float) -> np.ndarray:
+    """The faces whose open edge passes within `gap` of a point (ours).  A hole's points lie
+    on the missing surface, and when the hole is large its nearest remaining face can be a
+    different part close by in space; its rim is the open edges around those points."""
+    he, face_of = graph.directed_edges(mesh)
+    _, inv, counts = graph.edge_groups(mesh)
+    open_ = counts[inv] == 1
+    if not open_.any() or len(points) == 0:
+        return np.zeros(0, dtype=np.int64)
+    a, b = mesh.vertices[he[open_, 0]], mesh.vertices[he[open_, 1]]
+    n = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / (gap / 2))).astype(int)
+    seg = np.repeat(np.arange(len(a)), n + 1)
+    t = (np.arange(len(seg)) - np.repeat(np.cumsum(n + 1) - (n + 1), n + 1)) / n[seg]
+    samples = a[seg] + (b[seg] - a[seg]) * t[:, None]          # along every open edge
+    near = np.isfinite(cKDTree(points).query(samples, distance_upper_bound=gap)[0])
+    return np.unique(face_of[open_][seg[near]])
+
+
 def link_seeds(mesh: PolyMesh, seeds: np.ndarray) -> list[np.ndarray]:
     """Join seed components by shortest face paths; seeds in different mesh components
     cannot be joined and come back as separate connected sets."""
@@ -125,6 +143,8 @@ def extract_regions(mesh: PolyMesh, clusters, cfg: RegionConfig = RegionConfig()
             seeds = nearest_faces(mesh, c)
         else:
             seeds = nearest_faces(mesh, c.points, normals=c.normals, same_side=c.hole)
+            if cfg.rim_gap > 0 and c.hole is not None and c.hole.any():
+                seeds = np.concatenate([seeds, rim_faces(mesh, c.points[c.hole], cfg.rim_gap)])
         for linked in link_seeds(mesh, np.unique(seeds)):
             targets.append(graph.grow(mesh, linked, cfg.w_B))
     if not targets:

@@ -74,6 +74,8 @@ class DetectConfig(Overridable):
 class RegionConfig:
     w_B: int = 3     # target grown by this many BFS rings around the seed faces
     w_ctx: int = 1   # context: BFS rings around the target's boundary
-    # Ours: a hole cluster also seeds the faces whose open edge passes within rim_gap of its
-    # points (the hole's rim), not only the nearest faces (0 = the paper); eps_cls by default.
-    rim_gap: float = 0.05
+    # Ours, off (0 = the paper): a hole cluster also seeds the faces whose open edge passes
+    # within rim_gap of its points (the hole's rim), not only the nearest faces.  0.05 gave
+    # +0.4 points of detection recall, but in the repair benchmark a region it added got a
+    # MeshFIM patch that passed the gate and made the mesh worse (README).
+    rim_gap: float = 0.0

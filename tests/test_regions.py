@@ -108,8 +108,8 @@ def test_a_hole_cluster_reaches_its_rim_when_another_part_is_nearer():
     rim = graph.neighbors(sheet, hole)                    # the faces around the hole, sheet ids ...
     keep = np.setdiff1d(np.arange(sheet.n_faces), hole)
     rim = np.flatnonzero(np.isin(keep, rim))              # ... as ids of the holed mesh
-    paper = extract_regions(mesh, [cl], RegionConfig(rim_gap=0))
+    paper = extract_regions(mesh, [cl], RegionConfig())
     assert not any(np.isin(rim, g.target).any() for g in paper)        # only the floating sheet
-    ours = extract_regions(mesh, [cl])
+    ours = extract_regions(mesh, [cl], RegionConfig(rim_gap=0.05))
     assert_valid(mesh, ours)
     assert any(np.isin(rim, g.target).any() for g in ours)

@@ -4,6 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ._base import Overridable
+from .repair import GateConfig
 
 
 @dataclass(frozen=True)
@@ -54,7 +55,7 @@ class DetectConfig(Overridable):
     # triangle), if at least facing_min_width wide (a sliver's normal is noise), are defects
     # too: one cluster per connected group that no raster cluster already covers.
     facing: bool = True
-    facing_radius: float = 0.01
+    facing_radius: float = GateConfig.facing_radius   # the gate's own test, the same ray
     facing_min_width: float = 0.005
     # A cluster must be seen from this many distinct views (ours; 1 = the paper).
     min_views: int = 1

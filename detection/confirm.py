@@ -22,17 +22,13 @@ class ReferenceSurface(RayScene):
         from scipy.spatial import cKDTree
 
         from polymesh import graph
+        from polymesh.sampling import sample_segments
 
         if spacing not in self._rim_trees:
             be = graph.boundary_edges(self.mesh)
             tree = None
             if len(be):
-                a, b = self.mesh.vertices[be[:, 0]], self.mesh.vertices[be[:, 1]]
-                n = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / spacing)).astype(int)
-                seg = np.repeat(np.arange(len(be)), n + 1)
-                start = np.repeat(np.cumsum(n + 1) - (n + 1), n + 1)
-                t = (np.arange(len(seg)) - start) / n[seg]  # 0, 1/n, ..., 1 along each edge
-                tree = cKDTree(a[seg] + (b[seg] - a[seg]) * t[:, None])
+                tree = cKDTree(sample_segments(self.mesh.vertices[be[:, 0]], self.mesh.vertices[be[:, 1]], spacing)[0])
             self._rim_trees[spacing] = tree
         tree = self._rim_trees[spacing]
         if tree is None or len(points) == 0:

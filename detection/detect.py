@@ -32,7 +32,7 @@ from scipy.spatial import cKDTree
 
 from configs import DetectConfig
 from polymesh import PolyMesh, Similarity, graph
-from polymesh.facing import inverted_faces
+from polymesh.facing import SAMPLES_PER_TRIANGLE, inverted_faces
 from polymesh.transform import used_vertices
 from polymesh.triangulate import face_widths, triangle_normals
 
@@ -56,7 +56,7 @@ class Detection:
     clusters: list[Cluster]
     candidates: int                  # candidate pixels before confirmation
     timings: dict = field(default_factory=dict)
-    unfiltered: list[Cluster] = field(default_factory=list)  # the clusters before the support filter
+    unfiltered: list[Cluster] = field(default_factory=list)  # the clusters without the support filter
 
     @property
     def n_broken(self) -> int:
@@ -176,7 +176,7 @@ def _inside_out(mesh_u: PolyMesh, ref_surface: ReferenceSurface, clusters: list[
                 cfg: DetectConfig) -> list[Cluster]:
     """Clusters of the faces the reference sees wound the other way (ours, `cfg.facing`):
     one per connected group of them, not within eps_cls of a raster cluster's points.  Its
-    size is the number of facing samples on it (7 per triangle)."""
+    size is the number of facing samples on it (SAMPLES_PER_TRIANGLE, 7, per triangle)."""
     bad = np.flatnonzero(inverted_faces(mesh_u, ref_surface, cfg.facing_radius)
                          & (face_widths(mesh_u) >= cfg.facing_min_width))
     if len(bad) == 0:
@@ -189,7 +189,7 @@ def _inside_out(mesh_u: PolyMesh, ref_surface: ReferenceSurface, clusters: list[
         pts = centroids[comp]
         if tree is not None and np.isfinite(tree.query(pts, distance_upper_bound=cfg.eps_cls)[0]).any():
             continue
-        out.append(Cluster(int(7 * tris_per_face[comp].sum()), pts.mean(0), pts, np.ones(len(pts)),
+        out.append(Cluster(int(SAMPLES_PER_TRIANGLE * tris_per_face[comp].sum()), pts.mean(0), pts, np.ones(len(pts)),
                            np.zeros(0, dtype=np.int64), None, np.zeros(len(pts), dtype=bool), source="facing"))
     return out
 

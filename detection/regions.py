@@ -16,6 +16,7 @@ from scipy.spatial import cKDTree
 from configs import RegionConfig
 from polymesh import PolyMesh
 from polymesh.proximity import closest_points_on_triangles
+from polymesh.sampling import sample_segments
 from polymesh import graph
 from polymesh.triangulate import triangle_normals, triangulate
 
@@ -63,11 +64,7 @@ def rim_faces(mesh: PolyMesh, points: np.ndarray, gap: float) -> np.ndarray:
     open_ = counts[inv] == 1
     if not open_.any() or len(points) == 0:
         return np.zeros(0, dtype=np.int64)
-    a, b = mesh.vertices[he[open_, 0]], mesh.vertices[he[open_, 1]]
-    n = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / (gap / 2))).astype(int)
-    seg = np.repeat(np.arange(len(a)), n + 1)
-    t = (np.arange(len(seg)) - np.repeat(np.cumsum(n + 1) - (n + 1), n + 1)) / n[seg]
-    samples = a[seg] + (b[seg] - a[seg]) * t[:, None]          # along every open edge
+    samples, seg = sample_segments(mesh.vertices[he[open_, 0]], mesh.vertices[he[open_, 1]], gap / 2)
     near = np.isfinite(cKDTree(points).query(samples, distance_upper_bound=gap)[0])
     return np.unique(face_of[open_][seg[near]])
 

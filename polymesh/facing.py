@@ -53,8 +53,10 @@ def facing(scene: RayScene, points: np.ndarray, normals: np.ndarray, radius: flo
     return np.where(agree, 1, np.where(against, -1, 0))
 
 
+# fixed barycentric sample points: a face gets the same verdict whichever set it is judged in
 _BARY = np.array([[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3],
                   [0.45, 0.45, 0.10], [0.10, 0.45, 0.45], [0.45, 0.10, 0.45]])
+SAMPLES_PER_TRIANGLE = len(_BARY)
 
 
 def inverted_faces(mesh: PolyMesh, scene: RayScene, radius: float) -> np.ndarray:
@@ -67,7 +69,7 @@ def inverted_faces(mesh: PolyMesh, scene: RayScene, radius: float) -> np.ndarray
     n_tri = np.cross(b - a, c - a)
     norm = np.linalg.norm(n_tri, axis=1, keepdims=True)
     n_tri = n_tri / np.where(norm > 0, norm, 1)
-    m = len(_BARY)
+    m = SAMPLES_PER_TRIANGLE
     pts = (_BARY[None, :, 0, None] * a[:, None] + _BARY[None, :, 1, None] * b[:, None]
            + _BARY[None, :, 2, None] * c[:, None])
     vote = facing(scene, pts.reshape(-1, 3), np.repeat(n_tri, m, 0), radius).reshape(len(tris), m)

@@ -28,3 +28,12 @@ def sample_surface(mesh: PolyMesh, n: int, rng: np.random.Generator | int | None
     a, b, c = (mesh.vertices[tris[pick, i]] for i in range(3))
     pts = a + u[:, None] * (b - a) + v[:, None] * (c - a)
     return pts, face_of[pick]
+
+
+def sample_segments(a: np.ndarray, b: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
+    """Points along each segment a[i]-b[i], both ends included, at most `spacing` apart, and
+    the segment of each point."""
+    n = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / spacing)).astype(int)
+    seg = np.repeat(np.arange(len(a)), n + 1)
+    t = (np.arange(len(seg)) - np.repeat(np.cumsum(n + 1) - (n + 1), n + 1)) / n[seg]  # 0, 1/n, ..., 1
+    return a[seg] + (b[seg] - a[seg]) * t[:, None], seg

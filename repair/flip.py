@@ -7,7 +7,6 @@ from __future__ import annotations
 import numpy as np
 
 from polymesh import PolyMesh
-
 from polymesh.facing import inverted_faces
 
 from .gate import Patch, ReferenceNormals

@@ -22,9 +22,9 @@ from scipy.spatial import cKDTree
 from configs import GateConfig
 from polymesh import PolyMesh
 from polymesh.graph import boundary_edges, nonmanifold_edges, region_boundary_vertices
+from polymesh.facing import inverted_faces
 from polymesh.proximity import distance_to_triangles
 from polymesh.sampling import sample_surface
-from polymesh.facing import inverted_faces
 from polymesh.rays import RayScene
 from polymesh.triangulate import triangulate
 
@@ -188,6 +188,3 @@ def overflow_ratio(points: np.ndarray, K: PolyMesh, eps: float) -> float:
         return 0.0
     tris, _ = triangulate(K)
     return float((distance_to_triangles(points, K.vertices, tris, max_dist=eps) <= eps).mean())
-
-
-# fixed barycentric sample points: a face gets the same verdict whichever set it is judged in

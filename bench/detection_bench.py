@@ -93,6 +93,8 @@ def run_mesh(args):
             results = {name: det.clusters}
             if cfg.support_filter:
                 results[name + "+nofilter"] = det.unfiltered
+            if cfg.open_rims:  # rim clusters are only added where no other cluster is: exact
+                results[name + "+norims"] = [c for c in det.clusters if c.source != "rim"]
             if cfg.coverage:
                 bf = det.source == BACKFACE
                 results[name + "+nocov"] = cluster_points(det.points[bf], cfg.eps_cls, cfg.tau_bp,

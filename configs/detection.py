@@ -57,6 +57,15 @@ class DetectConfig(Overridable):
     facing: bool = True
     facing_radius: float = GateConfig.facing_radius   # the gate's own test, the same ray
     facing_min_width: float = 0.005
+    # Open rims (ours, detection/open_rims.py): a point of an open edge of the mesh, farther
+    # than open_rim_gap from every open edge of the reference, is a hole's rim when, 1 or 3
+    # times open_rim_probe beyond it (on arcs about the edge), the reference has surface and
+    # the mesh has none; one hole cluster per connected group of at least open_rim_min such
+    # points that no raster cluster already covers.
+    open_rims: bool = True
+    open_rim_gap: float = 0.0075
+    open_rim_probe: float = 0.005
+    open_rim_min: int = 2
     # A cluster must be seen from this many distinct views (ours; 1 = the paper).
     min_views: int = 1
     # Coverage test (beyond the paper): the reference is seen at a pixel where the mesh shows

@@ -27,7 +27,7 @@ class Cluster:
     hole: np.ndarray | None = None     # (n,) voxel point lies where the mesh surface is missing
     support: float = 1.0               # confirmed share of the reference pixels under it (detect)
     local_support: float = 1.0         # the same, counted in the cluster's own voxels (detect)
-    source: str = "raster"             # "raster" (Alg. 1's pixels) or "facing" (inside-out faces)
+    source: str = "raster"             # "raster" (Alg. 1's pixels), "facing" (inside-out faces), "rim" (open rims)
 
 
 def cluster_points(points: np.ndarray, eps: float, tau_bp: int, voxel: float,

@@ -16,6 +16,8 @@ Ours, each a switch in configs/detection.py, measured in bench/detection_bench.p
   that show the reference under it (thin bands of disagreement are not);
 - inside-out faces: faces the reference sees wound the other way (the gate's facing test)
   are defects too, even where too few pixels show them;
+- open rims: open edges of the mesh where the reference goes on and the mesh has nothing
+  beyond them (a hole's own rim, detection/open_rims.py), even where too few pixels show it;
 - a raster pre-filter that sends to Embree only rays where the reference's own raster shows a
   camera-facing surface.
 Each confirmed point is also classified: a hole (the mesh surface is missing there) or a flip
@@ -38,6 +40,7 @@ from polymesh.triangulate import face_widths, triangle_normals
 
 from .cluster import Cluster, cluster_points
 from .confirm import ReferenceSurface
+from .open_rims import open_rim_clusters
 from .raster import rasterizer
 from .views import cameras
 
@@ -335,6 +338,10 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
         inside = _inside_out(mesh_u, ref_surface, clusters, cfg)
         clusters = clusters + inside
         unfiltered = unfiltered + inside
+    if cfg.open_rims:
+        rims = open_rim_clusters(mesh_u, ref_surface, mesh_surface, clusters, cfg)
+        clusters = clusters + rims
+        unfiltered = unfiltered + rims
     t_cluster = time.perf_counter() - t
     timings = {"setup": t_setup, "render": t_render, "raycast": t_ray, "cluster": t_cluster,
                "total": time.perf_counter() - t0}

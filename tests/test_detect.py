@@ -72,9 +72,9 @@ def test_hole_is_found_where_the_reference_surface_is(sphere):
 
 def test_coverage_test_finds_hole_in_open_sheet_that_back_faces_cannot(plane):
     holed = remove_faces(plane, [27, 28])
-    off = detect(holed, plane, DetectConfig(coverage=False))
+    off = detect(holed, plane, DetectConfig(coverage=False, open_rims=False))
     assert off.clusters == []
-    on = detect(holed, plane)
+    on = detect(holed, plane, DetectConfig(open_rims=False))
     assert len(on.clusters) == 1 and np.all(on.source == COVERAGE)
     center = on.transform.invert(on.clusters[0].center)
     assert np.linalg.norm(center - plane.face_centroids()[[27, 28]].mean(0)) < 0.05

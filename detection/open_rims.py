@@ -1,0 +1,122 @@
+"""Open rims (ours): a hole's own open edges are defects, even where too few pixels show it.
+
+A hole one small face wide shows in few pixels from few views, often fewer than DBSCAN's
+tau_bp, but it always leaves open edges where the reference surface goes on.  An open edge of
+the mesh is a hole's rim when
+
+- no open edge of the reference passes within `open_rim_gap` of it (the reference does not
+  end there: the mesh's own rims, which the reference shares, are not holes), and
+- just beyond it, `open_rim_probe` outward in the plane of its face, the mesh has no surface
+  (an unwelded seam, whose other side covers that point, is not a hole either).
+
+Points are sampled along the open edges; each connected group of qualifying edges (sharing a
+vertex) is one hole cluster, on the rim itself, where Alg. 2's nearest faces are the hole's
+neighbours.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from polymesh import PolyMesh, graph
+from polymesh.rays import RayScene
+from polymesh.sampling import sample_segments
+
+from .cluster import Cluster
+
+
+def _open_half_edges(mesh: PolyMesh) -> tuple[np.ndarray, np.ndarray]:
+    """Half-edges (E, 2) whose undirected edge belongs to one face only, and that face."""
+    he, face_of = graph.directed_edges(mesh)
+    _, inv, counts = graph.edge_groups(mesh)
+    single = counts[inv] == 1
+    return he[single], face_of[single]
+
+
+def _covered(scene: RayScene, points: np.ndarray, normals: np.ndarray, half: float) -> np.ndarray:
+    """Does `scene` have surface within `half` (per point) of each point along its normal
+    (either side)?"""
+    o = points + normals * half[:, None]
+    hit, loc, _ = scene.first_hits(o, -normals)
+    out = np.zeros(len(points), dtype=bool)
+    out[hit] = np.linalg.norm(loc[hit] - o[hit], axis=1) <= 2 * half[hit]
+    return out
+
+
+PROBE_ANGLES = np.radians([-90.0, -60.0, -30.0, 0.0, 30.0, 60.0, 90.0])  # about the edge, 0 = in the face's plane
+PROBE_STEPS = (1.0, 3.0)                                     # times open_rim_probe beyond the edge
+
+
+def _rim_probes(pts: np.ndarray, e: np.ndarray, w: np.ndarray, probe: float):
+    """Probe points beyond each edge point (outward w, edge direction e) on arcs about the
+    edge, and the normal of each probe's plane (the plane through the edge and the probe), so
+    that a surface leaving the edge at any bend up to 90 degrees from the face's plane passes
+    within half a probe step of one of them."""
+    n = np.cross(e, w)
+    out, normals, owner = [], [], []
+    for step in PROBE_STEPS:
+        for phi in PROBE_ANGLES:
+            u = w * np.cos(phi) + n * np.sin(phi)
+            out.append(pts + u * probe * step)
+            normals.append(np.cross(e, u))
+            owner.append(np.arange(len(pts)))
+    return np.concatenate(out), np.concatenate(normals), np.concatenate(owner), \
+        np.repeat(np.asarray(PROBE_STEPS) * probe / 2, len(PROBE_ANGLES) * len(pts))
+
+
+def open_rim_clusters(mesh_u: PolyMesh, ref_surface, mesh_scene, clusters: list[Cluster],
+                      cfg) -> list[Cluster]:
+    """Hole clusters on the open edges of `mesh_u` (unit-sphere frame) that the reference does
+    not share and no raster cluster already covers (within eps_cls).  `mesh_scene()` returns
+    a RayScene of the mesh (built only if an open edge qualifies)."""
+    he, fo = _open_half_edges(mesh_u)
+    if len(he) == 0:
+        return []
+    v = mesh_u.vertices
+    a, b = v[he[:, 0]], v[he[:, 1]]
+    pts, seg = sample_segments(a, b, cfg.open_rim_probe)
+    far = ref_surface.rim_distance(pts, cfg.open_rim_probe / 2) > cfg.open_rim_gap
+    if not far.any():
+        return []
+    pts, seg = pts[far], seg[far]
+    # outward, in the plane of the edge and its face's centroid, away from the face
+    c = mesh_u.face_centroids()[fo[seg]]
+    e = b[seg] - a[seg]
+    e /= np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-12)
+    w = pts - c
+    w -= np.einsum("ij,ij->i", w, e)[:, None] * e
+    lw = np.linalg.norm(w, axis=1)
+    good = lw > 1e-9
+    pts, seg, e, w = pts[good], seg[good], e[good], w[good] / lw[good, None]
+    if len(pts) == 0:
+        return []
+    q, qn, owner, half = _rim_probes(pts, e, w, cfg.open_rim_probe)
+    on_ref = _covered(ref_surface, q, qn, half)      # the reference goes on beyond the edge ...
+    q, qn, owner, half = q[on_ref], qn[on_ref], owner[on_ref], half[on_ref]
+    hole = np.zeros(len(pts), dtype=bool)
+    if len(q):                                       # ... and the mesh does not
+        hole[owner[~_covered(mesh_scene(), q, qn, half)]] = True
+    pts, seg = pts[hole], seg[hole]
+    if len(pts) < cfg.open_rim_min:
+        return []
+    # connected groups of qualifying edges (sharing a vertex)
+    edges = np.unique(seg)
+    ev = he[edges]
+    m = len(edges)
+    inc = coo_matrix((np.ones(2 * m), (np.r_[np.arange(m), np.arange(m)], ev.T.ravel())),
+                     shape=(m, mesh_u.n_vertices)).tocsr()
+    _, lab = connected_components(inc @ inc.T, directed=False)
+    point_lab = lab[np.searchsorted(edges, seg)]
+    tree = cKDTree(np.concatenate([cl.points for cl in clusters])) if clusters else None
+    out = []
+    for g in np.unique(point_lab):
+        p = pts[point_lab == g]
+        if len(p) < cfg.open_rim_min:
+            continue
+        if tree is not None and np.isfinite(tree.query(p, distance_upper_bound=cfg.eps_cls)[0]).any():
+            continue
+        out.append(Cluster(len(p), p.mean(0), p, np.ones(len(p)), np.zeros(0, dtype=np.int64), None,
+                           np.ones(len(p), dtype=bool), source="rim"))
+    return out

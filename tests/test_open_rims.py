@@ -1,0 +1,90 @@
+import functools
+
+import numpy as np
+
+from bench.inject import jitter, subdivide_reference
+from configs import DetectConfig
+from detection.confirm import ReferenceSurface
+from detection.detect import detect
+from detection.open_rims import open_rim_clusters
+from detection.regions import extract_regions
+from polymesh import PolyMesh, Similarity, graph
+
+from conftest import grid_plane, remove_faces
+
+
+def rims_of(mesh: PolyMesh, ref: PolyMesh, cfg=DetectConfig()):
+    """The open-rim stage alone, in the unit-sphere frame of mesh and reference."""
+    t = Similarity.unit_sphere(np.concatenate([ref.vertices, mesh.vertices]))
+    mu, ru = t.apply_mesh(mesh), t.apply_mesh(ref)
+    return mu, ru, open_rim_clusters(mu, ReferenceSurface(ru), functools.cache(lambda: ReferenceSurface(mu)), [], cfg)
+
+
+def narrow_column_plane(width: float) -> PolyMesh:
+    """An open 8 x 8 quad sheet facing +z whose fourth column is only `width` wide."""
+    xs = np.r_[np.linspace(-0.8, 0.0, 4), np.linspace(width, 0.8, 5)]
+    ys = np.linspace(-0.8, 0.8, 9)
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    v = np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], axis=1)
+    idx = np.arange(v.shape[0]).reshape(len(xs), len(ys))
+    f = np.stack([idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()], axis=1)
+    return PolyMesh(v, f)
+
+
+def test_a_hole_too_narrow_for_the_raster_is_found_on_its_rim():
+    clean = narrow_column_plane(0.007)
+    hole = 3 * 8 + 4                      # a face of the narrow column, inside the sheet
+    holed = remove_faces(clean, [hole])
+    ref = subdivide_reference(clean)
+    assert detect(holed, ref, DetectConfig(open_rims=False)).clusters == []  # the pixels miss it
+    det = detect(holed, ref)
+    (c,) = det.clusters
+    assert c.source == "rim" and c.hole.all()
+    # its points lie on the hole's rim, and Alg. 2's region is the hole's neighbourhood
+    rim_new = graph.neighbors(clean, [hole])
+    rim_new = rim_new - (rim_new > hole)
+    rim_pts = det.transform.invert(c.points)
+    lo, hi = clean.vertices[clean.faces[hole]].min(0), clean.vertices[clean.faces[hole]].max(0)
+    assert np.all((rim_pts >= lo - 1e-6) & (rim_pts <= hi + 1e-6))
+    (g,) = extract_regions(det.mesh_unit, det.clusters)
+    assert set(rim_new) <= set(g.target)
+
+
+def test_the_rims_of_a_jittered_clean_sheet_are_not_holes():
+    clean = grid_plane(8)
+    noisy = jitter(clean, 1e-3, np.random.default_rng(0))
+    assert rims_of(noisy, subdivide_reference(clean))[2] == []
+
+
+def test_an_unwelded_seam_is_not_a_hole():
+    """Two sheets meeting along a line with their own vertices there: the mesh has open edges
+    where the (welded) reference goes on, but the mesh covers what lies beyond them."""
+    clean = grid_plane(8)
+    v, f = clean.vertices.copy(), clean.faces.copy()
+    right = v[f].mean(1)[:, 0] > 0
+    seam = np.flatnonzero(np.isclose(v[:, 0], 0.0))
+    dup = np.arange(len(v))
+    dup[seam] = len(v) + np.arange(len(seam))
+    f[right] = dup[f[right]]
+    split = PolyMesh(np.concatenate([v, v[seam]]), f)
+    assert len(graph.boundary_edges(split)) == len(graph.boundary_edges(clean)) + 2 * 8
+    mu, ru, rims = rims_of(split, subdivide_reference(clean))
+    assert rims == []
+    # what saves it is the mesh check: the reference alone would call the seam a hole
+    cut = remove_faces(split, np.flatnonzero(right))
+    assert len(rims_of(cut, subdivide_reference(clean))[2]) == 1
+
+
+def test_a_hole_at_a_right_angle_bend_is_found_on_every_rim_edge():
+    """An open-topped box: the missing lid leaves the walls at 90 degrees, so the surface the
+    reference has beyond each rim edge is not in the wall's plane."""
+    v = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=float)
+    quads = np.array([[0, 1, 3, 2], [4, 6, 7, 5], [0, 4, 5, 1], [2, 3, 7, 6], [0, 2, 6, 4], [1, 5, 7, 3]])
+    box = PolyMesh(v, quads)                       # outward: -x, +x, -y, +y, -z, +z (lid)
+    assert np.allclose(box.face_centroids()[5], [0, 0, 1])
+    mu, ru, rims = rims_of(remove_faces(box, [5]), subdivide_reference(box))
+    (c,) = rims
+    assert np.allclose(c.points[:, 2], mu.vertices[:, 2].max())       # all on the rim
+    for axis in (0, 1):
+        for side in (-1, 1):   # every one of the 4 rim edges has points
+            assert np.any(np.isclose(c.points[:, axis], side * mu.vertices[:, axis].max()))

@@ -61,7 +61,7 @@ class DetectConfig(Overridable):
     # than open_rim_gap from every open edge of the reference, is a hole's rim when, 1 or 3
     # times open_rim_probe beyond it (on arcs about the edge), the reference has surface and
     # the mesh has none; one hole cluster per connected group of at least open_rim_min such
-    # points that no raster cluster already covers.
+    # points, beside any raster cluster of the same hole (Alg. 2 merges their groups).
     open_rims: bool = True
     open_rim_gap: float = 0.0075
     open_rim_probe: float = 0.005

@@ -339,7 +339,7 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
         clusters = clusters + inside
         unfiltered = unfiltered + inside
     if cfg.open_rims:
-        rims = open_rim_clusters(mesh_u, ref_surface, mesh_surface, clusters, cfg)
+        rims = open_rim_clusters(mesh_u, ref_surface, mesh_surface, cfg)
         clusters = clusters + rims
         unfiltered = unfiltered + rims
     t_cluster = time.perf_counter() - t

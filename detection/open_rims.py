@@ -18,7 +18,6 @@ from __future__ import annotations
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
 
 from polymesh import PolyMesh, graph
 from polymesh.rays import RayScene
@@ -66,11 +65,13 @@ def _rim_probes(pts: np.ndarray, e: np.ndarray, w: np.ndarray, probe: float):
         np.repeat(np.asarray(PROBE_STEPS) * probe / 2, len(PROBE_ANGLES) * len(pts))
 
 
-def open_rim_clusters(mesh_u: PolyMesh, ref_surface, mesh_scene, clusters: list[Cluster],
-                      cfg) -> list[Cluster]:
+def open_rim_clusters(mesh_u: PolyMesh, ref_surface, mesh_scene, cfg) -> list[Cluster]:
     """Hole clusters on the open edges of `mesh_u` (unit-sphere frame) that the reference does
-    not share and no raster cluster already covers (within eps_cls).  `mesh_scene()` returns
-    a RayScene of the mesh (built only if an open edge qualifies)."""
+    not share.  `mesh_scene()` returns a RayScene of the mesh (built only if an open edge
+    qualifies).  They are kept beside any raster cluster of the same hole: a raster cluster
+    of a hole lies where the surface is missing, and its nearest faces can be another part
+    seen through it; the rim cluster's are the hole's own neighbours (Alg. 2 merges the two
+    groups where they overlap)."""
     he, fo = _open_half_edges(mesh_u)
     if len(he) == 0:
         return []
@@ -109,13 +110,10 @@ def open_rim_clusters(mesh_u: PolyMesh, ref_surface, mesh_scene, clusters: list[
                      shape=(m, mesh_u.n_vertices)).tocsr()
     _, lab = connected_components(inc @ inc.T, directed=False)
     point_lab = lab[np.searchsorted(edges, seg)]
-    tree = cKDTree(np.concatenate([cl.points for cl in clusters])) if clusters else None
     out = []
     for g in np.unique(point_lab):
         p = pts[point_lab == g]
         if len(p) < cfg.open_rim_min:
-            continue
-        if tree is not None and np.isfinite(tree.query(p, distance_upper_bound=cfg.eps_cls)[0]).any():
             continue
         out.append(Cluster(len(p), p.mean(0), p, np.ones(len(p)), np.zeros(0, dtype=np.int64), None,
                            np.ones(len(p), dtype=bool), source="rim"))

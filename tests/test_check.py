@@ -43,10 +43,11 @@ def test_samples_exit_1_and_report_finds_each_injected_defect(sample_run):
             assert m["status"] == "clean" and m["clusters"] == [] and m["groups"] == []
             continue
         assert m["status"] == "defective"
-        assert len(m["clusters"]) == 1
+        # one cluster of Alg. 1's pixels, and for a hole one more on its open rim
+        assert sorted(c["source"] for c in m["clusters"]) == (["raster", "rim"] if truth["kind"] == "hole" else ["raster"])
         c = m["clusters"][0]
-        assert c["size"] >= 10 and len(c["center"]) == 3
-        # one cluster; its seeds may fall on more than one mesh component (a group each)
+        assert c["source"] == "raster" and c["size"] >= 10 and len(c["center"]) == 3
+        # their seeds may fall on more than one mesh component (a group each)
         targets = set().union(*(g["target_faces"] for g in m["groups"]))
         assert set(truth["gt_faces"]) <= targets
         for g in m["groups"]:

@@ -61,12 +61,14 @@ def test_hole_is_found_where_the_reference_surface_is(sphere):
     rim_old = graph.neighbors(sphere, [40])
     rim_new = rim_old - (rim_old > 40)
     det = detect(holed, subdivide_reference(sphere))
-    assert len(det.clusters) == 1
-    assert det.clusters[0].hole.mean() > 0.9  # the surface is missing there
+    # one raster cluster, and one on the hole's rim (detection/open_rims.py)
+    assert sorted(c.source for c in det.clusters) == ["raster", "rim"]
+    (c,) = [c for c in det.clusters if c.source == "raster"]
+    assert c.hole.mean() > 0.9  # the surface is missing there
     # the broken points lie on the missing face (where the reference is), not on the far wall
-    center = det.transform.invert(det.clusters[0].center)
+    center = det.transform.invert(c.center)
     assert np.linalg.norm(center - sphere.face_centroids()[40]) < 0.05
-    (g,) = groups_of(det)
+    (g,) = groups_of(det)     # the two clusters' groups overlap: merged
     assert set(rim_new) <= set(g.target)
 
 

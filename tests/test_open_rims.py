@@ -17,7 +17,7 @@ def rims_of(mesh: PolyMesh, ref: PolyMesh, cfg=DetectConfig()):
     """The open-rim stage alone, in the unit-sphere frame of mesh and reference."""
     t = Similarity.unit_sphere(np.concatenate([ref.vertices, mesh.vertices]))
     mu, ru = t.apply_mesh(mesh), t.apply_mesh(ref)
-    return mu, ru, open_rim_clusters(mu, ReferenceSurface(ru), functools.cache(lambda: ReferenceSurface(mu)), [], cfg)
+    return mu, ru, open_rim_clusters(mu, ReferenceSurface(ru), functools.cache(lambda: ReferenceSurface(mu)), cfg)
 
 
 def narrow_column_plane(width: float) -> PolyMesh:

@@ -18,7 +18,8 @@ class GateConfig(Overridable):
     relative_overflow: bool = True
     # stricter than the paper (ours): an unattended batch must never make a mesh worse
     require_boundary: bool = True     # every exposed boundary vertex is used by the patch
-    forbid_new_open: bool = True      # no open edge that the mesh did not have
+    forbid_new_open: bool = True      # no open edge that the mesh did not have, except along
+                                      # the reference's own open edges (within reference_gap)
     forbid_new_nonmanifold: bool = True
     forbid_inverted: bool = True      # no patch face facing away from the reference near it
     facing_radius: float = 0.01       # facing test: ray from this far outside a patch point

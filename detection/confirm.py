@@ -5,35 +5,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from polymesh import PolyMesh
 from polymesh.rays import RayScene
 
 
 class ReferenceSurface(RayScene):
     """A mesh (unit-sphere frame) behind an Embree BVH: the reference, for confirmation, or
     the mesh under test, for the sheet guard."""
-
-    def __init__(self, mesh: PolyMesh):
-        super().__init__(mesh)
-        self._rim_trees: dict = {}  # open-edge samples, by spacing
-
-    def rim_distance(self, points: np.ndarray, spacing: float) -> np.ndarray:
-        """Distance (to within spacing / 2) from each point to the reference's open edges."""
-        from scipy.spatial import cKDTree
-
-        from polymesh import graph
-        from polymesh.sampling import sample_segments
-
-        if spacing not in self._rim_trees:
-            be = graph.boundary_edges(self.mesh)
-            tree = None
-            if len(be):
-                tree = cKDTree(sample_segments(self.mesh.vertices[be[:, 0]], self.mesh.vertices[be[:, 1]], spacing)[0])
-            self._rim_trees[spacing] = tree
-        tree = self._rim_trees[spacing]
-        if tree is None or len(points) == 0:
-            return np.full(len(points), np.inf)
-        return tree.query(points)[0]
 
     def front_behind(self, points: np.ndarray, dirs: np.ndarray, gap: float) -> np.ndarray:
         """For each ray continuing from a surface point: is there a camera-facing surface less

@@ -29,6 +29,7 @@ class RayScene:
         self.normals = triangle_normals(mesh)
         self.tm = trimesh.Trimesh(mesh.vertices, self.tris, process=False, validate=False)
         self.intersector = RayMeshIntersector(self.tm, scale_to_box=False)
+        self._rim_trees: dict = {}  # open-edge samples, by spacing
 
     def first_hits(self, origins: np.ndarray, dirs: np.ndarray):
         """For each ray: (hit?, hit location (n, 3), triangle or -1)."""
@@ -48,3 +49,33 @@ class RayScene:
         if len(dirs) == 0:
             return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, np.int64)
         return self.intersector.intersects_location(origins, dirs, multiple_hits=True)
+
+    def rim_distance(self, points: np.ndarray, spacing: float) -> np.ndarray:
+        """Distance (to within spacing / 2) from each point to the mesh's open edges (inf if
+        it has none)."""
+        from scipy.spatial import cKDTree
+
+        from . import graph
+        from .sampling import sample_segments
+
+        if spacing not in self._rim_trees:
+            be = graph.boundary_edges(self.mesh)
+            tree = None
+            if len(be):
+                tree = cKDTree(sample_segments(self.mesh.vertices[be[:, 0]], self.mesh.vertices[be[:, 1]], spacing)[0])
+            self._rim_trees[spacing] = tree
+        tree = self._rim_trees[spacing]
+        if tree is None or len(points) == 0:
+            return np.full(len(points), np.inf)
+        return tree.query(points)[0]
+
+    def along_rim(self, vertices: np.ndarray, edges: np.ndarray, gap: float) -> np.ndarray:
+        """For each edge (k, 2) of `vertices`: does it run along an open edge of this mesh
+        (every point of it within `gap` of one)?"""
+        from .sampling import sample_segments
+
+        if len(edges) == 0:
+            return np.zeros(0, dtype=bool)
+        pts, seg = sample_segments(vertices[edges[:, 0]], vertices[edges[:, 1]], gap / 2)
+        far = self.rim_distance(pts, gap / 2) > gap
+        return np.bincount(seg[far], minlength=len(edges)) == 0

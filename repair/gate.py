@@ -6,7 +6,8 @@ weld patch vertices within tau_weld of the exposed boundary, append.
 
 Ours, stricter, because an unattended batch must never make a mesh worse: also reject a patch
 that leaves an exposed boundary vertex unused, adds an open or non-manifold edge the mesh did
-not have, or has a face turned away from the reference where the reference is near.
+not have (an open edge along the reference's own rim excepted: the surface ends there), or has
+a face turned away from the reference where the reference is near.
 
 Everything here works in the unit-sphere frame.  Faces outside the target are never touched:
 the merged mesh is the kept faces in their file order, then the patches; every input vertex
@@ -163,7 +164,13 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
             (cfg.forbid_new_nonmanifold, nonmanifold_edges, None, "new_nonmanifold", "non-manifold")):
         if before is None and on:
             before = edges(mesh)
-        n_new = len(_edge_set(edges(merged)) - _edge_set(before)) if on else 0
+        new = _edge_set(edges(merged)) - _edge_set(before) if on else set()
+        if new and what == "open" and ref is not None:
+            # an open edge along the reference's own rim is where the surface ends (a hole
+            # at a sheet's border is closed up to the border, which stays open)
+            e = np.array(sorted(new), dtype=np.int64)
+            new = set(map(tuple, e[~ref.along_rim(merged.vertices, e, cfg.reference_gap)].tolist()))
+        n_new = len(new)
         setattr(res, field_, n_new)
         if n_new:
             res.ok, res.reason = False, f"{n_new} new {what} edges"

@@ -226,7 +226,7 @@ def fill_candidates(mesh: PolyMesh, target: np.ndarray, reference, gap: float = 
     lie close together); the plain fill, no new vertex.  A variant that leaves every loop open
     (all off the reference) is not a candidate.  The loops are found and triangulated once."""
     target = np.unique(np.asarray(target, dtype=np.int64))
-    loops = _target_loops(mesh, target)
+    loops = _target_loops(mesh, target, reference, gap)
     out = []
     for how in PROJECTIONS:
         p = _fill(mesh, target, loops, reference, how, gap, max_off)
@@ -259,8 +259,24 @@ def _fit(V: np.ndarray, tris: np.ndarray, loop: np.ndarray, reference, projectio
     return project(reference, new_v, nrm, reach), fill
 
 
-def _target_loops(mesh: PolyMesh, target: np.ndarray) -> list:
-    """(Liepa triangles, loop vertex ids) of every open loop with an edge on a target face."""
+def _runs(mask: np.ndarray) -> list[np.ndarray]:
+    """Maximal circular runs of True in `mask` (not all True), as index arrays in order."""
+    n = len(mask)
+    start = int(np.flatnonzero(~mask)[0]) + 1         # begin just after a False
+    order = (start + np.arange(n)) % n
+    m = mask[order]
+    cuts = np.flatnonzero(np.diff(np.r_[0, m.astype(np.int8), 0]))
+    return [order[a:b] for a, b in zip(cuts[::2], cuts[1::2])]
+
+
+def _target_loops(mesh: PolyMesh, target: np.ndarray, reference=None,
+                  gap: float = GateConfig.reference_gap) -> list:
+    """(Liepa triangles, loop vertex ids) of every open loop with an edge on a target face.
+
+    With a `reference`, a loop's edges along the reference's own open edges are where the
+    surface ends: a loop that mixes them with others is a hole at a border (a leaf with a bite out of its outline), and
+    each run of the others is filled as a polygon closed by the chord between its ends, which
+    stays open, along the reference's rim."""
     he, fo = _open_halfedges(mesh)
     if len(he) == 0:
         return []
@@ -268,7 +284,31 @@ def _target_loops(mesh: PolyMesh, target: np.ndarray) -> list:
     inside[target] = True
     tris, loops = fill_loops(mesh, he, fo)
     on_target = set(he[inside[fo]].ravel().tolist())
-    return [(t, lp) for t, lp in zip(tris, loops) if on_target.intersection(lp)]
+    out = []
+    normals = None
+    for t, lp in zip(tris, loops):
+        if not on_target.intersection(lp):
+            continue
+        if reference is None:
+            out.append((t, lp))
+            continue
+        lp = np.asarray(lp)
+        rim = reference.along_rim(mesh.vertices, np.stack([lp, np.roll(lp, -1)], 1), gap)
+        if not rim.any() or rim.all():   # a hole; or an opening, which the off-reference test leaves open
+            out.append((t, lp.tolist()))
+            continue
+        if normals is None:
+            normals = mesh.face_normals()
+            face_of_he = {(int(u), int(v)): int(f) for (u, v), f in zip(he.tolist(), fo.tolist())}
+        for run in _runs(~rim):                    # edges run[0] .. run[-1]: vertices lp[run[0] .. run[-1] + 1]
+            chain = lp[np.r_[run, (run[-1] + 1) % len(lp)]]
+            if len(chain) < 3 or not on_target.intersection(chain.tolist()):
+                continue
+            # the normal across each chain edge (fill a -> b is the mesh half-edge b -> a); the chord: none
+            adj = np.array([normals[face_of_he[(int(b), int(a))]] for a, b in zip(chain[:-1], chain[1:])]
+                           + [np.zeros(3)])
+            out.append((chain[triangulate_loop(mesh.vertices[chain], adj)], chain.tolist()))
+    return out
 
 
 def fill_holes(mesh: PolyMesh, target: np.ndarray, reference=None, projection: str = "closest",
@@ -281,7 +321,7 @@ def fill_holes(mesh: PolyMesh, target: np.ndarray, reference=None, projection: s
     than `gap`) is left open: that is an opening the reference has too (a barrel's mouth), not
     a hole.  None when no loop is left to fill."""
     target = np.unique(np.asarray(target, dtype=np.int64))
-    return _fill(mesh, target, _target_loops(mesh, target), reference, projection, gap, max_off)
+    return _fill(mesh, target, _target_loops(mesh, target, reference, gap), reference, projection, gap, max_off)
 
 
 def _fill(mesh: PolyMesh, target: np.ndarray, keep: list, reference, projection: str, gap: float,

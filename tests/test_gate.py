@@ -239,3 +239,35 @@ def test_facing_sees_both_layers_of_a_two_sided_sheet(outer):
         assert not inverted_faces(mesh, two_sided, GateConfig().facing_radius).any()
     # against the one-sided sheet, the flipped copy is inside out everywhere
     assert inverted_faces(flipped, ReferenceNormals(sheet), GateConfig().facing_radius).all()
+
+
+@pytest.mark.parametrize("bite", [[24], [24, 32]])
+def test_a_bite_out_of_a_sheets_border_is_filled_up_to_the_border(bite):
+    """The hole's rim and the sheet's outline are one open loop; only the part of it the
+    reference does not share is filled, closed by a chord along the reference's rim."""
+    from conftest import grid_plane
+    from polymesh.sampling import sample_surface
+    from repair.gate import ReferenceNormals as Ref
+
+    clean = grid_plane(8)                      # face 8 i + j; j = 0 is the border y = -0.8
+    damaged = remove_faces(clean, bite)
+    ref_n = Ref(clean)
+    rim = np.unique(clean.faces[bite])
+    seeds = [i for i in range(damaged.n_faces) if np.isin(damaged.faces[i], rim).any()]
+    t = grow(damaged, seeds, 1)
+    c = np.concatenate(bfs_rings(damaged, t, 1)[1:])
+    assert fill_holes(damaged, t, ref_n) is None or fill_holes(damaged, t, ref_n).info["filled_loops"] == 1
+    cands = fill_candidates(damaged, t, ref_n)
+    assert cands
+    res, w = check(damaged, t, c, cands[0], ref_n)
+    assert res.ok, res.reason
+    out = apply(damaged, [(t, w)])
+    open_out = boundary_edges(out)
+    assert ref_n.along_rim(out.vertices, open_out, 1e-3).all()         # open only where the sheet ends
+    if len(bite) == 1:   # the chord is the removed face's own border edge: the clean outline exactly
+        key = lambda e: set(map(tuple, np.sort(e, 1).tolist()))
+        assert key(open_out) == key(boundary_edges(clean))
+    pts, _ = sample_surface(clean, 2000, np.random.default_rng(0), faces=bite)
+    tris, _ = __import__("polymesh.triangulate", fromlist=["triangulate"]).triangulate(out)
+    from polymesh.proximity import distance_to_triangles
+    assert distance_to_triangles(pts, out.vertices, tris).max() < 1e-9      # the bite is covered

@@ -5,7 +5,9 @@ false positive), extracts regions (Alg. 2), and for each region tries the repair
 (MeshFIM with K candidates, then the same with their cracks sealed; flip-back; the Liepa
 fill) until one patch passes the gate (Alg. 3).  All accepted patches of a round are merged at
 once (targets are disjoint), so face ids of a round all refer to the mesh that round started
-from.  A region nothing repairs stays as it was.  After the last round one more detection
+from.  A region nothing repairs stays as it was, and a round after which the detector finds
+more broken points than before it is undone (ours: every patch passed the gate, but the mesh
+is worse by the paper's own criterion).  After the last round one more detection
 says whether the mesh is repaired.
 
 Input coordinates are kept: work happens in one unit-sphere frame fixed from the input, and
@@ -58,6 +60,7 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
     origin = np.arange(mesh.n_faces)   # input face index of each current face, -1 if new
     rounds = []
     status, fixed = "broken", None
+    undo = None                     # (mesh, origin, broken points) before the last round's merge
     for r in range(1, cfg.T + 2):
         t = time.perf_counter()
         det = detect(cur, reference, det_cfg)
@@ -67,6 +70,16 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
                "inside_out_clusters": sum(c.source == "facing" for c in det.clusters), "regions": [],
                "detect_s": round(time.perf_counter() - t, 3)}
         rounds.append(rec)
+        if undo is not None and n_points > undo[2]:
+            # never leave a mesh worse than it was (ours): the last round's patches passed the
+            # gate but the detector finds more broken points after them; undo that round
+            cur, origin = undo[0], undo[1]
+            for e in rounds[-2]["regions"]:
+                if e["fixed_by"]:
+                    e["undone"], e["fixed_by"] = e["fixed_by"], None
+            rec["verdict"] = f"worse after round {r - 1} ({n_points} > {undo[2]} broken points): its patches undone"
+            status = "broken"
+            break
         if n_points == 0 or n_points <= cfg.tau_fp:
             status, fixed = ("clean", 0) if r == 1 else ("repaired", r - 1)
             rec["verdict"] = "no defect" if n_points == 0 else f"{n_points} points <= tau_fp"
@@ -118,6 +131,7 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
             status = "broken"
             # nothing changed: the next detection would find the same; stop here
             break
+        undo = (cur, origin, n_points)
         merged_u = gate_mod.apply(cur_u, accepted)
         # back to input coordinates: old vertices exactly, new ones mapped
         new_v = frame.invert(merged_u.vertices[cur.n_vertices:])

@@ -79,6 +79,33 @@ def test_a_flip_no_view_sees_is_found_by_the_facing_test_and_flipped_back(sphere
     assert cycles(off.mesh) == cycles(flip_faces(sphere, [b]))   # ... with b still inside out
 
 
+class _InvertingRepairer:
+    """A patch source that returns the target wound the other way round: what a bad model
+    could propose, and what the gate passes once its facing test is switched off."""
+
+    def candidates(self, mesh, target, reference, k=8, seed=0, gate_cfg=None, context=None):
+        from types import SimpleNamespace
+
+        from repair.gate import Patch
+
+        return [SimpleNamespace(patch=Patch(np.zeros((0, 3)), flip_faces(mesh, target).faces[target], "meshfim"))]
+
+
+def test_a_round_that_leaves_the_mesh_worse_is_undone(sphere):
+    from bench.inject import subdivide_reference
+    from configs import GateConfig
+
+    bad = flip_faces(sphere, 40)
+    res = repair_mesh(bad, subdivide_reference(sphere), gate_cfg=GateConfig(forbid_inverted=False),
+                      cfg=RoundsConfig(repairers=("meshfim",), seal=False), meshfim=_InvertingRepairer())
+    first, second = res.rounds[0], res.rounds[1]
+    assert first["accepted"] >= 1 and second["broken_points"] > first["broken_points"]   # it was worse ...
+    assert second["verdict"].startswith("worse after round 1")                            # ... and undone
+    assert all(e["fixed_by"] is None and e["undone"] == "meshfim" for e in first["regions"])
+    assert res.status == "broken" and res.faces_changed == 0 and res.faces_added == 0
+    assert np.array_equal(res.mesh.faces, bad.faces) and np.array_equal(res.mesh.vertices, bad.vertices)
+
+
 @pytest.mark.slow
 def test_batch_outputs_errors_and_clean_copies(tmp_path):
     meshes, refs = corpus(tmp_path)

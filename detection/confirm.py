@@ -12,35 +12,46 @@ class ReferenceSurface(RayScene):
     """A mesh (unit-sphere frame) behind an Embree BVH: the reference, for confirmation, or
     the mesh under test, for the sheet guard."""
 
-    def front_behind(self, points: np.ndarray, dirs: np.ndarray, gap: float) -> np.ndarray:
-        """For each ray continuing from a surface point: is there a camera-facing surface less
-        than `gap` behind it?"""
+    def layer_behind(self, points: np.ndarray, dirs: np.ndarray, gap: float, facing: bool,
+                     margin: float = 0.0, layers: int = 4) -> np.ndarray:
+        """For each ray continuing from a surface point: does it meet, less than `gap` behind
+        the point, a surface facing the camera (`facing`: n . d < -margin) or facing away
+        (n . d >= -margin)?  Up to `layers` surfaces are passed through, so a stack of
+        near-coincident cards (leaves drawn as several layers) counts as one sheet."""
         step = 1e-6
-        o = points + dirs * step
-        hit, loc, tri = self.first_hits(o, dirs)
         out = np.zeros(len(points), dtype=bool)
-        if hit.any():
-            near = np.linalg.norm(loc[hit] - o[hit], axis=1) + step < gap
-            facing = np.einsum("ij,ij->i", self.normals[tri[hit]], dirs[hit]) < 0
-            out[np.flatnonzero(hit)[near & facing]] = True
+        active = np.arange(len(points))
+        o = points + dirs * step
+        travelled = np.full(len(points), step)
+        for _ in range(layers):
+            if len(active) == 0:
+                break
+            hit, loc, tri = self.first_hits(o, dirs[active])
+            d = np.where(hit, np.linalg.norm(loc - o, axis=1), np.inf)
+            travelled = travelled + d
+            within = hit & (travelled < gap)
+            nd = np.einsum("ij,ij->i", self.normals[np.maximum(tri, 0)], dirs[active])
+            want = within & ((nd < -margin) if facing else (nd >= -margin))
+            out[active[want]] = True
+            go = within & ~want
+            active, o, travelled = active[go], loc[go] + dirs[active[go]] * step, travelled[go] + step
         return out
+
+    def front_behind(self, points: np.ndarray, dirs: np.ndarray, gap: float) -> np.ndarray:
+        """Is there a camera-facing surface less than `gap` behind each point (along its ray)?"""
+        return self.layer_behind(points, dirs, gap, facing=True)
 
     def confirm(self, origins: np.ndarray, dirs: np.ndarray, ref_facing: float, sheet_gap: float = 0.0):
         """Confirmed mask, reference hit points and reference triangles of candidate rays.
 
         With `sheet_gap` > 0, a hit is not confirmed when the reference itself has a surface
-        facing away within `sheet_gap` behind it along the ray: a two-sided sheet (or two
-        crossing sheets) whose depth order a little vertex noise in the mesh can swap."""
+        facing away within `sheet_gap` behind it along the ray (through up to 4 layers): a
+        two-sided sheet (or two crossing sheets, or a stack of cards) whose depth order a
+        little vertex noise in the mesh can swap."""
         hit, loc, tri = self.first_hits(origins, dirs)
         facing = np.zeros(len(dirs), dtype=bool)
         facing[hit] = np.einsum("ij,ij->i", self.normals[tri[hit]], dirs[hit]) < -ref_facing
         if sheet_gap > 0 and facing.any():
             idx = np.flatnonzero(facing)
-            step = 1e-6
-            o2 = loc[idx] + dirs[idx] * step
-            hit2, loc2, tri2 = self.first_hits(o2, dirs[idx])
-            gap = np.linalg.norm(loc2 - o2, axis=1) + step
-            away = np.zeros(len(idx), dtype=bool)
-            away[hit2] = np.einsum("ij,ij->i", self.normals[tri2[hit2]], dirs[idx][hit2]) >= -ref_facing
-            facing[idx[hit2 & away & (gap < sheet_gap)]] = False
+            facing[idx[self.layer_behind(loc[idx], dirs[idx], sheet_gap, facing=False, margin=ref_facing)]] = False
         return facing, loc, tri

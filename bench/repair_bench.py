@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from bench.detection_bench import dev_meshes
 from configs import RoundsConfig
@@ -26,7 +27,7 @@ from pipeline.batch import repair_batch
 from polymesh import PolyMesh, load, save
 from polymesh.graph import boundary_edges, directed_edges
 from polymesh.proximity import distance_to_triangles
-from polymesh.sampling import sample_surface
+from polymesh.sampling import sample_segments, sample_surface
 from polymesh.transform import Similarity
 from polymesh.triangulate import triangulate
 
@@ -62,9 +63,20 @@ def build(paths, folder: Path):
 def independent_checks(clean: PolyMesh, damaged: PolyMesh, out: PolyMesh, truth: dict, kept: int) -> dict:
     """Checks of a repaired mesh against its clean original (vertex ids shared by construction)."""
     res = {}
-    ce = set(map(tuple, np.sort(boundary_edges(clean), 1).tolist()))
-    oe = set(map(tuple, np.sort(boundary_edges(out), 1).tolist()))
-    res["no_new_open"] = oe <= ce
+    # no open edge beyond the clean mesh's: every point of the output's open edges lies within
+    # 0.01 (unit-sphere frame) of an open edge of the clean mesh (a fill may close a hole at a
+    # border with new vertices on the outline, so vertex ids cannot say it)
+    fr = Similarity.unit_sphere(clean.vertices)
+    ce, oe = boundary_edges(clean), boundary_edges(out)
+    if len(oe) == 0:
+        res["no_new_open"] = True
+    elif len(ce) == 0:
+        res["no_new_open"] = False
+    else:
+        cv, ov = fr.apply(clean.vertices), fr.apply(out.vertices)
+        tree = cKDTree(sample_segments(cv[ce[:, 0]], cv[ce[:, 1]], 0.0025)[0])
+        pts = sample_segments(ov[oe[:, 0]], ov[oe[:, 1]], 0.005)[0]
+        res["no_new_open"] = bool(tree.query(pts)[0].max() <= 0.01)
     # orientation: every directed edge of the output that clean has undirected, clean has directed
     che = set(map(tuple, directed_edges(clean)[0].tolist()))
     ohe = directed_edges(out)[0].tolist()
@@ -72,7 +84,6 @@ def independent_checks(clean: PolyMesh, damaged: PolyMesh, out: PolyMesh, truth:
     res["no_inverted"] = all(tuple(e) in che for e in ohe if tuple(sorted(e)) in und)
     # the removed surface covered
     if truth["kind"] == "hole":
-        fr = Similarity.unit_sphere(clean.vertices)
         gt = np.asarray(truth["gt"])
         pts, _ = sample_surface(PolyMesh(fr.apply(clean.vertices), clean.faces[gt]), 400, np.random.default_rng(0))
         ou = fr.apply_mesh(out)

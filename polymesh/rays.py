@@ -30,6 +30,7 @@ class RayScene:
         self.tm = trimesh.Trimesh(mesh.vertices, self.tris, process=False, validate=False)
         self.intersector = RayMeshIntersector(self.tm, scale_to_box=False)
         self._rim_trees: dict = {}  # open-edge samples, by spacing
+        self._rim_loops = None
 
     def first_hits(self, origins: np.ndarray, dirs: np.ndarray):
         """For each ray: (hit?, hit location (n, 3), triangle or -1)."""
@@ -79,3 +80,21 @@ class RayScene:
         pts, seg = sample_segments(vertices[edges[:, 0]], vertices[edges[:, 1]], gap / 2)
         far = self.rim_distance(pts, gap / 2) > gap
         return np.bincount(seg[far], minlength=len(edges)) == 0
+
+    def rim_loops(self):
+        """The mesh's open rims as vertex loops in face winding (graph.boundary_loops), and a
+        KD-tree over their vertices: (loops, tree, loop of each tree point, its index there)."""
+        from scipy.spatial import cKDTree
+
+        from . import graph
+
+        if self._rim_loops is None:
+            loops = [lp for lp in graph.boundary_loops(self.mesh) if len(lp) >= 2]
+            if loops:
+                ids = np.concatenate(loops)
+                which = np.concatenate([np.full(len(lp), i) for i, lp in enumerate(loops)])
+                at = np.concatenate([np.arange(len(lp)) for lp in loops])
+                self._rim_loops = (loops, cKDTree(self.mesh.vertices[ids]), which, at)
+            else:
+                self._rim_loops = ([], None, None, None)
+        return self._rim_loops

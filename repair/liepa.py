@@ -18,8 +18,9 @@ import numpy as np
 from configs import GateConfig
 from polymesh import PolyMesh
 from polymesh.graph import directed_edges, edge_groups
-from polymesh.proximity import closest_on_triangles
+from polymesh.proximity import closest_on_triangles, distance_to_triangles
 from polymesh.sampling import sample_surface
+from polymesh.triangulate import triangulate
 
 from .gate import Patch
 
@@ -259,6 +260,61 @@ def _fit(V: np.ndarray, tris: np.ndarray, loop: np.ndarray, reference, projectio
     return project(reference, new_v, nrm, reach), fill
 
 
+def _simplify(P: np.ndarray, tol: float) -> np.ndarray:
+    """Douglas-Peucker on a polyline (n, 3): indices of the points kept (both ends always)."""
+    keep = np.zeros(len(P), bool)
+    keep[[0, -1]] = True
+    stack = [(0, len(P) - 1)]
+    while stack:
+        i, k = stack.pop()
+        if k - i < 2:
+            continue
+        seg = P[k] - P[i]
+        ln = np.linalg.norm(seg)
+        rel = P[i + 1:k] - P[i]
+        if ln > 0:
+            d = np.linalg.norm(rel - np.outer(rel @ seg / ln ** 2, seg), axis=1)
+        else:
+            d = np.linalg.norm(rel, axis=1)
+        j = int(np.argmax(d))
+        if d[j] > tol:
+            keep[i + 1 + j] = True
+            stack += [(i, i + 1 + j), (i + 1 + j, k)]
+    return np.flatnonzero(keep)
+
+
+def _rim_path(mesh: PolyMesh, reference, a: int, b: int, gap: float, tol: float) -> np.ndarray | None:
+    """Where a hole at a border reaches out beyond the chord b -> a (a leaf's tip bitten off),
+    the reference's own rim says where the surface ended: the points of the reference's open
+    rim from near b to near a, on the side the mesh does not cover, simplified to within
+    `tol` (Douglas-Peucker), without the two ends.  (0, 3) when the chord itself is the rim;
+    None when the rim cannot be followed (no reference rim at both ends, or on two loops)."""
+    loops, tree, which, at = reference.rim_loops()
+    if tree is None:
+        return None
+    V = mesh.vertices
+    (da, ia), (db, ib) = tree.query(V[a]), tree.query(V[b])
+    if da > gap or db > gap or which[ia] != which[ib]:
+        return None
+    loop = loops[which[ia]]
+    n, ja, jb = len(loop), at[ia], at[ib]
+    tris, _ = triangulate(mesh)
+    best = None
+    for step in (1, -1):                         # the two ways round the loop from b to a
+        idx = (jb + step * np.arange(((ja - jb) * step) % n + 1)) % n
+        pts = reference.mesh.vertices[loop[idx]]
+        inner = pts[1:-1]
+        if len(inner) == 0:
+            return np.zeros((0, 3))
+        free = (distance_to_triangles(inner, V, tris, max_dist=gap) > gap / 2).mean()
+        if best is None or free > best[0]:
+            best = (free, pts)
+    if best[0] < 0.5:                            # both ways run along the mesh: not a bite
+        return None
+    pts = best[1]
+    return pts[_simplify(pts, tol)][1:-1]
+
+
 def _runs(mask: np.ndarray) -> list[np.ndarray]:
     """Maximal circular runs of True in `mask` (not all True), as index arrays in order."""
     n = len(mask)
@@ -282,33 +338,55 @@ def _target_loops(mesh: PolyMesh, target: np.ndarray, reference=None,
         return []
     inside = np.zeros(mesh.n_faces, bool)
     inside[target] = True
-    tris, loops = fill_loops(mesh, he, fo)
     on_target = set(he[inside[fo]].ravel().tolist())
-    out = []
+    out, done = [], set()
+    if reference is not None:
+        # the closed loops of edges the reference does not share come first: a hole that
+        # touches the outline at a vertex is its own loop there, while the whole rim, chained
+        # through that vertex, is ambiguous
+        hole = ~reference.along_rim(mesh.vertices, he, gap)
+        for t, lp in zip(*fill_loops(mesh, he[hole], fo[hole])):
+            if on_target.intersection(lp):
+                out.append((t, lp, np.zeros((0, 3))))
+                done.add(frozenset(lp))
+    tris, loops = fill_loops(mesh, he, fo)
     normals = None
     for t, lp in zip(tris, loops):
-        if not on_target.intersection(lp):
+        if not on_target.intersection(lp) or frozenset(lp) in done:
             continue
         if reference is None:
-            out.append((t, lp))
+            out.append((t, lp, np.zeros((0, 3))))
             continue
         lp = np.asarray(lp)
         rim = reference.along_rim(mesh.vertices, np.stack([lp, np.roll(lp, -1)], 1), gap)
         if not rim.any() or rim.all():   # a hole; or an opening, which the off-reference test leaves open
-            out.append((t, lp.tolist()))
+            out.append((t, lp.tolist(), np.zeros((0, 3))))
             continue
         if normals is None:
             normals = mesh.face_normals()
             face_of_he = {(int(u), int(v)): int(f) for (u, v), f in zip(he.tolist(), fo.tolist())}
         for run in _runs(~rim):                    # edges run[0] .. run[-1]: vertices lp[run[0] .. run[-1] + 1]
             chain = lp[np.r_[run, (run[-1] + 1) % len(lp)]]
-            if len(chain) < 3 or not on_target.intersection(chain.tolist()):
+            if not on_target.intersection(chain.tolist()):
                 continue
-            # the normal across each chain edge (fill a -> b is the mesh half-edge b -> a); the chord: none
+            # closed along the reference's rim from the chain's end back to its start
+            path = _rim_path(mesh, reference, int(chain[0]), int(chain[-1]), gap,
+                             tol=max(gap / 2, 0.1 * _mean_edge(mesh.vertices[chain])))
+            if path is None:
+                path = np.zeros((0, 3))
+            poly = np.r_[chain, mesh.n_vertices + np.arange(len(path))]
+            if len(poly) < 3:
+                continue
+            P = np.concatenate([mesh.vertices[chain], path])
+            # the normal across each chain edge (fill a -> b is the mesh half-edge b -> a); the rim: none
             adj = np.array([normals[face_of_he[(int(b), int(a))]] for a, b in zip(chain[:-1], chain[1:])]
-                           + [np.zeros(3)])
-            out.append((chain[triangulate_loop(mesh.vertices[chain], adj)], chain.tolist()))
+                           + [np.zeros(3)] * (len(path) + 1))
+            out.append((poly[triangulate_loop(P, adj)], poly.tolist(), path))
     return out
+
+
+def _mean_edge(P: np.ndarray) -> float:
+    return float(np.linalg.norm(np.diff(P, axis=0), axis=1).mean()) if len(P) > 1 else 0.0
 
 
 def fill_holes(mesh: PolyMesh, target: np.ndarray, reference=None, projection: str = "closest",
@@ -327,30 +405,31 @@ def fill_holes(mesh: PolyMesh, target: np.ndarray, reference=None, projection: s
 def _fill(mesh: PolyMesh, target: np.ndarray, keep: list, reference, projection: str, gap: float,
           max_off: float) -> Patch | None:
     """fill_holes on loops already found (`_target_loops`)."""
-    V = mesh.vertices
     fills, news, n_new, skipped = [], [], 0, 0
+    n_v = mesh.n_vertices
 
-    def off(new_v, f) -> bool:
-        pts, _ = sample_surface(PolyMesh(np.concatenate([V, new_v]), f), 200, np.random.default_rng(0))
+    def off(Vx, new_v, f) -> bool:
+        pts, _ = sample_surface(PolyMesh(np.concatenate([Vx, new_v]), f), 200, np.random.default_rng(0))
         return bool(len(pts)) and (reference.distance(pts, gap) > gap).mean() > max_off
 
-    for t, lp in keep:
+    for t, lp, extra in keep:
+        Vx = np.concatenate([mesh.vertices, extra])  # the mesh's vertices, then the loop's rim points
         if reference is None or projection == "none":
             new_v, f = np.zeros((0, 3)), t
-            if reference is not None and off(new_v, f):
+            if reference is not None and off(Vx, new_v, f):
                 skipped += 1
                 continue
         else:
             for factor in REFINE_EDGES:          # the coarsest fill that follows the reference
-                new_v, f = _fit(V, t, np.asarray(lp), reference, projection, factor)
-                if not off(new_v, f):
+                new_v, f = _fit(Vx, t, np.asarray(lp), reference, projection, factor)
+                if not off(Vx, new_v, f):
                     break
             else:
                 skipped += 1
                 continue
-        fills.append(np.where(f >= len(V), f + n_new, f))
-        news.append(new_v)
-        n_new += len(new_v)
+        fills.append(np.where(f >= n_v, f + n_new, f))
+        news.append(np.concatenate([extra, new_v]))
+        n_new += len(extra) + len(new_v)
     if not fills:
         return None
     fill = np.concatenate(fills)

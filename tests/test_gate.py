@@ -271,3 +271,63 @@ def test_a_bite_out_of_a_sheets_border_is_filled_up_to_the_border(bite):
     tris, _ = __import__("polymesh.triangulate", fromlist=["triangulate"]).triangulate(out)
     from polymesh.proximity import distance_to_triangles
     assert distance_to_triangles(pts, out.vertices, tris).max() < 1e-9      # the bite is covered
+
+
+def _check_fill(clean, damaged, seeds):
+    """Liepa's candidates for the region around `seeds`, gated; the merged mesh."""
+    from bench.inject import subdivide_reference
+
+    ref_n = ReferenceNormals(subdivide_reference(clean))
+    t = grow(damaged, seeds, 1)
+    c = np.concatenate(bfs_rings(damaged, t, 1)[1:])
+    cands = fill_candidates(damaged, t, ref_n)
+    assert cands, "no fill proposed"
+    res, w = check(damaged, t, c, cands[0], ref_n)
+    assert res.ok, res.reason
+    return apply(damaged, [(t, w)])
+
+
+def _covered(clean, faces, out) -> float:
+    from polymesh.proximity import distance_to_triangles
+    from polymesh.sampling import sample_surface
+    from polymesh.triangulate import triangulate
+
+    pts, _ = sample_surface(clean, 2000, np.random.default_rng(0), faces=faces)
+    tris, _ = triangulate(out)
+    return float(distance_to_triangles(pts, out.vertices, tris).max())
+
+
+def test_a_bitten_off_tip_is_rebuilt_along_the_reference_rim():
+    """The tip stood beyond the sheet's outline: the one exposed edge is all the mesh has of
+    its rim, and the reference's rim says where the rest ran (around the apex)."""
+    from conftest import grid_plane
+    from polymesh import PolyMesh
+
+    sheet = grid_plane(4)                                   # vertex 5 i + j, face 4 i + j
+    apex = sheet.n_vertices
+    v = np.concatenate([sheet.vertices, [[-0.2, -1.0, 0.0]]])
+    tip = [[10, 5, apex, -1]]                                # on the border edge (1,0)-(2,0), wound as the sheet
+    clean = PolyMesh(v, np.concatenate([np.pad(sheet.faces, ((0, 0), (0, 0))), tip]))
+    damaged = remove_faces(clean, [clean.n_faces - 1])
+    out = _check_fill(clean, damaged, [4])
+    assert _covered(clean, [clean.n_faces - 1], out) < 1e-9  # the tip is back, apex and all
+    rim = ReferenceNormals(clean)
+    assert rim.along_rim(out.vertices, boundary_edges(out), 1e-3).all()   # open only along the outline
+
+
+def test_a_hole_touching_the_outline_at_a_vertex_is_filled():
+    """A triangle with one vertex on the border and no edge on it: its rim and the outline
+    meet at that vertex, where chaining the whole rim is ambiguous."""
+    from conftest import grid_plane
+    from polymesh import PolyMesh
+
+    q = grid_plane(8).faces
+    tri = np.stack([q[:, [0, 1, 2]], q[:, [0, 2, 3]]], 1).reshape(-1, 3)   # quad k -> faces 2k, 2k + 1
+    clean = PolyMesh(grid_plane(8).vertices, tri)
+    hole = 2 * 24 + 1                                       # quad (3, 0)'s second triangle: vertex (3, 0) on the border
+    assert np.isin(clean.faces[hole], boundary_edges(clean)).sum() == 1
+    damaged = remove_faces(clean, [hole])
+    out = _check_fill(clean, damaged, [hole - 1, hole + 1])
+    key = lambda e: set(map(tuple, np.sort(e, 1).tolist()))
+    assert key(boundary_edges(out)) == key(boundary_edges(clean))    # the outline, exactly
+    assert _covered(clean, [hole], out) < 1e-9

@@ -330,7 +330,8 @@ def _target_loops(mesh: PolyMesh, target: np.ndarray, reference=None,
     """(Liepa triangles, loop vertex ids) of every open loop with an edge on a target face.
 
     With a `reference`, a loop's edges along the reference's own open edges are where the
-    surface ends: a loop that mixes them with others is a hole at a border (a leaf with a bite out of its outline), and
+    surface ends: a loop made only of them is an opening the reference has too, returned as
+    (None, loop, None) and never filled; a loop that mixes them with others is a hole at a border (a leaf with a bite out of its outline), and
     each run of the others is filled as a polygon closed by the chord between its ends, which
     stays open, along the reference's rim."""
     he, fo = _open_halfedges(mesh)
@@ -359,7 +360,10 @@ def _target_loops(mesh: PolyMesh, target: np.ndarray, reference=None,
             continue
         lp = np.asarray(lp)
         rim = reference.along_rim(mesh.vertices, np.stack([lp, np.roll(lp, -1)], 1), gap)
-        if not rim.any() or rim.all():   # a hole; or an opening, which the off-reference test leaves open
+        if rim.all():                    # an opening the reference has too: never closed
+            out.append((None, lp.tolist(), None))
+            continue
+        if not rim.any():
             out.append((t, lp.tolist(), np.zeros((0, 3))))
             continue
         if normals is None:
@@ -413,6 +417,9 @@ def _fill(mesh: PolyMesh, target: np.ndarray, keep: list, reference, projection:
         return bool(len(pts)) and (reference.distance(pts, gap) > gap).mean() > max_off
 
     for t, lp, extra in keep:
+        if t is None:                            # an opening (_target_loops)
+            skipped += 1
+            continue
         Vx = np.concatenate([mesh.vertices, extra])  # the mesh's vertices, then the loop's rim points
         if reference is None or projection == "none":
             new_v, f = np.zeros((0, 3)), t

@@ -57,6 +57,17 @@ def grid_plane(n: int = 8) -> PolyMesh:
     return PolyMesh(v, f)
 
 
+def narrow_column_plane(width: float) -> PolyMesh:
+    """An open 8 x 8 quad sheet facing +z whose fourth column is only `width` wide."""
+    xs = np.r_[np.linspace(-0.8, 0.0, 4), np.linspace(width, 0.8, 5)]
+    ys = np.linspace(-0.8, 0.8, 9)
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    v = np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], axis=1)
+    idx = np.arange(v.shape[0]).reshape(len(xs), len(ys))
+    f = np.stack([idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()], axis=1)
+    return PolyMesh(v, f)
+
+
 @pytest.fixture
 def sphere():
     return cube_sphere(6)

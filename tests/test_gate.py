@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from configs import GateConfig
+from polymesh import PolyMesh
 from polymesh.graph import bfs_rings, boundary_edges, grow
 from repair.flip import flip_back
 from repair.gate import Patch, ReferenceNormals, apply, check
@@ -331,3 +332,20 @@ def test_a_hole_touching_the_outline_at_a_vertex_is_filled():
     key = lambda e: set(map(tuple, np.sort(e, 1).tolist()))
     assert key(boundary_edges(out)) == key(boundary_edges(clean))    # the outline, exactly
     assert _covered(clean, [hole], out) < 1e-9
+
+
+def test_a_slit_the_reference_has_too_is_never_closed():
+    """A narrow opening: a fill across it would lie within reference_gap of the reference on
+    both sides, so only the rim tells that the reference is open there too."""
+    from conftest import narrow_column_plane
+    from polymesh.sampling import sample_surface
+
+    sheet = narrow_column_plane(0.007)
+    opened = remove_faces(sheet, [3 * 8 + 4])               # in the mesh and in its reference
+    ref_n = ReferenceNormals(opened)
+    t = grow(opened, [3 * 8 + 3], 2)
+    plain = fill_holes(opened, t)                             # no reference: the slit is filled
+    fill = plain.faces[len(t):]
+    pts, _ = sample_surface(PolyMesh(opened.vertices, fill), 500, np.random.default_rng(0))
+    assert (ref_n.distance(pts, 0.05) <= GateConfig().reference_gap).all()   # all "on the reference"
+    assert fill_holes(opened, t, ref_n) is None and fill_candidates(opened, t, ref_n) == []

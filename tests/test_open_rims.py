@@ -10,7 +10,7 @@ from detection.open_rims import open_rim_clusters
 from detection.regions import extract_regions
 from polymesh import PolyMesh, Similarity, graph
 
-from conftest import grid_plane, remove_faces
+from conftest import grid_plane, narrow_column_plane, remove_faces
 
 
 def rims_of(mesh: PolyMesh, ref: PolyMesh, cfg=DetectConfig()):
@@ -18,17 +18,6 @@ def rims_of(mesh: PolyMesh, ref: PolyMesh, cfg=DetectConfig()):
     t = Similarity.unit_sphere(np.concatenate([ref.vertices, mesh.vertices]))
     mu, ru = t.apply_mesh(mesh), t.apply_mesh(ref)
     return mu, ru, open_rim_clusters(mu, ReferenceSurface(ru), functools.cache(lambda: ReferenceSurface(mu)), cfg)
-
-
-def narrow_column_plane(width: float) -> PolyMesh:
-    """An open 8 x 8 quad sheet facing +z whose fourth column is only `width` wide."""
-    xs = np.r_[np.linspace(-0.8, 0.0, 4), np.linspace(width, 0.8, 5)]
-    ys = np.linspace(-0.8, 0.8, 9)
-    X, Y = np.meshgrid(xs, ys, indexing="ij")
-    v = np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], axis=1)
-    idx = np.arange(v.shape[0]).reshape(len(xs), len(ys))
-    f = np.stack([idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()], axis=1)
-    return PolyMesh(v, f)
 
 
 def test_a_hole_too_narrow_for_the_raster_is_found_on_its_rim():

@@ -6,9 +6,9 @@ false positive), extracts regions (Alg. 2), and for each region tries the repair
 fill) until one patch passes the gate (Alg. 3).  All accepted patches of a round are merged at
 once (targets are disjoint), so face ids of a round all refer to the mesh that round started
 from.  A region nothing repairs stays as it was, and a round after which the detector finds
-no fewer broken points than before it is undone (ours: every patch passed the gate, but by
-the paper's own criterion the mesh is no better, and may be worse where it cannot see).
-After the last round one more detection says whether the mesh is repaired.
+more broken points than before it is undone (ours: every patch passed the gate, but the mesh
+is worse by the paper's own criterion).  After the last round one more detection
+says whether the mesh is repaired.
 
 Input coordinates are kept: work happens in one unit-sphere frame fixed from the input, and
 only new vertices are mapped back; every untouched vertex and face is bit-identical.
@@ -70,15 +70,14 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
                "inside_out_clusters": sum(c.source == "facing" for c in det.clusters), "regions": [],
                "detect_s": round(time.perf_counter() - t, 3)}
         rounds.append(rec)
-        if undo is not None and n_points >= undo[2]:
+        if undo is not None and n_points > undo[2]:
             # never leave a mesh worse than it was (ours): the last round's patches passed the
-            # gate but the detector finds no fewer broken points after them; undo that round
+            # gate but the detector finds more broken points after them; undo that round
             cur, origin = undo[0], undo[1]
             for e in rounds[-2]["regions"]:
                 if e["fixed_by"]:
                     e["undone"], e["fixed_by"] = e["fixed_by"], None
-            rec["verdict"] = (f"no better after round {r - 1} ({n_points} >= {undo[2]} broken points): "
-                              "its patches undone")
+            rec["verdict"] = f"worse after round {r - 1} ({n_points} > {undo[2]} broken points): its patches undone"
             status = "broken"
             break
         if n_points == 0 or n_points <= cfg.tau_fp:

@@ -92,7 +92,6 @@ class _InvertingRepairer:
 
 
 def test_a_round_that_leaves_the_mesh_worse_is_undone(sphere):
-    # (a round that leaves as many broken points is undone too; here there are more)
     from bench.inject import subdivide_reference
     from configs import GateConfig
 
@@ -101,7 +100,7 @@ def test_a_round_that_leaves_the_mesh_worse_is_undone(sphere):
                       cfg=RoundsConfig(repairers=("meshfim",), seal=False), meshfim=_InvertingRepairer())
     first, second = res.rounds[0], res.rounds[1]
     assert first["accepted"] >= 1 and second["broken_points"] > first["broken_points"]   # it was worse ...
-    assert second["verdict"].startswith("no better after round 1")                        # ... and undone
+    assert second["verdict"].startswith("worse after round 1")                            # ... and undone
     assert all(e["fixed_by"] is None and e["undone"] == "meshfim" for e in first["regions"])
     assert res.status == "broken" and res.faces_changed == 0 and res.faces_added == 0
     assert np.array_equal(res.mesh.faces, bad.faces) and np.array_equal(res.mesh.vertices, bad.vertices)

@@ -93,7 +93,7 @@ def run_mesh(args):
             results = {name: det.clusters}
             if cfg.support_filter:
                 results[name + "+nofilter"] = det.unfiltered
-            if cfg.open_rims:  # rim clusters are only added where no other cluster is: exact
+            if cfg.open_rims:  # rim clusters are only ever added, nothing depends on them: exact
                 results[name + "+norims"] = [c for c in det.clusters if c.source != "rim"]
             if cfg.coverage:
                 bf = det.source == BACKFACE

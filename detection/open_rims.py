@@ -1,13 +1,14 @@
 """Open rims (ours): a hole's own open edges are defects, even where too few pixels show it.
 
 A hole one small face wide shows in few pixels from few views, often fewer than DBSCAN's
-tau_bp, but it always leaves open edges where the reference surface goes on.  An open edge of
-the mesh is a hole's rim when
+tau_bp, but it always leaves open edges where the reference surface goes on.  A point of an
+open edge of the mesh is on a hole's rim when
 
 - no open edge of the reference passes within `open_rim_gap` of it (the reference does not
   end there: the mesh's own rims, which the reference shares, are not holes), and
-- just beyond it, `open_rim_probe` outward in the plane of its face, the mesh has no surface
-  (an unwelded seam, whose other side covers that point, is not a hole either).
+- at one of the probes 1 and 3 times `open_rim_probe` beyond the edge, on arcs about it from
+  -90 to 90 degrees off its face's plane, the reference has surface and the mesh has none (an
+  unwelded seam, whose other side covers the probe, is not a hole).
 
 Points are sampled along the open edges; each connected group of qualifying edges (sharing a
 vertex) is one hole cluster, on the rim itself, where Alg. 2's nearest faces are the hole's
@@ -24,14 +25,6 @@ from polymesh.rays import RayScene
 from polymesh.sampling import sample_segments
 
 from .cluster import Cluster
-
-
-def _open_half_edges(mesh: PolyMesh) -> tuple[np.ndarray, np.ndarray]:
-    """Half-edges (E, 2) whose undirected edge belongs to one face only, and that face."""
-    he, face_of = graph.directed_edges(mesh)
-    _, inv, counts = graph.edge_groups(mesh)
-    single = counts[inv] == 1
-    return he[single], face_of[single]
 
 
 def _covered(scene: RayScene, points: np.ndarray, normals: np.ndarray, half: float) -> np.ndarray:
@@ -72,7 +65,7 @@ def open_rim_clusters(mesh_u: PolyMesh, ref_surface, mesh_scene, cfg) -> list[Cl
     of a hole lies where the surface is missing, and its nearest faces can be another part
     seen through it; the rim cluster's are the hole's own neighbours (Alg. 2 merges the two
     groups where they overlap)."""
-    he, fo = _open_half_edges(mesh_u)
+    he, fo = graph.open_half_edges(mesh_u)
     if len(he) == 0:
         return []
     v = mesh_u.vertices

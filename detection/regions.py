@@ -59,14 +59,12 @@ def rim_faces(mesh: PolyMesh, points: np.ndarray, gap: float) -> np.ndarray:
     """The faces whose open edge passes within `gap` of a point (ours).  A hole's points lie
     on the missing surface, and when the hole is large its nearest remaining face can be a
     different part close by in space; its rim is the open edges around those points."""
-    he, face_of = graph.directed_edges(mesh)
-    _, inv, counts = graph.edge_groups(mesh)
-    open_ = counts[inv] == 1
-    if not open_.any() or len(points) == 0:
+    he, face_of = graph.open_half_edges(mesh)
+    if len(he) == 0 or len(points) == 0:
         return np.zeros(0, dtype=np.int64)
-    samples, seg = sample_segments(mesh.vertices[he[open_, 0]], mesh.vertices[he[open_, 1]], gap / 2)
+    samples, seg = sample_segments(mesh.vertices[he[:, 0]], mesh.vertices[he[:, 1]], gap / 2)
     near = np.isfinite(cKDTree(points).query(samples, distance_upper_bound=gap)[0])
-    return np.unique(face_of[open_][seg[near]])
+    return np.unique(face_of[seg[near]])
 
 
 def link_seeds(mesh: PolyMesh, seeds: np.ndarray) -> list[np.ndarray]:

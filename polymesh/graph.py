@@ -149,12 +149,19 @@ def shortest_path(mesh: PolyMesh, sources, targets) -> np.ndarray | None:
     return np.array(path[::-1], dtype=np.int64)
 
 
+def open_half_edges(mesh: PolyMesh) -> tuple[np.ndarray, np.ndarray]:
+    """Half-edges (from, to) whose undirected edge is used by exactly one face, in the
+    winding of that face, and that face."""
+    he, face_of = directed_edges(mesh)
+    _, inv, counts = edge_groups(mesh)
+    single = counts[inv] == 1
+    return he[single], face_of[single]
+
+
 def boundary_edges(mesh: PolyMesh) -> np.ndarray:
     """Half-edges (from, to) whose undirected edge is used by exactly one face, in the
     winding of that face."""
-    he, _ = directed_edges(mesh)
-    _, inv, counts = edge_groups(mesh)
-    return he[counts[inv] == 1]
+    return open_half_edges(mesh)[0]
 
 
 def nonmanifold_edges(mesh: PolyMesh) -> np.ndarray:

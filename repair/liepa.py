@@ -17,7 +17,7 @@ import numpy as np
 
 from configs import GateConfig
 from polymesh import PolyMesh
-from polymesh.graph import directed_edges, edge_groups
+from polymesh.graph import open_half_edges
 from polymesh.proximity import closest_on_triangles, distance_to_triangles
 from polymesh.sampling import sample_surface
 from polymesh.triangulate import triangulate
@@ -28,13 +28,6 @@ MAX_LOOP = 200   # loops longer than this are not filled (O(n^3))
 # interior fill edges longer than one of these times the rim's mean edge are split (up to 3
 # times); each loop gets the coarsest of them whose fill lies on the reference
 REFINE_EDGES = (1.5, 0.75, 0.5)
-
-
-def _open_halfedges(mesh: PolyMesh):
-    he, face_of = directed_edges(mesh)
-    _, inv, counts = edge_groups(mesh)
-    open_ = counts[inv] == 1
-    return he[open_], face_of[open_]
 
 
 def fill_loops(mesh: PolyMesh, halfedges: np.ndarray, faces_of: np.ndarray) -> tuple[list, list]:
@@ -78,10 +71,10 @@ def fill_loops(mesh: PolyMesh, halfedges: np.ndarray, faces_of: np.ndarray) -> t
 def fill_new_openings(before: PolyMesh, after: PolyMesh) -> tuple[list, list]:
     """fill_loops on the edges open in `after` that `before` had closed (vertex ids shared):
     the rim a removal exposed, or the cracks a patch left."""
-    he, fo = _open_halfedges(after)
+    he, fo = open_half_edges(after)
     if len(he) == 0:
         return [], []
-    was_open, _ = _open_halfedges(before)
+    was_open, _ = open_half_edges(before)
     old = set(map(tuple, np.sort(was_open, 1).tolist()))
     new = np.array([tuple(e) not in old for e in np.sort(he, 1).tolist()], bool)
     if not new.any():
@@ -331,10 +324,12 @@ def _target_loops(mesh: PolyMesh, target: np.ndarray, reference=None,
 
     With a `reference`, a loop's edges along the reference's own open edges are where the
     surface ends: a loop made only of them is an opening the reference has too, returned as
-    (None, loop, None) and never filled; a loop that mixes them with others is a hole at a border (a leaf with a bite out of its outline), and
-    each run of the others is filled as a polygon closed by the chord between its ends, which
-    stays open, along the reference's rim."""
-    he, fo = _open_halfedges(mesh)
+    (None, loop, None) and never filled; a loop that mixes them with others is a hole at a
+    border (a leaf with a bite out of its outline), and each run of the others is filled as a
+    polygon closed along the reference's rim between its ends (`_rim_path`; a straight chord
+    where that rim is straight), which stays open.  Returns (triangles, loop, rim points added)
+    per loop, the rim points numbered after the mesh's vertices."""
+    he, fo = open_half_edges(mesh)
     if len(he) == 0:
         return []
     inside = np.zeros(mesh.n_faces, bool)
@@ -346,6 +341,7 @@ def _target_loops(mesh: PolyMesh, target: np.ndarray, reference=None,
         # touches the outline at a vertex is its own loop there, while the whole rim, chained
         # through that vertex, is ambiguous
         hole = ~reference.along_rim(mesh.vertices, he, gap)
+        on_rim = {(int(u), int(v)): not h for (u, v), h in zip(he.tolist(), hole)}
         for t, lp in zip(*fill_loops(mesh, he[hole], fo[hole])):
             if on_target.intersection(lp):
                 out.append((t, lp, np.zeros((0, 3))))
@@ -359,7 +355,8 @@ def _target_loops(mesh: PolyMesh, target: np.ndarray, reference=None,
             out.append((t, lp, np.zeros((0, 3))))
             continue
         lp = np.asarray(lp)
-        rim = reference.along_rim(mesh.vertices, np.stack([lp, np.roll(lp, -1)], 1), gap)
+        # fill edge a -> b runs along the mesh half-edge b -> a
+        rim = np.array([on_rim[(int(b), int(a))] for a, b in zip(lp, np.roll(lp, -1))])
         if rim.all():                    # an opening the reference has too: never closed
             out.append((None, lp.tolist(), None))
             continue

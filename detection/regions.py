@@ -129,6 +129,29 @@ def merge_groups(mesh: PolyMesh, targets: list[np.ndarray], cfg: RegionConfig) -
         targets = merged
 
 
+def seen_inverted(mesh: PolyMesh, clusters, min_points: int = 10) -> np.ndarray:
+    """Face ids that the broken points of Alg. 1 say are turned away from the reference (ours):
+    the points (not on a hole) mapped to their nearest faces, where at least `min_points` of
+    them, and more than twice as many as the rest, carry a reference normal opposite to the
+    face's.  This is the detector's own evidence, for faces where the facing test cannot tell
+    (the reference is two-sided there); the gate and the next round's detection judge a flip."""
+    against = np.zeros(mesh.n_faces)
+    agree = np.zeros(mesh.n_faces)
+    normals = mesh.face_normals()
+    for c in clusters:
+        if isinstance(c, np.ndarray) or c.normals is None or c.source != "raster":
+            continue
+        use = np.ones(len(c.points), bool) if c.hole is None else ~c.hole
+        if not use.any():
+            continue
+        f = nearest_faces(mesh, c.points[use])
+        opposed = np.einsum("ij,ij->i", normals[f], c.normals[use]) < 0
+        w = c.weights[use]
+        against += np.bincount(f[opposed], w[opposed], minlength=mesh.n_faces)
+        agree += np.bincount(f[~opposed], w[~opposed], minlength=mesh.n_faces)
+    return np.flatnonzero((against >= min_points) & (against > 2 * agree))
+
+
 def extract_regions(mesh: PolyMesh, clusters, cfg: RegionConfig = RegionConfig()) -> list[DamageGroup]:
     """Alg. 2.  `clusters` are detection Clusters, or plain point sets (n, 3), in the frame
     of `mesh`."""

@@ -22,8 +22,9 @@ import numpy as np
 
 from configs import DetectConfig, GateConfig, RegionConfig, RoundsConfig
 from detection.detect import detect
-from detection.regions import extract_regions
+from detection.regions import extract_regions, seen_inverted
 from polymesh import PolyMesh
+from polymesh.graph import nonmanifold_edges
 from polymesh.transform import Similarity, used_vertices
 from repair import gate as gate_mod
 from repair.flip import flip_back
@@ -89,6 +90,7 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
             break
         cur_u = frame.apply_mesh(cur)
         groups = extract_regions(cur_u, det.clusters, reg_cfg)
+        seen = seen_inverted(cur_u, det.clusters, det_cfg.tau_bp)
         accepted = []
         for gi, grp in enumerate(groups):
             target, context = np.asarray(grp.target), np.asarray(grp.context)
@@ -99,7 +101,7 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
                     continue
                 t = time.perf_counter()
                 patches = _propose(name, cur_u, target, context, ref_u, ref_normals, gate_cfg, cfg,
-                                   meshfim, _round_seed(cfg.seed, r, gi))
+                                   meshfim, _round_seed(cfg.seed, r, gi), seen)
                 secs["generate"] += time.perf_counter() - t
                 if patches is None:
                     entry["tried"].append({"repairer": name, "result": "not applicable"})
@@ -109,6 +111,8 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
                 for p in patches:
                     res, welded = gate_mod.check(cur_u, target, context, p, ref_normals, gate_cfg,
                                                  seed=_round_seed(cfg.seed, r, gi))
+                    if res.ok and accepted and _clashes(cur_u, accepted, target, welded):
+                        res.ok, res.reason = False, "closes a hole another patch of this round closes"
                     verdicts.append(res)
                     if res.ok:
                         accepted.append((target, welded))
@@ -146,8 +150,17 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
                         faces_changed=n_input - kept_input, faces_added=int((origin < 0).sum()))
 
 
-def _propose(name, mesh_u, target, context, ref_u, ref_normals, gate_cfg, cfg, meshfim, seed):
-    """Candidate patches of one repairer, best first; None when it does not apply."""
+def _clashes(mesh_u, accepted, target, welded) -> bool:
+    """Each patch is gated against the round's mesh alone; two of them can close the same
+    hole (its rim runs along both targets), which merged would make its edges non-manifold."""
+    both = gate_mod.apply(mesh_u, accepted + [(target, welded)])
+    key = lambda e: set(map(tuple, e.tolist()))
+    return bool(key(nonmanifold_edges(both)) - key(nonmanifold_edges(mesh_u)))
+
+
+def _propose(name, mesh_u, target, context, ref_u, ref_normals, gate_cfg, cfg, meshfim, seed, seen=None):
+    """Candidate patches of one repairer, best first; None when it does not apply.  `seen`:
+    faces the detector saw turned away (flip-back tries reversing them too, first)."""
     if name == "meshfim":
         if meshfim is None:
             return None
@@ -156,9 +169,13 @@ def _propose(name, mesh_u, target, context, ref_u, ref_normals, gate_cfg, cfg, m
             cands += [p for p in (seal(mesh_u, target, c) for c in cands) if p is not None]
         return cands or None
     if name == "flip":
-        p = flip_back(mesh_u, target, ref_normals, gate_cfg.facing_radius)
-        return None if p is None else [p]
+        cands = [flip_back(mesh_u, target, ref_normals, gate_cfg.facing_radius, also)
+                 for also in ((seen, None) if seen is not None and np.isin(seen, target).any() else (None,))]
+        cands = [p for p in cands if p is not None]
+        if len(cands) == 2 and np.array_equal(cands[0].faces, cands[1].faces):
+            cands = cands[:1]
+        return cands or None
     if name == "liepa":
         return fill_candidates(mesh_u, target, ref_normals, gate_cfg.reference_gap,
-                               gate_cfg.max_off_reference) or None
+                               gate_cfg.max_off_reference, gate_cfg.facing_radius) or None
     raise KeyError(f"unknown repairer {name!r} (meshfim, flip, liepa)")

@@ -158,6 +158,101 @@ def open_half_edges(mesh: PolyMesh) -> tuple[np.ndarray, np.ndarray]:
     return he[single], face_of[single]
 
 
+def rim_cycles(mesh: PolyMesh, halfedges: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The open half-edges `halfedges` (a subset of `open_half_edges(mesh)[0]`, any order)
+    chained into vertex-simple loops in face winding: (vertex ids, index into `halfedges` of
+    the edge loop[k] -> loop[k + 1]) per loop.
+
+    Each edge u -> v is followed by the open edge out of v that comes next turning through
+    the faces around v (the fan of its own face), so where two rims touch at a vertex (a
+    pinch: a hole that touches another hole or the outline) each keeps its own edges; where
+    that edge is not in the subset, by the one edge of the subset out of v, if there is one.
+    A walk that passes a vertex twice is split there into simple loops; edges whose walk does
+    not close (a rim through a non-manifold edge) are left out."""
+    he = np.asarray(halfedges, dtype=np.int64).reshape(-1, 2)
+    if len(he) == 0:
+        return []
+    n_v = np.int64(max(mesh.n_vertices, int(he.max()) + 1))
+    all_he, face_of = directed_edges(mesh)
+    # the next half-edge of the same face (corners of a face are contiguous, in winding order)
+    starts = np.r_[0, np.flatnonzero(np.diff(face_of)) + 1]
+    first = np.repeat(starts, np.diff(np.r_[starts, len(face_of)]))
+    size = np.diff(np.r_[starts, len(face_of)])[np.searchsorted(starts, np.arange(len(face_of)), "right") - 1]
+    nxt = first + (np.arange(len(face_of)) - first + 1) % size
+    key = all_he[:, 0] * n_v + all_he[:, 1]
+    order = np.argsort(key, kind="stable")
+    skey = key[order]
+
+    def find(k):
+        """Index of the half-edge with key k, -1 when absent or not unique."""
+        i = np.searchsorted(skey, k)
+        i = np.minimum(i, len(skey) - 1)
+        ok = skey[i] == k
+        unique = ok & ((i + 1 >= len(skey)) | (skey[np.minimum(i + 1, len(skey) - 1)] != k))
+        return np.where(unique, order[i], -1)
+
+    # turn through the fan around v: from u -> v to the face's v -> w, across to its twin
+    # w -> v, to that face's v -> x, ... until an edge out of v with no twin
+    g = find(he[:, 0] * n_v + he[:, 1])
+    g = np.where(g >= 0, nxt[np.maximum(g, 0)], -1)
+    out = np.full(len(he), -1, dtype=np.int64)
+    active = g >= 0
+    for _ in range(256):
+        if not active.any():
+            break
+        a = np.flatnonzero(active)
+        gg = g[a]
+        twin = find(all_he[gg, 1] * n_v + all_he[gg, 0])
+        stop = twin < 0
+        out[a[stop]] = gg[stop]
+        g[a[~stop]] = nxt[twin[~stop]]
+        active[a[stop]] = False
+    # the successor within the subset
+    skey_sub = he[:, 0] * n_v + he[:, 1]
+    sub_order = np.argsort(skey_sub, kind="stable")
+    succ = np.full(len(he), -1, dtype=np.int64)
+    has = out >= 0
+    k = all_he[out[has], 0] * n_v + all_he[out[has], 1]
+    j = np.minimum(np.searchsorted(skey_sub[sub_order], k), len(he) - 1)
+    hit = skey_sub[sub_order][j] == k
+    succ[np.flatnonzero(has)[hit]] = sub_order[j[hit]]
+    out_count = np.bincount(he[:, 0], minlength=int(n_v))
+    only = np.full(int(n_v), -1, dtype=np.int64)
+    only[he[:, 0]] = np.arange(len(he))
+    lone = (succ < 0) & (out_count[he[:, 1]] == 1)
+    succ[lone] = only[he[lone, 1]]
+
+    loops = []
+    used = np.zeros(len(he), bool)
+    for s in range(len(he)):
+        if used[s]:
+            continue
+        walk, j = [], s
+        while j >= 0 and not used[j]:
+            used[j] = True
+            walk.append(j)
+            j = int(succ[j])
+        if j != s:                              # did not close
+            continue
+        # split at repeated vertices: each return to a vertex closes a simple loop
+        stack, at = [], {}
+        for e in walk:
+            v = int(he[e, 0])
+            if v in at:
+                cut = at[v]
+                loop_e = stack[cut:]
+                for x in loop_e:
+                    del at[int(he[x, 0])]
+                del stack[cut:]
+                if len(loop_e) >= 3:
+                    loops.append(np.asarray(loop_e))
+            at[v] = len(stack)
+            stack.append(e)
+        if len(stack) >= 3:
+            loops.append(np.asarray(stack))
+    return [(he[e, 0], e) for e in loops]
+
+
 def boundary_edges(mesh: PolyMesh) -> np.ndarray:
     """Half-edges (from, to) whose undirected edge is used by exactly one face, in the
     winding of that face."""

@@ -1,7 +1,9 @@
 """Flip-back: the cheap repair for a region that is simply inverted against the reference.
 
 The patch is the target itself with every face that is turned away from the reference
-reversed (winding), nothing else changed; None when no face of the target is inverted."""
+reversed (winding), nothing else changed; None when no face of the target is inverted.
+`also`: more faces (mesh ids) to reverse, those the detector saw from behind where the facing
+test cannot tell (`detection.regions.seen_inverted`)."""
 from __future__ import annotations
 
 import numpy as np
@@ -12,10 +14,13 @@ from polymesh.facing import inverted_faces
 from .gate import Patch, ReferenceNormals
 
 
-def flip_back(mesh: PolyMesh, target: np.ndarray, ref: ReferenceNormals, radius: float) -> Patch | None:
+def flip_back(mesh: PolyMesh, target: np.ndarray, ref: ReferenceNormals, radius: float,
+              also=None) -> Patch | None:
     target = np.unique(np.asarray(target, dtype=np.int64))
     sub = PolyMesh(mesh.vertices, mesh.faces[target])
     bad = inverted_faces(sub, ref, radius)
+    if also is not None:
+        bad |= np.isin(target, also)
     if not bad.any():
         return None
     f = sub.faces.copy()

@@ -17,7 +17,8 @@ import numpy as np
 
 from configs import GateConfig
 from polymesh import PolyMesh
-from polymesh.graph import open_half_edges
+from polymesh.graph import edge_groups, open_half_edges, rim_cycles
+from polymesh.facing import inverted_faces
 from polymesh.proximity import closest_on_triangles, distance_to_triangles
 from polymesh.sampling import sample_surface
 from polymesh.triangulate import triangulate
@@ -31,41 +32,37 @@ REFINE_EDGES = (1.5, 0.75, 0.5)
 
 
 def fill_loops(mesh: PolyMesh, halfedges: np.ndarray, faces_of: np.ndarray) -> tuple[list, list]:
-    """Chain the open half-edges (u -> v) of the faces along holes into loops and fill each.
-    Returns (triangles (t, 3) per loop, loop vertex ids per loop); loops that do not close
-    (a non-manifold rim) are skipped."""
+    """Chain the open half-edges (u -> v) of the faces along holes into simple loops
+    (`graph.rim_cycles`: split where rims touch at a vertex) and fill each.  Returns
+    (triangles (t, 3) per loop, loop vertex ids per loop); the fill runs each rim edge
+    opposite to its mesh face (v -> u).  Loops longer than MAX_LOOP are skipped, and so is
+    the outline of a loose face (all its edges open): a fill would be its reversed twin."""
     normals = mesh.face_normals()
-    # fill orientation: the fill traverses each rim edge opposite to the mesh face: v -> u
-    nxt = {}
-    adj = {}
-    for (u, v), f in zip(halfedges.tolist(), faces_of.tolist()):
-        if v in nxt:        # a vertex with two outgoing rim edges: ambiguous, skip its loop
-            nxt[v] = -1
-            continue
-        nxt[v] = u
-        adj[v] = normals[f]
     tris, loops = [], []
-    seen = set()
-    for start in list(nxt):
-        if start in seen or nxt[start] < 0:
-            continue
-        loop = [start]
-        seen.add(start)
-        cur = nxt[start]
-        ok = True
-        while cur != start:
-            if cur in seen or cur not in nxt or nxt[cur] < 0 or len(loop) > MAX_LOOP:
-                ok = False
-                break
-            seen.add(cur)
-            loop.append(cur)
-            cur = nxt[cur]
-        if not ok or len(loop) < 3:
-            continue
-        t = triangulate_loop(mesh.vertices[loop], np.array([adj[v] for v in loop]))
-        tris.append(np.asarray(loop)[t])
-        loops.append(loop)
+    for verts, edges in rim_cycles(mesh, halfedges):
+        if len(verts) > MAX_LOOP or len(np.unique(np.asarray(faces_of)[edges])) == 1:
+            continue                    # (one face's own outline: a loose face, not a hole)
+        loop = verts[::-1]
+        # the fill edge loop[i] -> loop[i + 1] runs along the mesh edge edges[::-1][i + 1]:
+        # triangulate_loop wants the normal of the face across it
+        adj = np.roll(normals[np.asarray(faces_of)[edges[::-1]]], -1, axis=0)
+        t = triangulate_loop(mesh.vertices[loop], adj, mesh_chords(mesh, loop))
+        tris.append(loop[t])
+        loops.append(loop.tolist())
     return tris, loops
+
+
+def mesh_chords(mesh: PolyMesh, loop) -> np.ndarray:
+    """Pairs of positions in `loop` whose vertices an edge of two mesh faces already joins
+    (one more face would make it non-manifold; an open edge can take one)."""
+    uniq, _, counts = edge_groups(mesh)
+    uniq = uniq[counts >= 2]
+    loop = np.asarray(loop, dtype=np.int64)
+    pos = np.full(max(mesh.n_vertices, int(loop.max()) + 1), -1, dtype=np.int64)
+    pos[loop] = np.arange(len(loop))
+    e = uniq[(uniq < len(pos)).all(1)]
+    p = pos[e]
+    return p[(p >= 0).all(1)]
 
 
 def fill_new_openings(before: PolyMesh, after: PolyMesh) -> tuple[list, list]:
@@ -87,10 +84,18 @@ def _unit(v):
     return v / np.where(n > 0, n, 1)
 
 
-def triangulate_loop(P: np.ndarray, adj: np.ndarray | None = None) -> np.ndarray:
+def triangulate_loop(P: np.ndarray, adj: np.ndarray | None = None,
+                     taken: np.ndarray | None = None) -> np.ndarray:
     """Liepa's DP on a polygon P (n, 3) in fill orientation; adj[i] is the normal of the mesh
-    face across edge (i, i+1).  Returns (n - 2, 3) indices into P."""
+    face across edge (i, i+1); taken (k, 2), pairs of polygon positions already joined by a
+    mesh edge, which no chord of the fill may use (it would make that edge non-manifold),
+    unless no fill avoids them all.  Returns (n - 2, 3) indices into P."""
     n = len(P)
+    banned = np.zeros((n, n), bool)
+    if taken is not None and len(taken):
+        t = np.sort(np.asarray(taken, dtype=np.int64).reshape(-1, 2), axis=1)
+        t = t[(t[:, 1] - t[:, 0] >= 2) & ~((t[:, 0] == 0) & (t[:, 1] == n - 1))]
+        banned[t[:, 0], t[:, 1]] = True
     if n == 3:
         return np.array([[0, 1, 2]])
     if adj is None:
@@ -125,6 +130,10 @@ def triangulate_loop(P: np.ndarray, adj: np.ndarray | None = None) -> np.ndarray
             ang[i, k], area[i, k] = c_ang[best], c_area[best]
             lam[i, k] = ms[best]
             top[i, k] = n_t[best]
+            if banned[i, k]:
+                ang[i, k] = area[i, k] = INF
+    if banned.any() and not np.isfinite(ang[0, n - 1]):
+        return triangulate_loop(P, adj)
     out = []
     stack = [(0, n - 1)]
     while stack:
@@ -214,7 +223,8 @@ PROJECTIONS = ("closest", "normal", "none")
 
 
 def fill_candidates(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfig.reference_gap,
-                    max_off: float = GateConfig.max_off_reference) -> list[Patch]:
+                    max_off: float = GateConfig.max_off_reference,
+                    facing_radius: float = GateConfig.facing_radius) -> list[Patch]:
     """The hole fills the gate chooses among, in this order: refined and moved to the closest
     facing reference point; refined and moved along the fill's normal (better where sheets
     lie close together); the plain fill, no new vertex.  A variant that leaves every loop open
@@ -223,15 +233,19 @@ def fill_candidates(mesh: PolyMesh, target: np.ndarray, reference, gap: float = 
     loops = _target_loops(mesh, target, reference, gap)
     out = []
     for how in PROJECTIONS:
-        p = _fill(mesh, target, loops, reference, how, gap, max_off)
+        p = _fill(mesh, target, loops, reference, how, gap, max_off, facing_radius)
         if p is not None:
             out.append(p)
     return out
 
 
-def _fit(V: np.ndarray, tris: np.ndarray, loop: np.ndarray, reference, projection: str, factor: float):
+def _fit(V: np.ndarray, tris: np.ndarray, loop: np.ndarray, reference, projection: str, factor: float,
+         turned=None):
     """One loop's fill refined to the rim's edge length and moved onto the reference (one
-    umbrella-smoothing pass in between).  Returns (new vertices, triangles)."""
+    umbrella-smoothing pass in between).  `turned(new vertices, triangles)`, when given, says
+    which triangles face away from the reference (moving vertices onto a curved reference
+    can fold a small one over): their new vertices get up to 3 more smoothing passes.
+    Returns (new vertices, triangles)."""
     rim = np.stack([loop, np.roll(loop, -1)], 1)
     edge = np.linalg.norm(V[rim[:, 0]] - V[rim[:, 1]], axis=1).mean()
     a, b, c = V[tris[:, 0]], V[tris[:, 1]], V[tris[:, 2]]
@@ -242,15 +256,29 @@ def _fit(V: np.ndarray, tris: np.ndarray, loop: np.ndarray, reference, projectio
     nrm = nrm / np.linalg.norm(nrm)
     reach = 3 * edge
     project = project_onto if projection == "closest" else project_along
-    new_v = project(reference, new_v, nrm, reach)
-    allv = np.concatenate([V, new_v])
     e = np.stack([fill, np.roll(fill, -1, axis=1)], 2).reshape(-1, 2)
     e = e[e[:, 0] >= len(V)]
-    acc = np.zeros_like(new_v)
-    np.add.at(acc, e[:, 0] - len(V), allv[e[:, 1]])
     deg = np.bincount(e[:, 0] - len(V), minlength=len(new_v))[:, None]
-    new_v = np.where(deg > 0, acc / np.maximum(deg, 1), new_v)
-    return project(reference, new_v, nrm, reach), fill
+
+    def smooth(P, which):
+        """Each new vertex of `which` to the mean of its neighbours, then onto the reference."""
+        allv = np.concatenate([V, P])
+        acc = np.zeros_like(P)
+        np.add.at(acc, e[:, 0] - len(V), allv[e[:, 1]])
+        Q = P.copy()
+        Q[which] = np.where(deg > 0, acc / np.maximum(deg, 1), P)[which]
+        return project(reference, Q, nrm, reach)
+
+    new_v = project(reference, new_v, nrm, reach)
+    new_v = smooth(new_v, np.arange(len(new_v)))
+    for _ in range(3 if turned is not None else 0):
+        bad = turned(new_v, fill)
+        vb = np.unique(fill[bad])
+        vb = vb[vb >= len(V)] - len(V)
+        if not len(vb):
+            break
+        new_v = smooth(new_v, vb)
+    return new_v, fill
 
 
 def _simplify(P: np.ndarray, tol: float) -> np.ndarray:
@@ -370,9 +398,9 @@ def _target_loops(mesh: PolyMesh, target: np.ndarray, reference=None,
             chain = lp[np.r_[run, (run[-1] + 1) % len(lp)]]
             if not on_target.intersection(chain.tolist()):
                 continue
-            # closed along the reference's rim from the chain's end back to its start
-            path = _rim_path(mesh, reference, int(chain[0]), int(chain[-1]), gap,
-                             tol=max(gap / 2, 0.1 * _mean_edge(mesh.vertices[chain])))
+            # closed along the reference's rim from the chain's end back to its start, to
+            # within half the gap the gate allows a new open edge to be off that rim
+            path = _rim_path(mesh, reference, int(chain[0]), int(chain[-1]), gap, tol=gap / 2)
             if path is None:
                 path = np.zeros((0, 3))
             poly = np.r_[chain, mesh.n_vertices + np.arange(len(path))]
@@ -382,12 +410,8 @@ def _target_loops(mesh: PolyMesh, target: np.ndarray, reference=None,
             # the normal across each chain edge (fill a -> b is the mesh half-edge b -> a); the rim: none
             adj = np.array([normals[face_of_he[(int(b), int(a))]] for a, b in zip(chain[:-1], chain[1:])]
                            + [np.zeros(3)] * (len(path) + 1))
-            out.append((poly[triangulate_loop(P, adj)], poly.tolist(), path))
+            out.append((poly[triangulate_loop(P, adj, mesh_chords(mesh, chain))], poly.tolist(), path))
     return out
-
-
-def _mean_edge(P: np.ndarray) -> float:
-    return float(np.linalg.norm(np.diff(P, axis=0), axis=1).mean()) if len(P) > 1 else 0.0
 
 
 def fill_holes(mesh: PolyMesh, target: np.ndarray, reference=None, projection: str = "closest",
@@ -404,7 +428,7 @@ def fill_holes(mesh: PolyMesh, target: np.ndarray, reference=None, projection: s
 
 
 def _fill(mesh: PolyMesh, target: np.ndarray, keep: list, reference, projection: str, gap: float,
-          max_off: float) -> Patch | None:
+          max_off: float, facing_radius: float = GateConfig.facing_radius) -> Patch | None:
     """fill_holes on loops already found (`_target_loops`)."""
     fills, news, n_new, skipped = [], [], 0, 0
     n_v = mesh.n_vertices
@@ -412,6 +436,10 @@ def _fill(mesh: PolyMesh, target: np.ndarray, keep: list, reference, projection:
     def off(Vx, new_v, f) -> bool:
         pts, _ = sample_surface(PolyMesh(np.concatenate([Vx, new_v]), f), 200, np.random.default_rng(0))
         return bool(len(pts)) and (reference.distance(pts, gap) > gap).mean() > max_off
+
+    def turned(Vx, new_v, f) -> np.ndarray:
+        """The faces of a fill turned away from the reference (the gate's facing test)."""
+        return inverted_faces(PolyMesh(np.concatenate([Vx, new_v]), f), reference, facing_radius)
 
     for t, lp, extra in keep:
         if t is None:                            # an opening (_target_loops)
@@ -425,8 +453,9 @@ def _fill(mesh: PolyMesh, target: np.ndarray, keep: list, reference, projection:
                 continue
         else:
             for factor in REFINE_EDGES:          # the coarsest fill that follows the reference
-                new_v, f = _fit(Vx, t, np.asarray(lp), reference, projection, factor)
-                if not off(Vx, new_v, f):
+                new_v, f = _fit(Vx, t, np.asarray(lp), reference, projection, factor,
+                                lambda nv, ff: turned(Vx, nv, ff))
+                if not off(Vx, new_v, f) and not turned(Vx, new_v, f).any():
                     break
             else:
                 skipped += 1

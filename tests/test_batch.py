@@ -79,6 +79,25 @@ def test_a_flip_no_view_sees_is_found_by_the_facing_test_and_flipped_back(sphere
     assert cycles(off.mesh) == cycles(flip_faces(sphere, [b]))   # ... with b still inside out
 
 
+def test_a_flip_on_a_two_sided_reference_is_flipped_back_on_the_detectors_evidence(sphere):
+    """The reference is two-sided (a reversed copy 0.001 inside): at a flipped face the facing
+    test finds a layer facing each way and cannot tell, but the detector saw the face from
+    behind against the outer layer; flip-back reverses the faces its points lie on."""
+    from polymesh import PolyMesh
+    from repair.flip import flip_back
+    from repair.gate import ReferenceNormals
+
+    inner = PolyMesh(sphere.vertices * 0.999, sphere.faces[:, ::-1])
+    ref = PolyMesh(np.concatenate([sphere.vertices, inner.vertices]),
+                   np.concatenate([sphere.faces, inner.faces + sphere.n_vertices]))
+    bad = flip_faces(sphere, [100, 101])
+    assert flip_back(bad, np.arange(bad.n_faces), ReferenceNormals(ref), 0.01) is None   # cannot tell
+    res = repair_mesh(bad, ref, cfg=RoundsConfig(repairers=("flip",)))
+    cycles = lambda m: {tuple(np.roll(f, -int(np.argmin(f))).tolist()) for f in m.faces}
+    assert res.status == "repaired" and res.fixed_round == 1
+    assert cycles(res.mesh) == cycles(sphere)               # every face wound as the clean one
+
+
 class _InvertingRepairer:
     """A patch source that returns the target wound the other way round: what a bad model
     could propose, and what the gate passes once its facing test is switched off."""
@@ -239,3 +258,29 @@ def test_infill_of_a_whole_separate_part_is_a_one_line_error(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and not (tmp_path / "x.obj").exists()
     assert len(err) == 1 and "separate part" in err[0]
+
+
+def test_two_patches_of_a_round_never_close_the_same_hole():
+    """A hole whose rim runs along two regions: each region's fill passes the gate alone, but
+    merged together they would close it twice (non-manifold rim edges); the second clashes."""
+    from bench.inject import subdivide_reference
+    from conftest import grid_plane, remove_faces
+    from pipeline.rounds import _clashes
+    from polymesh.graph import nonmanifold_edges
+    from repair import gate
+    from repair.liepa import fill_candidates
+
+    clean = grid_plane(8)                                    # face 8 i + j
+    holed = remove_faces(clean, [3 * 8 + 3])                 # faces after it shift down by one
+    ref = gate.ReferenceNormals(subdivide_reference(clean))
+    left, right = np.array([2 * 8 + 3]), np.array([4 * 8 + 3 - 1])   # across the hole from each other
+    welded = []
+    for t in (left, right):
+        p = fill_candidates(holed, t, ref)[0]
+        res, w = gate.check(holed, t, np.array([0]), p, ref)
+        assert res.ok, res.reason
+        welded.append((t, w))
+    assert len(nonmanifold_edges(gate.apply(holed, welded))) > 0          # what the rule prevents
+    assert len(nonmanifold_edges(gate.apply(holed, welded[:1]))) == 0
+    assert _clashes(holed, welded[:1], *welded[1])
+    assert not _clashes(holed, [], *welded[0])

@@ -349,3 +349,51 @@ def test_a_slit_the_reference_has_too_is_never_closed():
     pts, _ = sample_surface(PolyMesh(opened.vertices, fill), 500, np.random.default_rng(0))
     assert (ref_n.distance(pts, 0.05) <= GateConfig().reference_gap).all()   # all "on the reference"
     assert fill_holes(opened, t, ref_n) is None and fill_candidates(opened, t, ref_n) == []
+
+
+def test_two_holes_touching_at_a_vertex_are_both_filled():
+    """A bowtie: two removed quads share one corner, whose vertex then has two outgoing rim
+    edges; each hole keeps its own loop (the fan around that vertex says which edge follows
+    which), where chaining by vertex alone is ambiguous."""
+    from conftest import grid_plane
+
+    clean = grid_plane(8)                                   # face 8 i + j, vertex 9 i + j
+    damaged = remove_faces(clean, [18, 27])                 # quads (2, 2) and (3, 3) share vertex 30
+    he = boundary_edges(damaged)
+    assert (np.bincount(he[:, 0]) == 2).sum() == 1          # the pinch
+    seeds = [f for f in range(damaged.n_faces) if np.isin(damaged.faces[f], [30]).any()]
+    out = _check_fill(clean, damaged, seeds)
+    key = lambda e: set(map(tuple, np.sort(e, 1).tolist()))
+    assert key(boundary_edges(out)) == key(boundary_edges(clean))    # the outline, exactly
+    assert _covered(clean, [18, 27], out) < 1e-9
+
+
+@pytest.mark.parametrize("banned", [(0, 2), (1, 3)])
+def test_a_fill_chord_never_doubles_a_mesh_edge(banned):
+    """A chord of the fill that a mesh edge already joins would make that edge non-manifold."""
+    P = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0.0]])
+    for taken in ([banned], None):
+        t = triangulate_loop(P, taken=None if taken is None else np.array(taken))
+        chords = {tuple(sorted(e)) for tri in t.tolist() for e in zip(tri, tri[1:] + tri[:1])} - {
+            (0, 1), (1, 2), (2, 3), (0, 3)}
+        assert len(t) == 2 and len(chords) == 1
+        if taken is not None:
+            assert chords != {banned}
+
+
+def test_a_bite_out_of_a_round_outline_is_rebuilt_to_within_the_reference_gap():
+    """A disk's 45-degree sector bitten out: the rebuilt outline follows the reference's rim
+    to within the gate's reference_gap (a chord across the sector would bulge 0.038 in)."""
+    from polymesh import PolyMesh
+
+    n = 64
+    a = 2 * np.pi * np.arange(n) / n
+    v = np.concatenate([[[0, 0, 0]], 0.5 * np.stack([np.cos(a), np.sin(a), 0 * a], 1)])
+    fan = np.stack([np.zeros(n, np.int64), 1 + np.arange(n), 1 + (np.arange(n) + 1) % n], 1)
+    clean = PolyMesh(v, fan)
+    bite = list(range(8))
+    damaged = remove_faces(clean, bite)
+    out = _check_fill(clean, damaged, [0, 1, damaged.n_faces - 1])
+    key = lambda e: set(map(tuple, np.sort(e, 1).tolist()))
+    assert not any(0 in e for e in key(boundary_edges(out)))        # the centre is inside again
+    assert _covered(clean, bite, out) < 0.006

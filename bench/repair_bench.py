@@ -104,7 +104,7 @@ def main(argv=None):
     ap.add_argument("--data", default="../shared/data")
     ap.add_argument("--meshes", type=int, default=40)
     ap.add_argument("--workers", type=int, default=1)
-    ap.add_argument("--repairers", default="meshfim,flip,liepa")
+    ap.add_argument("--repairers", default="meshfim,flip,liepa,refill")
     ap.add_argument("--out", default="bench_out/repair")
     args = ap.parse_args(argv)
     root = Path(args.out)

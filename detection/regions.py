@@ -152,6 +152,27 @@ def seen_inverted(mesh: PolyMesh, clusters, min_points: int = 10) -> np.ndarray:
     return np.flatnonzero((against >= min_points) & (against > 2 * agree))
 
 
+def enclose(mesh: PolyMesh, target: np.ndarray) -> np.ndarray:
+    """The target plus every face whose edges all border it (ours): removing the target
+    would leave such a face hanging by its corners, its outline open, where no fill of the
+    target's rim can reach it."""
+    he, face_of = graph.directed_edges(mesh)
+    _, inv, counts = graph.edge_groups(mesh)
+    target = np.asarray(target, dtype=np.int64)
+    for _ in range(3):
+        inside = np.zeros(mesh.n_faces, bool)
+        inside[target] = True
+        in_count = np.bincount(inv[inside[face_of]], minlength=len(counts))
+        border = (counts[inv] == 2) & (in_count[inv] == 1) & ~inside[face_of]   # the other face is in it
+        n_he = np.bincount(face_of, minlength=mesh.n_faces)
+        n_border = np.bincount(face_of[border], minlength=mesh.n_faces)
+        add = np.flatnonzero(~inside & (n_he > 0) & (n_border == n_he))
+        if not len(add):
+            break
+        target = np.union1d(target, add)
+    return target
+
+
 def extract_regions(mesh: PolyMesh, clusters, cfg: RegionConfig = RegionConfig()) -> list[DamageGroup]:
     """Alg. 2.  `clusters` are detection Clusters, or plain point sets (n, 3), in the frame
     of `mesh`."""
@@ -164,7 +185,7 @@ def extract_regions(mesh: PolyMesh, clusters, cfg: RegionConfig = RegionConfig()
             if cfg.rim_gap > 0 and c.hole is not None and c.hole.any():
                 seeds = np.concatenate([seeds, rim_faces(mesh, c.points[c.hole], cfg.rim_gap)])
         for linked in link_seeds(mesh, np.unique(seeds)):
-            targets.append(graph.grow(mesh, linked, cfg.w_B))
+            targets.append(enclose(mesh, graph.grow(mesh, linked, cfg.w_B)))
     if not targets:
         return []
     return merge_groups(mesh, targets, cfg)

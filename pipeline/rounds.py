@@ -3,7 +3,8 @@
 Each round detects (Alg. 1), stops when no broken point is found or at most tau_fp (a likely
 false positive), extracts regions (Alg. 2), and for each region tries the repairers in order
 (MeshFIM with K candidates, then the same with their cracks sealed; flip-back; the Liepa
-fill) until one patch passes the gate (Alg. 3).  All accepted patches of a round are merged at
+fill of the holes along the region; the region rebuilt by the same fill) until one patch
+passes the gate (Alg. 3).  All accepted patches of a round are merged at
 once (targets are disjoint), so face ids of a round all refer to the mesh that round started
 from.  A region nothing repairs stays as it was, and a round after which the detector finds
 more broken points than before it is undone (ours: every patch passed the gate, but the mesh
@@ -28,7 +29,7 @@ from polymesh.graph import nonmanifold_edges
 from polymesh.transform import Similarity, used_vertices
 from repair import gate as gate_mod
 from repair.flip import flip_back
-from repair.liepa import fill_candidates
+from repair.liepa import fill_candidates, refill_candidates
 from repair.seal import seal
 
 
@@ -97,7 +98,7 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
             entry = {"target_faces": int(len(target)), "center": frame.invert(
                 cur_u.face_centroids()[target].mean(0)).tolist(), "tried": [], "fixed_by": None}
             for name in cfg.repairers:
-                if name == "liepa" and not cfg.liepa:
+                if name in ("liepa", "refill") and not cfg.liepa:
                     continue
                 t = time.perf_counter()
                 patches = _propose(name, cur_u, target, context, ref_u, ref_normals, gate_cfg, cfg,
@@ -178,4 +179,7 @@ def _propose(name, mesh_u, target, context, ref_u, ref_normals, gate_cfg, cfg, m
     if name == "liepa":
         return fill_candidates(mesh_u, target, ref_normals, gate_cfg.reference_gap,
                                gate_cfg.max_off_reference, gate_cfg.facing_radius) or None
-    raise KeyError(f"unknown repairer {name!r} (meshfim, flip, liepa)")
+    if name == "refill":
+        return refill_candidates(mesh_u, target, ref_normals, gate_cfg.reference_gap,
+                                 gate_cfg.max_off_reference, gate_cfg.facing_radius) or None
+    raise KeyError(f"unknown repairer {name!r} (meshfim, flip, liepa, refill)")

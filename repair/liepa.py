@@ -29,6 +29,10 @@ MAX_LOOP = 200   # loops longer than this are not filled (O(n^3))
 # interior fill edges longer than one of these times the rim's mean edge are split (up to 3
 # times); each loop gets the coarsest of them whose fill lies on the reference
 REFINE_EDGES = (1.5, 0.75, 0.5)
+# ... and then every interior edge whose midpoint lies farther than this from the reference
+# is split, its midpoint moved onto it (up to 3 times): a fill the detector cannot tell from
+# the reference (a chord across a curved shell reads as a hole at grazing views)
+FIT_TOLERANCE = 0.0025
 
 
 def fill_loops(mesh: PolyMesh, halfedges: np.ndarray, faces_of: np.ndarray) -> tuple[list, list]:
@@ -147,9 +151,9 @@ def triangulate_loop(P: np.ndarray, adj: np.ndarray | None = None,
     return np.array(out, np.int64)
 
 
-def refine(vertices: np.ndarray, tris: np.ndarray, max_edge: float, levels: int = 3):
-    """Red-green refinement of a fill: every interior edge longer than `max_edge` is split at
-    its midpoint (a triangle with 3 split edges becomes 4, with 2 becomes 3, with 1 becomes 2),
+def refine(vertices: np.ndarray, tris: np.ndarray, max_edge: float, levels: int = 3, split_if=None):
+    """Red-green refinement of a fill: every interior edge longer than `max_edge` (or, with
+    `split_if(vertices, edges) -> mask`, every interior edge it picks) is split at its midpoint (a triangle with 3 split edges becomes 4, with 2 becomes 3, with 1 becomes 2),
     up to `levels` times.  Rim edges (used by one fill triangle: the loop) are never split, so
     the fill stays welded to the loop with no T-junction; interior chords across the hole get
     vertices that can then be moved onto the surface.  Winding is kept.
@@ -162,8 +166,10 @@ def refine(vertices: np.ndarray, tris: np.ndarray, max_edge: float, levels: int 
         key = np.sort(e, 1)
         uniq, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
         inv = inv.reshape(-1)
-        length = np.linalg.norm(allv[uniq[:, 0]] - allv[uniq[:, 1]], axis=1)
-        split = (cnt >= 2) & (length > max_edge)
+        if split_if is None:
+            split = (cnt >= 2) & (np.linalg.norm(allv[uniq[:, 0]] - allv[uniq[:, 1]], axis=1) > max_edge)
+        else:
+            split = (cnt >= 2) & split_if(allv, uniq)
         if not split.any():
             break
         mid = np.full(len(uniq), -1, np.int64)
@@ -240,7 +246,7 @@ def fill_candidates(mesh: PolyMesh, target: np.ndarray, reference, gap: float = 
 
 
 def _fit(V: np.ndarray, tris: np.ndarray, loop: np.ndarray, reference, projection: str, factor: float,
-         turned=None):
+         turned=None, tol: float | None = None):
     """One loop's fill refined to the rim's edge length and moved onto the reference (one
     umbrella-smoothing pass in between).  `turned(new vertices, triangles)`, when given, says
     which triangles face away from the reference (moving vertices onto a curved reference
@@ -271,6 +277,21 @@ def _fit(V: np.ndarray, tris: np.ndarray, loop: np.ndarray, reference, projectio
 
     new_v = project(reference, new_v, nrm, reach)
     new_v = smooth(new_v, np.arange(len(new_v)))
+    if tol is not None:
+        # where an interior edge still runs off the curved reference (its midpoint farther
+        # than tol), split it and move the midpoint onto the reference; up to 3 times
+        def off(P, e):
+            return reference.distance(P[e].mean(1), 4 * tol) > tol
+
+        for _ in range(3):
+            extra, fill2 = refine(np.concatenate([V, new_v]), fill, 0.0, levels=1, split_if=off)
+            if not len(extra):
+                break
+            new_v = np.concatenate([new_v, project(reference, extra, nrm, reach)])
+            fill = fill2
+        e = np.stack([fill, np.roll(fill, -1, axis=1)], 2).reshape(-1, 2)
+        e = e[e[:, 0] >= len(V)]
+        deg = np.bincount(e[:, 0] - len(V), minlength=len(new_v))[:, None]
     for _ in range(3 if turned is not None else 0):
         bad = turned(new_v, fill)
         vb = np.unique(fill[bad])
@@ -428,8 +449,10 @@ def fill_holes(mesh: PolyMesh, target: np.ndarray, reference=None, projection: s
 
 
 def _fill(mesh: PolyMesh, target: np.ndarray, keep: list, reference, projection: str, gap: float,
-          max_off: float, facing_radius: float = GateConfig.facing_radius) -> Patch | None:
-    """fill_holes on loops already found (`_target_loops`)."""
+          max_off: float, facing_radius: float = GateConfig.facing_radius, with_target: bool = True,
+          name: str = "liepa") -> Patch | None:
+    """fill_holes on loops already found (`_target_loops`); the patch is the target's faces
+    and the fills, or (with_target False) the fills alone."""
     fills, news, n_new, skipped = [], [], 0, 0
     n_v = mesh.n_vertices
 
@@ -454,7 +477,7 @@ def _fill(mesh: PolyMesh, target: np.ndarray, keep: list, reference, projection:
         else:
             for factor in REFINE_EDGES:          # the coarsest fill that follows the reference
                 new_v, f = _fit(Vx, t, np.asarray(lp), reference, projection, factor,
-                                lambda nv, ff: turned(Vx, nv, ff))
+                                lambda nv, ff: turned(Vx, nv, ff), FIT_TOLERANCE)
                 if not off(Vx, new_v, f) and not turned(Vx, new_v, f).any():
                     break
             else:
@@ -468,11 +491,40 @@ def _fill(mesh: PolyMesh, target: np.ndarray, keep: list, reference, projection:
     fill = np.concatenate(fills)
     new_v = np.concatenate(news)
     k = max(mesh.faces.shape[1], 3)
-    base = np.pad(mesh.faces[target], ((0, 0), (0, k - mesh.faces.shape[1])), constant_values=-1)
+    base = np.pad(mesh.faces[target if with_target else target[:0]], ((0, 0), (0, k - mesh.faces.shape[1])),
+                  constant_values=-1)
     fill = np.pad(fill, ((0, 0), (0, k - 3)), constant_values=-1)
-    return Patch(new_v, np.concatenate([base, fill]), "liepa",
+    return Patch(new_v, np.concatenate([base, fill]), name,
                  {"filled_loops": len(fills), "left_open": skipped, "fill_faces": int(len(fill)),
                   "new_vertices": int(len(new_v)), "projection": projection if reference is not None else "none"})
+
+
+def refill_candidates(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfig.reference_gap,
+                      max_off: float = GateConfig.max_off_reference,
+                      facing_radius: float = GateConfig.facing_radius) -> list[Patch]:
+    """The region rebuilt (ours, the pipeline's classical stand-in where MeshFIM's patches
+    fail): the target removed, the loop it leaves filled (Liepa), refined and moved onto the
+    reference as for a hole (`fill_candidates`, the same three projections).  For a region
+    with nothing to fill and nothing to flip back: a crumpled earlier fill, a patch of faces
+    the facing test cannot judge.  Only an interior region: a target that reaches the
+    mesh's open edges leaves no closed loop of its own, and gets no candidate."""
+    target = np.unique(np.asarray(target, dtype=np.int64))
+    _, fo = open_half_edges(mesh)
+    if np.isin(fo, target).any():
+        return []
+    keep = np.ones(mesh.n_faces, bool)
+    keep[target] = False
+    tris, loops = fill_new_openings(mesh, PolyMesh(mesh.vertices, mesh.faces[keep]))
+    if not tris:
+        return []
+    found = [(t, lp, np.zeros((0, 3))) for t, lp in zip(tris, loops)]
+    out = []
+    for how in PROJECTIONS:
+        p = _fill(mesh, target, found, reference, how, gap, max_off, facing_radius, with_target=False,
+                  name="refill")
+        if p is not None and p.info["left_open"] == 0:
+            out.append(p)
+    return out
 
 
 def fill_region(mesh: PolyMesh, target: np.ndarray) -> Patch | None:

@@ -216,7 +216,8 @@ def test_liepa_fill_follows_a_curved_reference():
     cands = fill_candidates(holed, t, fine_n)
     assert [p.info["projection"] for p in cands] == ["closest", "normal"]   # the flat one is off it
     along = cands[1]
-    assert np.array_equal(along.faces, onref.faces)                      # same fill, other projection
+    n = len(holed.faces[t])
+    assert np.array_equal(along.faces[:n], onref.faces[:n])              # the target, then a fill
     assert distance_to_triangles(along.vertices, fine.vertices, tris).max() < 1e-6
     assert check(holed, t, c, along, fine_n)[0].ok
 
@@ -397,3 +398,63 @@ def test_a_bite_out_of_a_round_outline_is_rebuilt_to_within_the_reference_gap():
     key = lambda e: set(map(tuple, np.sort(e, 1).tolist()))
     assert not any(0 in e for e in key(boundary_edges(out)))        # the centre is inside again
     assert _covered(clean, bite, out) < 0.006
+
+
+def test_refill_rebuilds_a_crumpled_region_on_the_reference(ref, normals):
+    """A region whose interior vertices were pushed in and out (a crumpled earlier fill):
+    nothing to fill, nothing to flip; the refill removes it and rebuilds it on the reference,
+    watertight, with every other face untouched."""
+    from polymesh.graph import nonmanifold_edges
+    from repair.liepa import refill_candidates
+
+    t, c = region(ref, seed=20, rings=2)
+    inner = np.setdiff1d(np.unique(ref.faces[t]), np.unique(ref.faces[np.setdiff1d(np.arange(ref.n_faces), t)]))
+    assert len(inner) >= 4
+    v = ref.vertices.copy()
+    v[inner] *= (1 + 0.15 * (-1.0) ** np.arange(len(inner)))[:, None]
+    crumpled = PolyMesh(v, ref.faces)
+    cands = refill_candidates(crumpled, t, normals)
+    assert cands and all(p.repairer == "refill" for p in cands)
+    res, w = check(crumpled, t, c, cands[0], normals)
+    assert res.ok, res.reason
+    out = apply(crumpled, [(t, w)])
+    assert len(boundary_edges(out)) == 0 and len(nonmanifold_edges(out)) == 0
+    keep = np.setdiff1d(np.arange(ref.n_faces), t)
+    assert np.array_equal(out.faces[:len(keep)], crumpled.faces[keep])           # untouched, in order
+    new = PolyMesh(out.vertices, out.faces[len(keep):])
+    from polymesh.sampling import sample_surface
+
+    pts, _ = sample_surface(new, 2000, np.random.default_rng(0))
+    d, g = normals.distance(pts, 0.2), GateConfig()
+    assert (d > g.reference_gap).mean() <= g.max_off_reference and d.max() < 2 * g.reference_gap  # on it
+    pts, _ = sample_surface(PolyMesh(crumpled.vertices, crumpled.faces[t]), 2000, np.random.default_rng(0))
+    assert normals.distance(pts, 0.2).max() > 0.1                                  # it was far off
+
+
+def test_refill_leaves_a_region_at_the_outline_alone():
+    from conftest import grid_plane
+    from repair.liepa import refill_candidates
+
+    sheet = grid_plane(8)
+    assert refill_candidates(sheet, grow(sheet, [0], 1), ReferenceNormals(sheet)) == []
+    assert refill_candidates(sheet, grow(sheet, [27], 1), ReferenceNormals(sheet))      # interior: rebuilt
+
+
+def test_a_fill_on_a_curved_reference_is_split_until_its_edges_lie_on_it():
+    """Interior fill edges whose midpoint runs off the curved reference by more than
+    FIT_TOLERANCE are split and their midpoints moved onto it (the detector reads a chord
+    across a curved shell as a hole); without that, 41% of them stay off here."""
+    from repair import liepa
+
+    coarse, fine = cube_sphere(6), cube_sphere(48)
+    fine_n = ReferenceNormals(fine)
+    holed = remove_faces(coarse, grow(coarse, [6 * 3 + 3], 1))
+    rim = np.unique(coarse.faces[grow(coarse, [6 * 3 + 3], 1)])
+    t = grow(holed, [i for i in range(holed.n_faces) if np.isin(holed.faces[i], rim).any()], 1)
+    p = fill_holes(holed, t, fine_n)
+    fill = p.faces[len(t):, :3]
+    v = np.concatenate([holed.vertices, p.vertices])
+    e, cnt = np.unique(np.sort(np.stack([fill, np.roll(fill, -1, 1)], 2).reshape(-1, 2), 1),
+                       axis=0, return_counts=True)
+    mid = v[e[cnt == 2]].mean(1)
+    assert (fine_n.distance(mid, 0.2) > liepa.FIT_TOLERANCE).mean() < 0.1

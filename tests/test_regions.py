@@ -113,3 +113,15 @@ def test_a_hole_cluster_reaches_its_rim_when_another_part_is_nearer():
     ours = extract_regions(mesh, [cl], RegionConfig(rim_gap=0.05))
     assert_valid(mesh, ours)
     assert any(np.isin(rim, g.target).any() for g in ours)
+
+
+def test_a_face_whose_edges_all_border_the_target_joins_it(plane):
+    """Removing a ring of faces would leave the face inside it hanging by its corners."""
+    from detection.regions import enclose
+    from polymesh import graph
+
+    ring = graph.neighbors(plane, [27])                      # the 4 edge neighbours of quad (3, 3)
+    assert 27 not in ring and len(ring) == 4
+    assert np.array_equal(enclose(plane, ring), np.union1d(ring, [27]))
+    edge = graph.neighbors(plane, [3])                       # quad (0, 3) has an open edge: stays out
+    assert np.array_equal(enclose(plane, edge), np.sort(edge))

@@ -16,6 +16,9 @@ class GateConfig(Overridable):
     # are), so geometry that already touches K (two-sided walls, unwelded seams) is not held
     # against a patch; False = the paper's absolute test
     relative_overflow: bool = True
+    # ours: a patch point where the reference itself has two surfaces within 2 eps_ovf along
+    # the point's normal is not counted as overflow (stacked leaf cards, parts that touch)
+    layered_overflow: bool = True
     # stricter than the paper (ours): an unattended batch must never make a mesh worse
     require_boundary: bool = True     # every exposed boundary vertex is used by the patch
     forbid_new_open: bool = True      # no open edge that the mesh did not have, except along

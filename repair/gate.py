@@ -139,16 +139,17 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
     sv = f[(f >= 0) & (f < mesh.n_vertices)]
     seam[sv[rim[sv]]] = True
     rest &= ~seam[np.where(mesh.faces >= 0, mesh.faces, mesh.n_vertices)].any(1)
-    pts, _ = sample_surface(pm, cfg.n_points, np.random.default_rng(seed))
+    pts, pf = sample_surface(pm, cfg.n_points, np.random.default_rng(seed))
     if len(pts) == 0:
         return GateResult(False, "patch has no area"), patch
     K = PolyMesh(mesh.vertices, mesh.faces[rest])
-    overflow = overflow_ratio(pts, K, cfg.eps_ovf)
+    layered = ref if cfg.layered_overflow else None
+    overflow = overflow_ratio(pts, K, cfg.eps_ovf, layered, pm.face_normals()[pf])
     baseline = 0.0
     if cfg.relative_overflow:
-        base_pts, _ = sample_surface(PolyMesh(mesh.vertices, mesh.faces[target]), cfg.n_points,
-                                     np.random.default_rng(seed))
-        baseline = overflow_ratio(base_pts, K, cfg.eps_ovf)
+        tm = PolyMesh(mesh.vertices, mesh.faces[target])
+        base_pts, bf = sample_surface(tm, cfg.n_points, np.random.default_rng(seed))
+        baseline = overflow_ratio(base_pts, K, cfg.eps_ovf, layered, tm.face_normals()[bf])
     res = GateResult(True, "", overflow=overflow, baseline_overflow=baseline)
     if overflow > baseline + cfg.theta_ovf:
         res.ok, res.reason = False, (f"overflow {100 * overflow:.1f}% > {100 * cfg.theta_ovf:.0f}%"
@@ -189,9 +190,39 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
     return res, patch
 
 
-def overflow_ratio(points: np.ndarray, K: PolyMesh, eps: float) -> float:
-    """Share of `points` within eps of the mesh K (exact point-triangle distances)."""
+def overflow_ratio(points: np.ndarray, K: PolyMesh, eps: float, ref=None, normals=None) -> float:
+    """Share of `points` within eps of the mesh K (exact point-triangle distances).  With a
+    reference (ours, `GateConfig.layered_overflow`), a point where the reference itself has
+    two surfaces within 2 eps along the point's normal does not count: the patch lies on one
+    of them and K on the other (leaf cards stacked 0.002 apart, parts that touch), as in
+    the reference; a patch that lies over K where the reference has one surface still does."""
     if len(points) == 0 or K.n_faces == 0:
         return 0.0
     tris, _ = triangulate(K)
-    return float((distance_to_triangles(points, K.vertices, tris, max_dist=eps) <= eps).mean())
+    near = distance_to_triangles(points, K.vertices, tris, max_dist=eps) <= eps
+    if ref is not None and normals is not None and near.any():
+        i = np.flatnonzero(near)
+        near[i[reference_layers(ref, points[i], normals[i], 2 * eps) >= 2]] = False
+    return float(near.mean())
+
+
+def reference_layers(ref: RayScene, points: np.ndarray, normals: np.ndarray, reach: float) -> np.ndarray:
+    """How many distinct reference surfaces cross each point's normal within `reach` of it
+    (hits closer than 1e-4 along the ray count once)."""
+    out = np.zeros(len(points), np.int64)
+    if len(points) == 0:
+        return out
+    origins = points + normals * reach
+    loc, ray, _ = ref.all_hits(origins, -normals)
+    if len(ray) == 0:
+        return out
+    t = np.einsum("ij,ij->i", loc - origins[ray], -normals[ray])
+    keep = (t >= 0) & (t <= 2 * reach)
+    ray, t = ray[keep], t[keep]
+    if len(ray) == 0:
+        return out
+    order = np.lexsort((t, ray))
+    ray, t = ray[order], t[order]
+    new = np.r_[True, (ray[1:] != ray[:-1]) | (np.diff(t) > 1e-4)]
+    np.add.at(out, ray[new], 1)
+    return out

@@ -458,3 +458,48 @@ def test_a_fill_on_a_curved_reference_is_split_until_its_edges_lie_on_it():
                        axis=0, return_counts=True)
     mid = v[e[cnt == 2]].mean(1)
     assert (fine_n.distance(mid, 0.2) > liepa.FIT_TOLERANCE).mean() < 0.1
+
+
+def test_a_fill_between_stacked_cards_is_not_overflow_where_the_reference_is_stacked_too():
+    """Two same-facing leaf cards 0.002 apart (closer than eps_ovf), the top one holed: its
+    fill lies within eps_ovf of the lower card everywhere, as the clean top card did.  The
+    paper's test refuses it; counting only points where the reference has one surface, it
+    passes (and a patch laid over the lower card alone would still overflow)."""
+    from bench.inject import subdivide_reference
+    from conftest import grid_plane
+    from polymesh import PolyMesh
+
+    a = grid_plane(8)
+    b = PolyMesh(a.vertices + [0, 0, -0.002], a.faces)
+    clean = PolyMesh(np.concatenate([a.vertices, b.vertices]), np.concatenate([a.faces, b.faces + a.n_vertices]))
+    holed = remove_faces(clean, [27])
+    ref_n = ReferenceNormals(subdivide_reference(clean))
+    t = grow(holed, [26], 1)
+    t = t[t < 63]                                                # the top card's faces only
+    c = np.concatenate(bfs_rings(holed, t, 1)[1:])
+    c = c[c < 63]
+    p = fill_candidates(holed, t, ref_n)[0]
+    absolute = GateConfig(relative_overflow=False)               # not even the no-edit allowance
+    res = check(holed, t, c, p, ref_n, absolute)[0]
+    assert res.ok and res.overflow == 0, res.reason
+    res = check(holed, t, c, p, ref_n, absolute.override(layered_overflow=False))[0]
+    assert not res.ok and res.reason.startswith("overflow") and res.overflow > 0.9
+    single = ReferenceNormals(subdivide_reference(remove_faces(clean, np.arange(63))))   # the lower card only
+    res = check(holed, t, c, p, single, absolute)[0]
+    assert not res.ok and res.reason.startswith("overflow")
+
+
+def test_reference_layers_counts_the_surfaces_crossing_each_normal():
+    from conftest import grid_plane
+    from polymesh import PolyMesh
+    from repair.gate import reference_layers
+
+    a = grid_plane(4)
+    two = PolyMesh(np.concatenate([a.vertices, a.vertices + [0, 0, -0.002]]),
+                   np.concatenate([a.faces, a.faces + a.n_vertices]))
+    p = np.array([[0.1, 0.1, 0.0], [0.1, 0.1, 0.5], [0.3, -0.2, -0.001]])
+    n = np.tile([0.0, 0.0, 1.0], (3, 1))
+    # on both layers; hits exist but all beyond reach; between the layers
+    assert reference_layers(ReferenceNormals(two), p, n, 0.008).tolist() == [2, 0, 2]
+    assert reference_layers(ReferenceNormals(a), p, n, 0.008).tolist() == [1, 0, 1]
+    assert reference_layers(ReferenceNormals(a), p[:0], n[:0], 0.008).tolist() == []

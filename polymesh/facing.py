@@ -22,11 +22,9 @@ def facing(scene: RayScene, points: np.ndarray, normals: np.ndarray, radius: flo
     out = np.zeros(len(points), np.int64)
     if len(points) == 0:
         return out
-    origins = points + normals * radius
-    loc, ray, tri = scene.all_hits(origins, -normals)
+    ray, t, tri = scene.normal_hits(points, normals, radius)
     if len(ray) == 0:
         return out
-    t = np.einsum("ij,ij->i", loc - origins[ray], -normals[ray])
     at = np.abs(t - radius) <= tol
     d = np.einsum("ij,ij->i", scene.normals[tri[at]], normals[ray[at]])
     agree = np.zeros(len(points), bool)

@@ -51,6 +51,18 @@ class RayScene:
             return np.zeros((0, 3)), np.zeros(0, np.int64), np.zeros(0, np.int64)
         return self.intersector.intersects_location(origins, dirs, multiple_hits=True)
 
+    def normal_hits(self, points: np.ndarray, normals: np.ndarray, reach: float):
+        """Every hit of the rays cast from `reach` outside each point back along its normal:
+        (point index (m,), depth from the ray's origin (m,), triangle (m,)); a hit at depth
+        reach is at the point itself."""
+        if len(points) == 0:
+            return np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64)
+        origins = points + normals * reach
+        loc, ray, tri = self.all_hits(origins, -normals)
+        if len(ray) == 0:
+            return np.zeros(0, np.int64), np.zeros(0), np.zeros(0, np.int64)
+        return ray, np.einsum("ij,ij->i", loc - origins[ray], -normals[ray]), tri
+
     def rim_distance(self, points: np.ndarray, spacing: float) -> np.ndarray:
         """Distance (to within spacing / 2) from each point to the mesh's open edges (inf if
         it has none)."""

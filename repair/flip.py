@@ -20,7 +20,15 @@ def flip_back(mesh: PolyMesh, target: np.ndarray, ref: ReferenceNormals, radius:
     sub = PolyMesh(mesh.vertices, mesh.faces[target])
     bad = inverted_faces(sub, ref, radius)
     if also is not None:
-        bad |= np.isin(target, also)
+        # the detector's faces, except those the facing test says would then be turned away
+        extra = np.flatnonzero(np.isin(target, also) & ~bad)
+        if len(extra):
+            rev = sub.faces[extra].copy()
+            for i in range(len(rev)):
+                k = int((rev[i] >= 0).sum())
+                rev[i, :k] = rev[i, :k][::-1]
+            extra = extra[~inverted_faces(PolyMesh(mesh.vertices, rev), ref, radius)]
+            bad[extra] = True
     if not bad.any():
         return None
     f = sub.faces.copy()

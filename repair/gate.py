@@ -210,13 +210,7 @@ def reference_layers(ref: RayScene, points: np.ndarray, normals: np.ndarray, rea
     """How many distinct reference surfaces cross each point's normal within `reach` of it
     (hits closer than 1e-4 along the ray count once)."""
     out = np.zeros(len(points), np.int64)
-    if len(points) == 0:
-        return out
-    origins = points + normals * reach
-    loc, ray, _ = ref.all_hits(origins, -normals)
-    if len(ray) == 0:
-        return out
-    t = np.einsum("ij,ij->i", loc - origins[ray], -normals[ray])
+    ray, t, _ = ref.normal_hits(points, normals, reach)
     keep = (t >= 0) & (t <= 2 * reach)
     ray, t = ray[keep], t[keep]
     if len(ray) == 0:

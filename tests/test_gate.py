@@ -503,3 +503,13 @@ def test_reference_layers_counts_the_surfaces_crossing_each_normal():
     assert reference_layers(ReferenceNormals(two), p, n, 0.008).tolist() == [2, 0, 2]
     assert reference_layers(ReferenceNormals(a), p, n, 0.008).tolist() == [1, 0, 1]
     assert reference_layers(ReferenceNormals(a), p[:0], n[:0], 0.008).tolist() == []
+
+
+def test_flip_back_never_reverses_a_detector_face_into_one_turned_away(ref, normals):
+    """`also` (faces the detector saw from behind) adds faces to reverse, but not one that
+    the facing test says would then face away from the reference."""
+    bad = flip_faces(ref, [100, 101])
+    p = flip_back(bad, np.arange(bad.n_faces), normals, 0.01, also=[50, 100])
+    assert p.info["flipped"] == 2                            # 100 and 101; 50 is right as it is
+    cycles = lambda f: {tuple(np.roll(x, -int(np.argmin(x))).tolist()) for x in f}
+    assert cycles(p.faces) == cycles(ref.faces)

@@ -33,9 +33,10 @@ REFINE_EDGES = (1.5, 0.75, 0.5)
 # is split, its midpoint moved onto it (up to 3 times): a fill the detector cannot tell from
 # the reference (a chord across a curved shell reads as a hole at grazing views)
 FIT_TOLERANCE = 0.0025
+_CHORD_T = np.array([0.25, 0.5, 0.75])    # where a fill chord is checked against the reference
 
 
-def fill_loops(mesh: PolyMesh, halfedges: np.ndarray, faces_of: np.ndarray) -> tuple[list, list]:
+def fill_loops(mesh: PolyMesh, halfedges: np.ndarray, faces_of: np.ndarray, reference=None) -> tuple[list, list]:
     """Chain the open half-edges (u -> v) of the faces along holes into simple loops
     (`graph.rim_cycles`: split where rims touch at a vertex) and fill each.  Returns
     (triangles (t, 3) per loop, loop vertex ids per loop); the fill runs each rim edge
@@ -50,7 +51,7 @@ def fill_loops(mesh: PolyMesh, halfedges: np.ndarray, faces_of: np.ndarray) -> t
         # the fill edge loop[i] -> loop[i + 1] runs along the mesh edge edges[::-1][i + 1]:
         # triangulate_loop wants the normal of the face across it
         adj = np.roll(normals[np.asarray(faces_of)[edges[::-1]]], -1, axis=0)
-        t = triangulate_loop(mesh.vertices[loop], adj, mesh_chords(mesh, loop))
+        t = triangulate_loop(mesh.vertices[loop], adj, mesh_chords(mesh, loop), reference)
         tris.append(loop[t])
         loops.append(loop.tolist())
     return tris, loops
@@ -69,7 +70,7 @@ def mesh_chords(mesh: PolyMesh, loop) -> np.ndarray:
     return p[(p >= 0).all(1)]
 
 
-def fill_new_openings(before: PolyMesh, after: PolyMesh) -> tuple[list, list]:
+def fill_new_openings(before: PolyMesh, after: PolyMesh, reference=None) -> tuple[list, list]:
     """fill_loops on the edges open in `after` that `before` had closed (vertex ids shared):
     the rim a removal exposed, or the cracks a patch left."""
     he, fo = open_half_edges(after)
@@ -80,7 +81,7 @@ def fill_new_openings(before: PolyMesh, after: PolyMesh) -> tuple[list, list]:
     new = np.array([tuple(e) not in old for e in np.sort(he, 1).tolist()], bool)
     if not new.any():
         return [], []
-    return fill_loops(after, he[new], fo[new])
+    return fill_loops(after, he[new], fo[new], reference)
 
 
 def _unit(v):
@@ -89,12 +90,22 @@ def _unit(v):
 
 
 def triangulate_loop(P: np.ndarray, adj: np.ndarray | None = None,
-                     taken: np.ndarray | None = None) -> np.ndarray:
+                     taken: np.ndarray | None = None, reference=None) -> np.ndarray:
     """Liepa's DP on a polygon P (n, 3) in fill orientation; adj[i] is the normal of the mesh
     face across edge (i, i+1); taken (k, 2), pairs of polygon positions already joined by a
     mesh edge, which no chord of the fill may use (it would make that edge non-manifold),
-    unless no fill avoids them all.  Returns (n - 2, 3) indices into P."""
+    unless no fill avoids them all.  With a `reference` (ours), the fill's largest chord
+    distance from it, in steps of FIT_TOLERANCE, is minimized first: a chord through the air
+    across a band-shaped hole or a fold loses to chords along the surface.
+    Returns (n - 2, 3) indices into P."""
     n = len(P)
+    D = np.zeros((n, n))
+    if reference is not None and n > 3:
+        i, k = np.triu_indices(n, 2)
+        pts = (P[i][:, None] * (1 - _CHORD_T)[None, :, None] + P[k][:, None] * _CHORD_T[None, :, None])
+        d = reference.distance(pts.reshape(-1, 3), 0.05).reshape(len(i), len(_CHORD_T)).max(1)
+        D[i, k] = np.floor(np.minimum(d, 0.05) / FIT_TOLERANCE)       # (inf beyond 0.05)
+        D[0, n - 1] = 0.0                       # the closing edge is a rim edge
     banned = np.zeros((n, n), bool)
     if taken is not None and len(taken):
         t = np.sort(np.asarray(taken, dtype=np.int64).reshape(-1, 2), axis=1)
@@ -109,6 +120,7 @@ def triangulate_loop(P: np.ndarray, adj: np.ndarray | None = None,
     area = np.full((n, n), INF)
     top = np.full((n, n, 3), 0.0)        # normal of the triangle on edge (i, k) inside [i..k]
     lam = np.full((n, n), -1, np.int64)
+    dev = np.zeros((n, n))               # the largest chord distance (in steps) inside [i..k]
     for i in range(n - 1):
         ang[i, i + 1] = 0.0
         area[i, i + 1] = 0.0
@@ -130,14 +142,15 @@ def triangulate_loop(P: np.ndarray, adj: np.ndarray | None = None,
                 a3 = np.arccos(np.clip((n_t * adj[n - 1]).sum(1), -1, 1))
                 c_ang = np.maximum(c_ang, np.where(np.abs(adj[n - 1]).sum() > 0, a3, 0.0))
             c_area = area[i, ms] + area[ms, k] + a_t
-            best = np.lexsort((c_area, np.round(c_ang, 4)))[0]
-            ang[i, k], area[i, k] = c_ang[best], c_area[best]
+            c_dev = np.maximum.reduce([dev[i, ms], dev[ms, k], D[i, ms], D[ms, k]])
+            best = np.lexsort((c_area, np.round(c_ang, 4), c_dev))[0]
+            ang[i, k], area[i, k], dev[i, k] = c_ang[best], c_area[best], c_dev[best]
             lam[i, k] = ms[best]
             top[i, k] = n_t[best]
             if banned[i, k]:
                 ang[i, k] = area[i, k] = INF
     if banned.any() and not np.isfinite(ang[0, n - 1]):
-        return triangulate_loop(P, adj)
+        return triangulate_loop(P, adj, reference=reference)
     out = []
     stack = [(0, n - 1)]
     while stack:
@@ -391,11 +404,11 @@ def _target_loops(mesh: PolyMesh, target: np.ndarray, reference=None,
         # through that vertex, is ambiguous
         hole = ~reference.along_rim(mesh.vertices, he, gap)
         on_rim = {(int(u), int(v)): not h for (u, v), h in zip(he.tolist(), hole)}
-        for t, lp in zip(*fill_loops(mesh, he[hole], fo[hole])):
+        for t, lp in zip(*fill_loops(mesh, he[hole], fo[hole], reference)):
             if on_target.intersection(lp):
                 out.append((t, lp, np.zeros((0, 3))))
                 done.add(frozenset(lp))
-    tris, loops = fill_loops(mesh, he, fo)
+    tris, loops = fill_loops(mesh, he, fo, reference)
     normals = None
     for t, lp in zip(tris, loops):
         if not on_target.intersection(lp) or frozenset(lp) in done:
@@ -431,7 +444,7 @@ def _target_loops(mesh: PolyMesh, target: np.ndarray, reference=None,
             # the normal across each chain edge (fill a -> b is the mesh half-edge b -> a); the rim: none
             adj = np.array([normals[face_of_he[(int(b), int(a))]] for a, b in zip(chain[:-1], chain[1:])]
                            + [np.zeros(3)] * (len(path) + 1))
-            out.append((poly[triangulate_loop(P, adj, mesh_chords(mesh, chain))], poly.tolist(), path))
+            out.append((poly[triangulate_loop(P, adj, mesh_chords(mesh, chain), reference)], poly.tolist(), path))
     return out
 
 
@@ -514,7 +527,7 @@ def refill_candidates(mesh: PolyMesh, target: np.ndarray, reference, gap: float 
         return []
     keep = np.ones(mesh.n_faces, bool)
     keep[target] = False
-    tris, loops = fill_new_openings(mesh, PolyMesh(mesh.vertices, mesh.faces[keep]))
+    tris, loops = fill_new_openings(mesh, PolyMesh(mesh.vertices, mesh.faces[keep]), reference)
     if not tris:
         return []
     found = [(t, lp, np.zeros((0, 3))) for t, lp in zip(tris, loops)]

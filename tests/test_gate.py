@@ -513,3 +513,23 @@ def test_flip_back_never_reverses_a_detector_face_into_one_turned_away(ref, norm
     assert p.info["flipped"] == 2                            # 100 and 101; 50 is right as it is
     cycles = lambda f: {tuple(np.roll(x, -int(np.argmin(x))).tolist()) for x in f}
     assert cycles(p.faces) == cycles(ref.faces)
+
+
+@pytest.mark.parametrize("P", [
+    [[0.5, 0, 0], [0, 0, 0], [0, 0, 0.5], [0, 1, 0.5], [0, 1, 0], [0.5, 1, 0]],
+    [[0.6, 0, 0], [0.3, 0, 0], [0, 0, 0], [0, 0, 0.3], [0, 0, 0.6], [0, 0.5, 0.6], [0, 1, 0.6], [0, 1, 0.3],
+     [0, 1, 0], [0.3, 1, 0], [0.6, 1, 0], [0.6, 0.5, 0]]])
+def test_liepa_with_a_reference_fills_a_loop_round_a_fold_along_the_surface(P):
+    """A loop round a right-angled fold (floor and wall): Liepa's own weights cut across the
+    fold through the air; minimizing the chords' distance from the reference first keeps
+    every triangle on the floor or the wall."""
+    from polymesh import PolyMesh
+    from repair import liepa
+
+    P = np.array(P, dtype=np.float64)
+    V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [0, 1, 1.0]])
+    ref_n = ReferenceNormals(PolyMesh(V, np.array([[0, 1, 2], [0, 2, 3], [0, 3, 5], [0, 5, 4]])))
+    on, off = triangulate_loop(P, reference=ref_n), triangulate_loop(P)
+    assert len(on) == len(P) - 2
+    assert ref_n.distance(P[on].mean(1), 1.0).max() <= liepa.FIT_TOLERANCE
+    assert ref_n.distance(P[off].mean(1), 1.0).max() > 0.1

@@ -159,12 +159,12 @@ def enclose(mesh: PolyMesh, target: np.ndarray) -> np.ndarray:
     he, face_of = graph.directed_edges(mesh)
     _, inv, counts = graph.edge_groups(mesh)
     target = np.asarray(target, dtype=np.int64)
+    n_he = np.bincount(face_of, minlength=mesh.n_faces)
     for _ in range(3):
         inside = np.zeros(mesh.n_faces, bool)
         inside[target] = True
         in_count = np.bincount(inv[inside[face_of]], minlength=len(counts))
         border = (counts[inv] == 2) & (in_count[inv] == 1) & ~inside[face_of]   # the other face is in it
-        n_he = np.bincount(face_of, minlength=mesh.n_faces)
         n_border = np.bincount(face_of[border], minlength=mesh.n_faces)
         add = np.flatnonzero(~inside & (n_he > 0) & (n_border == n_he))
         if not len(add):

@@ -28,7 +28,7 @@ from polymesh import PolyMesh
 from polymesh.graph import nonmanifold_edges
 from polymesh.transform import Similarity, used_vertices
 from repair import gate as gate_mod
-from repair.flip import flip_back
+from repair.flip import flip_candidates
 from repair.liepa import fill_candidates, refill_candidates
 from repair.seal import seal
 
@@ -170,12 +170,7 @@ def _propose(name, mesh_u, target, context, ref_u, ref_normals, gate_cfg, cfg, m
             cands += [p for p in (seal(mesh_u, target, c) for c in cands) if p is not None]
         return cands or None
     if name == "flip":
-        cands = [flip_back(mesh_u, target, ref_normals, gate_cfg.facing_radius, also)
-                 for also in ((seen, None) if seen is not None and np.isin(seen, target).any() else (None,))]
-        cands = [p for p in cands if p is not None]
-        if len(cands) == 2 and np.array_equal(cands[0].faces, cands[1].faces):
-            cands = cands[:1]
-        return cands or None
+        return flip_candidates(mesh_u, target, ref_normals, gate_cfg.facing_radius, seen) or None
     if name == "liepa":
         return fill_candidates(mesh_u, target, ref_normals, gate_cfg.reference_gap,
                                gate_cfg.max_off_reference, gate_cfg.facing_radius) or None

@@ -158,6 +158,21 @@ def open_half_edges(mesh: PolyMesh) -> tuple[np.ndarray, np.ndarray]:
     return he[single], face_of[single]
 
 
+def _key_lookup(keys: np.ndarray):
+    """A function from query keys to the index of the one equal key in `keys`; -1 where
+    there is none, or more than one."""
+    order = np.argsort(keys, kind="stable")
+    sk = keys[order]
+
+    def find(k):
+        i = np.minimum(np.searchsorted(sk, k), len(sk) - 1)
+        j = np.minimum(i + 1, len(sk) - 1)
+        unique = (sk[i] == k) & ((i + 1 >= len(sk)) | (sk[j] != k))
+        return np.where(unique, order[i], -1)
+
+    return find
+
+
 def rim_cycles(mesh: PolyMesh, halfedges: np.ndarray) -> list[tuple[np.ndarray, np.ndarray]]:
     """The open half-edges `halfedges` (a subset of `open_half_edges(mesh)[0]`, any order)
     chained into vertex-simple loops in face winding: (vertex ids, index into `halfedges` of
@@ -176,20 +191,10 @@ def rim_cycles(mesh: PolyMesh, halfedges: np.ndarray) -> list[tuple[np.ndarray, 
     all_he, face_of = directed_edges(mesh)
     # the next half-edge of the same face (corners of a face are contiguous, in winding order)
     starts = np.r_[0, np.flatnonzero(np.diff(face_of)) + 1]
-    first = np.repeat(starts, np.diff(np.r_[starts, len(face_of)]))
-    size = np.diff(np.r_[starts, len(face_of)])[np.searchsorted(starts, np.arange(len(face_of)), "right") - 1]
+    sizes = np.diff(np.r_[starts, len(face_of)])
+    first, size = np.repeat(starts, sizes), np.repeat(sizes, sizes)
     nxt = first + (np.arange(len(face_of)) - first + 1) % size
-    key = all_he[:, 0] * n_v + all_he[:, 1]
-    order = np.argsort(key, kind="stable")
-    skey = key[order]
-
-    def find(k):
-        """Index of the half-edge with key k, -1 when absent or not unique."""
-        i = np.searchsorted(skey, k)
-        i = np.minimum(i, len(skey) - 1)
-        ok = skey[i] == k
-        unique = ok & ((i + 1 >= len(skey)) | (skey[np.minimum(i + 1, len(skey) - 1)] != k))
-        return np.where(unique, order[i], -1)
+    find = _key_lookup(all_he[:, 0] * n_v + all_he[:, 1])   # half-edge index by (from, to); -1
 
     # turn through the fan around v: from u -> v to the face's v -> w, across to its twin
     # w -> v, to that face's v -> x, ... until an edge out of v with no twin
@@ -208,14 +213,9 @@ def rim_cycles(mesh: PolyMesh, halfedges: np.ndarray) -> list[tuple[np.ndarray, 
         g[a[~stop]] = nxt[twin[~stop]]
         active[a[stop]] = False
     # the successor within the subset
-    skey_sub = he[:, 0] * n_v + he[:, 1]
-    sub_order = np.argsort(skey_sub, kind="stable")
     succ = np.full(len(he), -1, dtype=np.int64)
     has = out >= 0
-    k = all_he[out[has], 0] * n_v + all_he[out[has], 1]
-    j = np.minimum(np.searchsorted(skey_sub[sub_order], k), len(he) - 1)
-    hit = skey_sub[sub_order][j] == k
-    succ[np.flatnonzero(has)[hit]] = sub_order[j[hit]]
+    succ[has] = _key_lookup(he[:, 0] * n_v + he[:, 1])(all_he[out[has], 0] * n_v + all_he[out[has], 1])
     out_count = np.bincount(he[:, 0], minlength=int(n_v))
     only = np.full(int(n_v), -1, dtype=np.int64)
     only[he[:, 0]] = np.arange(len(he))

@@ -264,20 +264,26 @@ def _fit(V: np.ndarray, tris: np.ndarray, loop: np.ndarray, reference, projectio
     umbrella-smoothing pass in between).  `turned(new vertices, triangles)`, when given, says
     which triangles face away from the reference (moving vertices onto a curved reference
     can fold a small one over): their new vertices get up to 3 more smoothing passes.
-    Returns (new vertices, triangles)."""
+    Returns (new vertices, triangles, whether a triangle still faces away: None when not
+    judged, no `turned` given or no vertex added)."""
     rim = np.stack([loop, np.roll(loop, -1)], 1)
     edge = np.linalg.norm(V[rim[:, 0]] - V[rim[:, 1]], axis=1).mean()
     a, b, c = V[tris[:, 0]], V[tris[:, 1]], V[tris[:, 2]]
     nrm = np.cross(b - a, c - a).sum(0)             # the fill's area-weighted normal
     new_v, fill = refine(V, tris, max_edge=factor * edge)
     if not len(new_v) or np.linalg.norm(nrm) == 0:
-        return new_v, fill
+        return new_v, fill, None
     nrm = nrm / np.linalg.norm(nrm)
     reach = 3 * edge
     project = project_onto if projection == "closest" else project_along
-    e = np.stack([fill, np.roll(fill, -1, axis=1)], 2).reshape(-1, 2)
-    e = e[e[:, 0] >= len(V)]
-    deg = np.bincount(e[:, 0] - len(V), minlength=len(new_v))[:, None]
+
+    def umbrella(fill, n_new):
+        """The fill's directed edges out of new vertices, and each new vertex's degree."""
+        e = np.stack([fill, np.roll(fill, -1, axis=1)], 2).reshape(-1, 2)
+        e = e[e[:, 0] >= len(V)]
+        return e, np.bincount(e[:, 0] - len(V), minlength=n_new)[:, None]
+
+    e, deg = umbrella(fill, len(new_v))
 
     def smooth(P, which):
         """Each new vertex of `which` to the mean of its neighbours, then onto the reference."""
@@ -302,17 +308,17 @@ def _fit(V: np.ndarray, tris: np.ndarray, loop: np.ndarray, reference, projectio
                 break
             new_v = np.concatenate([new_v, project(reference, extra, nrm, reach)])
             fill = fill2
-        e = np.stack([fill, np.roll(fill, -1, axis=1)], 2).reshape(-1, 2)
-        e = e[e[:, 0] >= len(V)]
-        deg = np.bincount(e[:, 0] - len(V), minlength=len(new_v))[:, None]
-    for _ in range(3 if turned is not None else 0):
+        e, deg = umbrella(fill, len(new_v))
+    if turned is None:
+        return new_v, fill, None
+    for _ in range(3):
         bad = turned(new_v, fill)
         vb = np.unique(fill[bad])
         vb = vb[vb >= len(V)] - len(V)
         if not len(vb):
-            break
+            return new_v, fill, bool(bad.any())
         new_v = smooth(new_v, vb)
-    return new_v, fill
+    return new_v, fill, bool(turned(new_v, fill).any())
 
 
 def _simplify(P: np.ndarray, tol: float) -> np.ndarray:
@@ -489,9 +495,11 @@ def _fill(mesh: PolyMesh, target: np.ndarray, keep: list, reference, projection:
                 continue
         else:
             for factor in REFINE_EDGES:          # the coarsest fill that follows the reference
-                new_v, f = _fit(Vx, t, np.asarray(lp), reference, projection, factor,
-                                lambda nv, ff: turned(Vx, nv, ff), FIT_TOLERANCE)
-                if not off(Vx, new_v, f) and not turned(Vx, new_v, f).any():
+                new_v, f, away = _fit(Vx, t, np.asarray(lp), reference, projection, factor,
+                                      lambda nv, ff: turned(Vx, nv, ff), FIT_TOLERANCE)
+                if away is None:
+                    away = bool(turned(Vx, new_v, f).any())
+                if not away and not off(Vx, new_v, f):
                     break
             else:
                 skipped += 1

@@ -104,7 +104,7 @@ def main(argv=None):
     ap.add_argument("--data", default="../shared/data")
     ap.add_argument("--meshes", type=int, default=40)
     ap.add_argument("--workers", type=int, default=1)
-    ap.add_argument("--repairers", default="meshfim,flip,liepa,refill")
+    ap.add_argument("--repairers", default="meshfim,flip,liepa,refill,drop")
     ap.add_argument("--out", default="bench_out/repair")
     args = ap.parse_args(argv)
     root = Path(args.out)
@@ -121,6 +121,7 @@ def main(argv=None):
     ok_paper = ok_all = 0
     fails = {"no_new_open": 0, "no_inverted": 0, "covered": 0, "outside_unchanged": 0}
     by_kind = {}
+    failed_checks = []            # repaired by the paper's criterion, failing an independent check
     for n in damaged:
         r = recs[n]
         t = truth[n]
@@ -134,6 +135,8 @@ def main(argv=None):
             for k, v in chk.items():
                 fails[k] += int(not v)
             good = paper and all(chk.values())
+            if paper and not good:
+                failed_checks.append(f"{n}: " + ", ".join(k for k, v in chk.items() if not v))
         ok_paper += paper
         ok_all += good
         k = by_kind.setdefault(t["kind"], [0, 0, 0])
@@ -147,6 +150,8 @@ def main(argv=None):
           f"repairers {args.repairers}; {args.workers} worker(s)")
     print(f"repaired by the paper's criterion (no broken point): {ok_paper}/{nd} = {100 * ok_paper / max(nd, 1):.1f}%")
     print(f"... and passing every independent check: {ok_all}/{nd} = {100 * ok_all / max(nd, 1):.1f}%")
+    for line in failed_checks:
+        print(f"  no detected defect, but failing a check: {line}")
     print("by kind: " + ", ".join(f"{k} {v[1]}/{v[0]} paper, {v[2]}/{v[0]} all checks" for k, v in by_kind.items()))
     print(f"independent check failures among processed: {fails}")
     print(f"clean copies byte-identical: {same}/{len(cleans)}; flagged clean copies: "

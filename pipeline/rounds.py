@@ -3,8 +3,8 @@
 Each round detects (Alg. 1), stops when no broken point is found or at most tau_fp (a likely
 false positive), extracts regions (Alg. 2), and for each region tries the repairers in order
 (MeshFIM with K candidates, then the same with their cracks sealed; flip-back; the Liepa
-fill of the holes along the region; the region rebuilt by the same fill) until one patch
-passes the gate (Alg. 3).  All accepted patches of a round are merged at
+fill of the holes along the region; the region rebuilt by the same fill; a loose fragment
+over surface the mesh already has dropped) until one patch passes the gate (Alg. 3).  All accepted patches of a round are merged at
 once (targets are disjoint), so face ids of a round all refer to the mesh that round started
 from.  A region nothing repairs stays as it was, and a round after which the detector finds
 more broken points than before it is undone (ours: every patch passed the gate, but the mesh
@@ -28,6 +28,7 @@ from polymesh import PolyMesh
 from polymesh.graph import nonmanifold_edges
 from polymesh.transform import Similarity, used_vertices
 from repair import gate as gate_mod
+from repair.drop import drop_candidates
 from repair.flip import flip_candidates
 from repair.liepa import fill_candidates, refill_candidates
 from repair.seal import seal
@@ -102,7 +103,8 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
                     continue
                 t = time.perf_counter()
                 patches = _propose(name, cur_u, target, context, ref_u, ref_normals, gate_cfg, cfg,
-                                   meshfim, _round_seed(cfg.seed, r, gi), seen)
+                                   meshfim, _round_seed(cfg.seed, r, gi), seen,
+                                   {lp for _, w in accepted for lp in w.info.get("loops", ())})
                 secs["generate"] += time.perf_counter() - t
                 if patches is None:
                     entry["tried"].append({"repairer": name, "result": "not applicable"})
@@ -159,9 +161,11 @@ def _clashes(mesh_u, accepted, target, welded) -> bool:
     return bool(key(nonmanifold_edges(both)) - key(nonmanifold_edges(mesh_u)))
 
 
-def _propose(name, mesh_u, target, context, ref_u, ref_normals, gate_cfg, cfg, meshfim, seed, seen=None):
+def _propose(name, mesh_u, target, context, ref_u, ref_normals, gate_cfg, cfg, meshfim, seed, seen=None,
+             closed=None):
     """Candidate patches of one repairer, best first; None when it does not apply.  `seen`:
-    faces the detector saw turned away (flip-back tries reversing them too, first)."""
+    faces the detector saw turned away (flip-back tries reversing them too, first);
+    `closed`: holes the round's accepted patches already close (Liepa leaves them be)."""
     if name == "meshfim":
         if meshfim is None:
             return None
@@ -173,8 +177,10 @@ def _propose(name, mesh_u, target, context, ref_u, ref_normals, gate_cfg, cfg, m
         return flip_candidates(mesh_u, target, ref_normals, gate_cfg.facing_radius, seen) or None
     if name == "liepa":
         return fill_candidates(mesh_u, target, ref_normals, gate_cfg.reference_gap,
-                               gate_cfg.max_off_reference, gate_cfg.facing_radius) or None
+                               gate_cfg.max_off_reference, gate_cfg.facing_radius, closed) or None
     if name == "refill":
         return refill_candidates(mesh_u, target, ref_normals, gate_cfg.reference_gap,
                                  gate_cfg.max_off_reference, gate_cfg.facing_radius) or None
-    raise KeyError(f"unknown repairer {name!r} (meshfim, flip, liepa, refill)")
+    if name == "drop":
+        return drop_candidates(mesh_u, target) or None
+    raise KeyError(f"unknown repairer {name!r} (meshfim, flip, liepa, refill, drop)")

@@ -302,3 +302,16 @@ def region_boundary_vertices(mesh: PolyMesh, region) -> np.ndarray:
     out_count = np.bincount(inv[~inside], minlength=n_edges)
     shared = (in_count > 0) & (out_count > 0)
     return np.unique(he[shared[inv]])
+
+
+def edge_island(mesh: PolyMesh, faces) -> bool:
+    """Does no edge of the `faces` belong to a face outside them (loose fragments, joined to
+    the rest of the mesh at most by vertices)?"""
+    uniq, inverse, _ = edge_groups(mesh)
+    _, face_of = directed_edges(mesh)            # edge_groups' half-edges, in the same order
+    inside = _mask(mesh.n_faces, faces)[face_of]
+    mine = np.zeros(len(uniq), bool)
+    mine[inverse[inside]] = True
+    theirs = np.zeros(len(uniq), bool)
+    theirs[inverse[~inside]] = True
+    return not (mine & theirs).any()

@@ -47,11 +47,13 @@ def _closest_in_chunks(points: np.ndarray, tv: np.ndarray, chunk: int):
 
 
 def closest_on_triangles(points: np.ndarray, vertices: np.ndarray, tris: np.ndarray,
-                         max_dist: float = np.inf, chunk: int = 2_000_000) -> tuple[np.ndarray, np.ndarray]:
+                         max_dist: float = np.inf, chunk: int = 2_000_000,
+                         facing: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(distance (n,), closest point (n, 3)) from each point to the nearest of the triangles
     (exact).  Triangles whose bounding box is farther than `max_dist` from every point's
     bounding box are skipped, so beyond `max_dist` a point may get inf and NaN (use it when only
-    "within d" matters)."""
+    "within d" matters).  With `facing` = (point normals (n, 3), triangle normals (T, 3)), a
+    point only looks at the triangles facing its way (positive dot product)."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     dist = np.full(len(points), np.inf)
     near = np.full((len(points), 3), np.nan)
@@ -62,10 +64,14 @@ def closest_on_triangles(points: np.ndarray, vertices: np.ndarray, tris: np.ndar
         lo, hi = points.min(0) - max_dist, points.max(0) + max_dist
         keep = (tv.min(1) <= hi).all(1) & (tv.max(1) >= lo).all(1)
         tv = tv[keep]
+        if facing is not None:
+            facing = (facing[0], facing[1][keep])
         if len(tv) == 0:
             return dist, near
     for sl, cp in _closest_in_chunks(points, tv, chunk):
         d = np.linalg.norm(cp - points[sl, None], axis=2)
+        if facing is not None:
+            d = np.where(facing[0][sl] @ facing[1].T > 0, d, np.inf)
         j = d.argmin(1)
         dist[sl] = d[np.arange(len(j)), j]
         near[sl] = cp[np.arange(len(j)), j]

@@ -22,12 +22,12 @@ from scipy.spatial import cKDTree
 
 from configs import GateConfig
 from polymesh import PolyMesh
-from polymesh.graph import boundary_edges, nonmanifold_edges, region_boundary_vertices
+from polymesh.graph import boundary_edges, edge_island, nonmanifold_edges, region_boundary_vertices
 from polymesh.facing import inverted_faces
-from polymesh.proximity import distance_to_triangles
+from polymesh.proximity import closest_on_triangles, distance_to_triangles
 from polymesh.sampling import sample_surface
 from polymesh.rays import RayScene
-from polymesh.triangulate import triangulate
+from polymesh.triangulate import triangle_normals, triangulate
 
 
 @dataclass
@@ -111,6 +111,31 @@ def apply(mesh: PolyMesh, patches: list[tuple[np.ndarray, Patch]]) -> PolyMesh:
     return PolyMesh(np.concatenate(verts), faces)
 
 
+def _removal(mesh: PolyMesh, target: np.ndarray, cfg: GateConfig, seed: int) -> GateResult:
+    """An empty patch (ours): the target removed, nothing in its place.  Accepted only where
+    no face outside the target loses an edge partner (no new open edge: the target is loose
+    fragments) and the rest of the mesh covers the target's surface facing the same way (at
+    most max_off_reference of its points farther than reference_gap from a face of the rest
+    wound as theirs; a two-sided card's other layer faces the other way and does not count):
+    nothing is lost."""
+    if not edge_island(mesh, target):
+        return GateResult(False, "an empty patch would open the target's rim")
+    keep = np.ones(mesh.n_faces, bool)
+    keep[target] = False
+    tm = PolyMesh(mesh.vertices, mesh.faces[target])
+    pts, pf = sample_surface(tm, cfg.n_points, np.random.default_rng(seed))
+    rm = PolyMesh(mesh.vertices, mesh.faces[keep])
+    rest, _ = triangulate(rm)
+    if len(pts) == 0 or len(rest) == 0:
+        return GateResult(False, "nothing would cover the removed faces")
+    d, _ = closest_on_triangles(pts, mesh.vertices, rest, cfg.reference_gap,
+                                facing=(tm.face_normals()[pf], triangle_normals(rm)))
+    far = float((d > cfg.reference_gap).mean())
+    if far > cfg.max_off_reference:
+        return GateResult(False, f"removing the faces loses surface ({100 * far:.0f}% not covered)", off_reference=far)
+    return GateResult(True, "", off_reference=far)
+
+
 def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
           ref: ReferenceNormals | None, cfg: GateConfig = GateConfig(), seed: int = 0) -> tuple[GateResult, Patch]:
     """Gate one patch against the mesh (all unit-sphere frame).  Returns the verdict and the
@@ -118,8 +143,10 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
     target = np.unique(np.asarray(target, dtype=np.int64))
     patch = weld(mesh, target, patch, cfg.tau_weld)
     f = patch.faces
-    if len(f) == 0 or ((f >= 0).sum(1) < 3).any():
-        return GateResult(False, "empty or degenerate patch"), patch
+    if len(f) == 0:
+        return _removal(mesh, target, cfg, seed), patch
+    if ((f >= 0).sum(1) < 3).any():
+        return GateResult(False, "degenerate patch face"), patch
     if f.max() >= mesh.n_vertices + len(patch.vertices):
         return GateResult(False, "patch face refers to a missing vertex"), patch
     merged = apply(mesh, [(target, patch)])

@@ -13,6 +13,8 @@ Two uses:
 """
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 
 from configs import GateConfig
@@ -34,19 +36,27 @@ REFINE_EDGES = (1.5, 0.75, 0.5)
 # the reference (a chord across a curved shell reads as a hole at grazing views)
 FIT_TOLERANCE = 0.0025
 _CHORD_T = np.array([0.25, 0.5, 0.75])    # where a fill chord is checked against the reference
+# loops up to this long have every candidate triangle judged by itself (O(n^3) triangles): by
+# the gate's facing test (a fill with a triangle turned away from the reference loses to one
+# without) and by its centre's distance from the reference (with the chords')
+TURN_LOOP = 80
 
 
-def fill_loops(mesh: PolyMesh, halfedges: np.ndarray, faces_of: np.ndarray, reference=None) -> tuple[list, list]:
+def fill_loops(mesh: PolyMesh, halfedges: np.ndarray, faces_of: np.ndarray, reference=None,
+               touching: set | None = None) -> tuple[list, list]:
     """Chain the open half-edges (u -> v) of the faces along holes into simple loops
     (`graph.rim_cycles`: split where rims touch at a vertex) and fill each.  Returns
     (triangles (t, 3) per loop, loop vertex ids per loop); the fill runs each rim edge
     opposite to its mesh face (v -> u).  Loops longer than MAX_LOOP are skipped, and so is
-    the outline of a loose face (all its edges open): a fill would be its reversed twin."""
+    the outline of a loose face (all its edges open): a fill would be its reversed twin; with
+    `touching` (vertex ids), so is every loop with none of them."""
     normals = mesh.face_normals()
     tris, loops = [], []
     for verts, edges in rim_cycles(mesh, halfedges):
         if len(verts) > MAX_LOOP or len(np.unique(np.asarray(faces_of)[edges])) == 1:
             continue                    # (one face's own outline: a loose face, not a hole)
+        if touching is not None and touching.isdisjoint(verts.tolist()):
+            continue
         loop = verts[::-1]
         # the fill edge loop[i] -> loop[i + 1] runs along the mesh edge edges[::-1][i + 1]:
         # triangulate_loop wants the normal of the face across it
@@ -106,6 +116,17 @@ def triangulate_loop(P: np.ndarray, adj: np.ndarray | None = None,
         d = reference.distance(pts.reshape(-1, 3), 0.05).reshape(len(i), len(_CHORD_T)).max(1)
         D[i, k] = np.floor(np.minimum(d, 0.05) / FIT_TOLERANCE)       # (inf beyond 0.05)
         D[0, n - 1] = 0.0                       # the closing edge is a rim edge
+    turn = tdev = None
+    if reference is not None and 3 < n <= TURN_LOOP:
+        # every triangle (i, m, k), i < m < k: turned away from the reference (the gate's
+        # facing test)? how far is its centre from it (in steps)?
+        ii, mm, kk = np.array(list(itertools.combinations(range(n), 3))).T
+        bad = inverted_faces(PolyMesh(P, np.stack([ii, mm, kk], 1)), reference, GateConfig.facing_radius)
+        d = reference.distance((P[ii] + P[mm] + P[kk]) / 3, 0.05)
+        turn = np.zeros((n, n, n), bool)
+        turn[ii, mm, kk] = bad
+        tdev = np.zeros((n, n, n))
+        tdev[ii, mm, kk] = np.floor(np.minimum(d, 0.05) / FIT_TOLERANCE)
     banned = np.zeros((n, n), bool)
     if taken is not None and len(taken):
         t = np.sort(np.asarray(taken, dtype=np.int64).reshape(-1, 2), axis=1)
@@ -121,6 +142,7 @@ def triangulate_loop(P: np.ndarray, adj: np.ndarray | None = None,
     top = np.full((n, n, 3), 0.0)        # normal of the triangle on edge (i, k) inside [i..k]
     lam = np.full((n, n), -1, np.int64)
     dev = np.zeros((n, n))               # the largest chord distance (in steps) inside [i..k]
+    nturn = np.zeros((n, n), np.int64)   # triangles turned away from the reference inside [i..k]
     for i in range(n - 1):
         ang[i, i + 1] = 0.0
         area[i, i + 1] = 0.0
@@ -143,8 +165,13 @@ def triangulate_loop(P: np.ndarray, adj: np.ndarray | None = None,
                 c_ang = np.maximum(c_ang, np.where(np.abs(adj[n - 1]).sum() > 0, a3, 0.0))
             c_area = area[i, ms] + area[ms, k] + a_t
             c_dev = np.maximum.reduce([dev[i, ms], dev[ms, k], D[i, ms], D[ms, k]])
-            best = np.lexsort((c_area, np.round(c_ang, 4), c_dev))[0]
-            ang[i, k], area[i, k], dev[i, k] = c_ang[best], c_area[best], c_dev[best]
+            c_turn = nturn[i, ms] + nturn[ms, k]
+            if turn is not None:
+                # a triangle turned away counts as far off the reference as any (20 steps)
+                c_dev = np.maximum(c_dev, np.where(turn[i, ms, k], 20.0, tdev[i, ms, k]))
+                c_turn = c_turn + turn[i, ms, k]
+            best = np.lexsort((c_area, np.round(c_ang, 4), c_turn, c_dev))[0]
+            ang[i, k], area[i, k], dev[i, k], nturn[i, k] = c_ang[best], c_area[best], c_dev[best], c_turn[best]
             lam[i, k] = ms[best]
             top[i, k] = n_t[best]
             if banned[i, k]:
@@ -214,10 +241,15 @@ def refine(vertices: np.ndarray, tris: np.ndarray, max_edge: float, levels: int 
 
 def project_onto(reference, points: np.ndarray, normal: np.ndarray, max_dist: float) -> np.ndarray:
     """Move each point to its closest point on the reference triangles that face the fill's
-    side (normal . n > 0), within max_dist; points with none that near stay.  Facing
-    triangles only: a thin shell's far side is never chosen over its near one."""
-    facing = reference.normals @ normal > 0
-    d, near = closest_on_triangles(points, reference.mesh.vertices, reference.tris[facing], max_dist)
+    side (normal . n > 0; `normal` one for all (3,) or one per point (n, 3)), within
+    max_dist; points with none that near stay.  Facing triangles only: a thin shell's far
+    side is never chosen over its near one."""
+    if normal.ndim == 1:
+        facing = reference.normals @ normal > 0
+        d, near = closest_on_triangles(points, reference.mesh.vertices, reference.tris[facing], max_dist)
+    else:
+        d, near = closest_on_triangles(points, reference.mesh.vertices, reference.tris, max_dist,
+                                       facing=(normal, reference.normals))
     ok = d <= max_dist
     out = points.copy()
     out[ok] = near[ok]
@@ -225,11 +257,12 @@ def project_onto(reference, points: np.ndarray, normal: np.ndarray, max_dist: fl
 
 
 def project_along(reference, points: np.ndarray, normal: np.ndarray, max_dist: float) -> np.ndarray:
-    """Move each point to the nearer reference hit along +-normal (Embree), within max_dist;
-    points with no hit that near stay."""
+    """Move each point to the nearer reference hit along +-normal (Embree; `normal` (3,) or
+    (n, 3)), within max_dist; points with no hit that near stay."""
     n = len(points)
+    normal = np.broadcast_to(normal, (n, 3))
     both = np.concatenate([points, points])
-    hit, loc, _ = reference.first_hits(both, np.concatenate([np.tile(normal, (n, 1)), np.tile(-normal, (n, 1))]))
+    hit, loc, _ = reference.first_hits(both, np.concatenate([normal, -normal]))
     d = np.where(hit, np.linalg.norm(loc - both, axis=1), np.inf).reshape(2, n)
     side = np.argmin(d, axis=0)
     ok = d[side, np.arange(n)] <= max_dist
@@ -243,13 +276,17 @@ PROJECTIONS = ("closest", "normal", "none")
 
 def fill_candidates(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfig.reference_gap,
                     max_off: float = GateConfig.max_off_reference,
-                    facing_radius: float = GateConfig.facing_radius) -> list[Patch]:
+                    facing_radius: float = GateConfig.facing_radius, closed: set | None = None) -> list[Patch]:
     """The hole fills the gate chooses among, in this order: refined and moved to the closest
     facing reference point; refined and moved along the fill's normal (better where sheets
     lie close together); the plain fill, no new vertex.  A variant that leaves every loop open
-    (all off the reference) is not a candidate.  The loops are found and triangulated once."""
+    (all off the reference) is not a candidate.  The loops are found and triangulated once.
+    `closed`: loops (frozensets of vertex ids, `Patch.info["loops"]`) that another patch of
+    the round already closes, left out here (a hole whose rim runs along two regions)."""
     target = np.unique(np.asarray(target, dtype=np.int64))
     loops = _target_loops(mesh, target, reference, gap)
+    if closed:
+        loops = [it for it in loops if frozenset(it[1]) not in closed]
     out = []
     for how in PROJECTIONS:
         p = _fill(mesh, target, loops, reference, how, gap, max_off, facing_radius)
@@ -277,6 +314,21 @@ def _fit(V: np.ndarray, tris: np.ndarray, loop: np.ndarray, reference, projectio
     reach = 3 * edge
     project = project_onto if projection == "closest" else project_along
 
+    def normals_of(allv, fill, first):
+        """The fill's area-weighted normal at each of its vertices from `first` on (the
+        whole fill's where a vertex has none): a fill wrapped round a neck faces a different
+        way at each vertex, and each looks for the reference facing its own way."""
+        a, b, c = allv[fill[:, 0]], allv[fill[:, 1]], allv[fill[:, 2]]
+        fn = np.cross(b - a, c - a)
+        acc = np.zeros((len(allv) - first, 3))
+        for j in range(3):
+            sel = fill[:, j] >= first
+            np.add.at(acc, fill[sel, j] - first, fn[sel])
+        ln = np.linalg.norm(acc, axis=1, keepdims=True)
+        return np.where(ln > 0, acc / np.where(ln > 0, ln, 1), nrm)
+
+    vn = normals_of(np.concatenate([V, new_v]), fill, len(V))
+
     def umbrella(fill, n_new):
         """The fill's directed edges out of new vertices, and each new vertex's degree."""
         e = np.stack([fill, np.roll(fill, -1, axis=1)], 2).reshape(-1, 2)
@@ -292,9 +344,9 @@ def _fit(V: np.ndarray, tris: np.ndarray, loop: np.ndarray, reference, projectio
         np.add.at(acc, e[:, 0] - len(V), allv[e[:, 1]])
         Q = P.copy()
         Q[which] = np.where(deg > 0, acc / np.maximum(deg, 1), P)[which]
-        return project(reference, Q, nrm, reach)
+        return project(reference, Q, vn, reach)
 
-    new_v = project(reference, new_v, nrm, reach)
+    new_v = project(reference, new_v, vn, reach)
     new_v = smooth(new_v, np.arange(len(new_v)))
     if tol is not None:
         # where an interior edge still runs off the curved reference (its midpoint farther
@@ -306,7 +358,9 @@ def _fit(V: np.ndarray, tris: np.ndarray, loop: np.ndarray, reference, projectio
             extra, fill2 = refine(np.concatenate([V, new_v]), fill, 0.0, levels=1, split_if=off)
             if not len(extra):
                 break
-            new_v = np.concatenate([new_v, project(reference, extra, nrm, reach)])
+            vx = normals_of(np.concatenate([V, new_v, extra]), fill2, len(V) + len(new_v))
+            new_v = np.concatenate([new_v, project(reference, extra, vx, reach)])
+            vn = np.concatenate([vn, vx])
             fill = fill2
         e, deg = umbrella(fill, len(new_v))
     if turned is None:
@@ -410,11 +464,11 @@ def _target_loops(mesh: PolyMesh, target: np.ndarray, reference=None,
         # through that vertex, is ambiguous
         hole = ~reference.along_rim(mesh.vertices, he, gap)
         on_rim = {(int(u), int(v)): not h for (u, v), h in zip(he.tolist(), hole)}
-        for t, lp in zip(*fill_loops(mesh, he[hole], fo[hole], reference)):
+        for t, lp in zip(*fill_loops(mesh, he[hole], fo[hole], reference, on_target)):
             if on_target.intersection(lp):
                 out.append((t, lp, np.zeros((0, 3))))
                 done.add(frozenset(lp))
-    tris, loops = fill_loops(mesh, he, fo, reference)
+    tris, loops = fill_loops(mesh, he, fo, reference, on_target)
     normals = None
     for t, lp in zip(tris, loops):
         if not on_target.intersection(lp) or frozenset(lp) in done:
@@ -483,6 +537,7 @@ def _fill(mesh: PolyMesh, target: np.ndarray, keep: list, reference, projection:
         """The faces of a fill turned away from the reference (the gate's facing test)."""
         return inverted_faces(PolyMesh(np.concatenate([Vx, new_v]), f), reference, facing_radius)
 
+    done = []
     for t, lp, extra in keep:
         if t is None:                            # an opening (_target_loops)
             skipped += 1
@@ -504,6 +559,7 @@ def _fill(mesh: PolyMesh, target: np.ndarray, keep: list, reference, projection:
             else:
                 skipped += 1
                 continue
+        done.append(frozenset(lp))
         fills.append(np.where(f >= n_v, f + n_new, f))
         news.append(np.concatenate([extra, new_v]))
         n_new += len(extra) + len(new_v)
@@ -516,7 +572,7 @@ def _fill(mesh: PolyMesh, target: np.ndarray, keep: list, reference, projection:
                   constant_values=-1)
     fill = np.pad(fill, ((0, 0), (0, k - 3)), constant_values=-1)
     return Patch(new_v, np.concatenate([base, fill]), name,
-                 {"filled_loops": len(fills), "left_open": skipped, "fill_faces": int(len(fill)),
+                 {"filled_loops": len(fills), "left_open": skipped, "fill_faces": int(len(fill)), "loops": done,
                   "new_vertices": int(len(new_v)), "projection": projection if reference is not None else "none"})
 
 

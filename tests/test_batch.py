@@ -284,3 +284,32 @@ def test_two_patches_of_a_round_never_close_the_same_hole():
     assert len(nonmanifold_edges(gate.apply(holed, welded[:1]))) == 0
     assert _clashes(holed, welded[:1], *welded[1])
     assert not _clashes(holed, [], *welded[0])
+
+
+def test_a_hole_one_patch_of_the_round_closes_is_left_out_of_the_next_regions_fill():
+    """Two holes, the second region's rims running along both: once the first region's patch
+    closes the hole they share (`Patch.info["loops"]`), the second region's fill leaves it
+    out and closes only its own other hole, so both patches merge with no edge used twice."""
+    from bench.inject import subdivide_reference
+    from conftest import grid_plane, remove_faces
+    from polymesh.graph import boundary_edges, nonmanifold_edges
+    from repair import gate
+    from repair.liepa import fill_candidates
+
+    clean = grid_plane(8)                                    # face 8 i + j
+    holes = [3 * 8 + 3, 3 * 8 + 5]
+    holed = remove_faces(clean, holes)
+    ref = gate.ReferenceNormals(subdivide_reference(clean))
+    first, second = np.array([3 * 8 + 2]), np.array([3 * 8 + 4 - 1])   # left of hole 1; between the two
+    p1 = fill_candidates(holed, first, ref)[0]
+    res, w1 = gate.check(holed, first, np.array([0]), p1, ref)
+    assert res.ok and p1.info["filled_loops"] == 1
+    both = fill_candidates(holed, second, ref)[0]
+    assert both.info["filled_loops"] == 2                  # alone it would close both holes
+    p2 = fill_candidates(holed, second, ref, closed=set(w1.info["loops"]))[0]
+    assert p2.info["filled_loops"] == 1
+    res, w2 = gate.check(holed, second, np.array([0]), p2, ref)
+    assert res.ok, res.reason
+    merged = gate.apply(holed, [(first, w1), (second, w2)])
+    assert len(nonmanifold_edges(merged)) == 0
+    assert len(boundary_edges(merged)) == len(boundary_edges(clean))

@@ -526,10 +526,117 @@ def test_liepa_with_a_reference_fills_a_loop_round_a_fold_along_the_surface(P):
     from polymesh import PolyMesh
     from repair import liepa
 
-    P = np.array(P, dtype=np.float64)
+    P = np.array(P, dtype=np.float64)[::-1]      # wound as the fold's faces are: up and towards +x
     V = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [0, 0, 1], [0, 1, 1.0]])
     ref_n = ReferenceNormals(PolyMesh(V, np.array([[0, 1, 2], [0, 2, 3], [0, 3, 5], [0, 5, 4]])))
     on, off = triangulate_loop(P, reference=ref_n), triangulate_loop(P)
     assert len(on) == len(P) - 2
     assert ref_n.distance(P[on].mean(1), 1.0).max() <= liepa.FIT_TOLERANCE
     assert ref_n.distance(P[off].mean(1), 1.0).max() > 0.1
+
+
+def _triangulations(i: int, k: int):
+    """Every triangulation of the polygon i..k (positions), as lists of (i, m, k)."""
+    if k - i < 2:
+        yield []
+        return
+    for m in range(i + 1, k):
+        for left in _triangulations(i, m):
+            for right in _triangulations(m, k):
+                yield [(i, m, k)] + left + right
+
+
+def test_liepa_with_a_reference_fills_with_the_fewest_triangles_turned_away():
+    """A flat loop over a reference that faces the fill's way on one side of x = 0.2 and the
+    other way beyond it (two sheets wound oppositely, as a thin wall's inner and outer side
+    meet at a lip): of all the loop's triangulations, Liepa with the reference returns one
+    with the fewest triangles the gate's facing test says are turned away.  Liepa's own
+    weights (every triangulation lies in the plane) pick one with more."""
+    from polymesh import PolyMesh
+    from polymesh.facing import inverted_faces
+    from repair import liepa
+
+    V = np.array([[-1, -1, 0], [0.2, -1, 0], [0.2, 1, 0], [-1, 1, 0], [1, -1, 0], [1, 1, 0.0]])
+    ref_n = ReferenceNormals(PolyMesh(V, np.array([[0, 1, 2], [0, 2, 3], [1, 5, 4], [1, 2, 5]])))
+    a = np.linspace(0, 2 * np.pi, 8, endpoint=False) + 0.3
+    P = np.stack([0.7 * np.cos(a), 0.7 * np.sin(a), np.zeros(8)], 1)        # counter-clockwise: faces +z
+    turned = lambda t: int(inverted_faces(PolyMesh(P, np.asarray(t)), ref_n, 0.01).sum())
+    fewest = min(turned(t) for t in _triangulations(0, len(P) - 1))
+    assert turned(triangulate_loop(P, reference=ref_n)) == fewest
+    saved, liepa.TURN_LOOP = liepa.TURN_LOOP, 0
+    try:
+        assert turned(triangulate_loop(P, reference=ref_n)) > fewest
+    finally:
+        liepa.TURN_LOOP = saved
+
+
+def test_project_onto_with_a_normal_per_point_looks_for_the_reference_facing_its_way():
+    """A thin slab's two sides (top facing +z at z = 0.004, bottom facing -z at z = 0): a
+    point just above the bottom moves to the top when its normal is +z, to the bottom when
+    it is -z, whichever is nearer."""
+    from polymesh import PolyMesh
+    from repair.liepa import project_onto
+
+    sq = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1.0]])
+    V = np.concatenate([np.c_[sq, np.full(4, 0.004)], np.c_[sq, np.zeros(4)]])
+    ref_n = ReferenceNormals(PolyMesh(V, np.array([[0, 1, 2], [0, 2, 3], [4, 6, 5], [4, 7, 6]])))
+    pts = np.array([[0.1, 0.2, 0.001], [0.3, -0.2, 0.001]])
+    out = project_onto(ref_n, pts, np.array([[0, 0, 1.0], [0, 0, -1.0]]), 0.1)
+    assert np.allclose(out, [[0.1, 0.2, 0.004], [0.3, -0.2, 0.0]])
+    assert np.allclose(project_onto(ref_n, pts, np.array([0, 0, 1.0]), 0.1)[:, 2], 0.004)
+
+
+
+@pytest.mark.parametrize("lift, ok", [(0.0005, True), (0.1, False)])
+def test_a_loose_fragment_is_dropped_only_over_surface_the_mesh_already_has(lift, ok):
+    """A loose triangle (every edge open) on a sheet: lying on the sheet (a duplicate left
+    floating on a fill), its removal loses nothing and the gate accepts the empty patch;
+    0.1 above it, removing it would lose surface, and the gate refuses."""
+    from conftest import grid_plane
+    from polymesh import PolyMesh
+    from polymesh.graph import boundary_edges
+    from repair.drop import drop_candidates
+
+    sheet = grid_plane(8)
+    tri = np.array([[0.0, 0.0, lift], [0.15, 0.0, lift], [0.0, 0.15, lift]])
+    n = sheet.n_vertices
+    faces = np.concatenate([sheet.faces, [[n, n + 1, n + 2, -1]]])
+    mesh = PolyMesh(np.concatenate([sheet.vertices, tri]), faces)
+    target = np.array([sheet.n_faces])
+    (p,) = drop_candidates(mesh, target)
+    res, w = check(mesh, target, np.zeros(0, np.int64), p, ReferenceNormals(sheet))
+    assert res.ok == ok, res.reason
+    if ok:
+        merged = apply(mesh, [(target, w)])
+        assert np.array_equal(merged.faces, sheet.faces)
+        assert len(boundary_edges(merged)) == len(boundary_edges(sheet))
+
+
+def test_an_empty_patch_never_removes_faces_that_share_an_edge_with_the_rest():
+    """Dropping a face of the sheet itself would open its rim: no drop candidate, and the
+    gate refuses an empty patch there."""
+    from conftest import grid_plane
+    from repair.drop import drop_candidates
+
+    sheet = grid_plane(8)
+    assert drop_candidates(sheet, np.array([27])) == []
+    res, _ = check(sheet, np.array([27]), np.zeros(0, np.int64), Patch(np.zeros((0, 3)), np.zeros((0, 4), np.int64)),
+                   ReferenceNormals(sheet))
+    assert not res.ok and "rim" in res.reason
+
+
+def test_a_loose_fragment_is_never_dropped_where_only_a_surface_facing_the_other_way_covers_it():
+    """A two-sided card: a loose triangle over the sheet but wound the other way (the card's
+    other layer).  Removing it would leave that side bare; the gate refuses."""
+    from conftest import grid_plane
+    from polymesh import PolyMesh
+    from repair.drop import drop_candidates
+
+    sheet = grid_plane(8)
+    tri = np.array([[0.0, 0.0, 0.0005], [0.0, 0.15, 0.0005], [0.15, 0.0, 0.0005]])   # facing -z
+    n = sheet.n_vertices
+    mesh = PolyMesh(np.concatenate([sheet.vertices, tri]), np.concatenate([sheet.faces, [[n, n + 1, n + 2, -1]]]))
+    target = np.array([sheet.n_faces])
+    (p,) = drop_candidates(mesh, target)
+    res, _ = check(mesh, target, np.zeros(0, np.int64), p, ReferenceNormals(sheet))
+    assert not res.ok and "loses surface" in res.reason

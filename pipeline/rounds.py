@@ -16,6 +16,7 @@ only new vertices are mapped back; every untouched vertex and face is bit-identi
 """
 from __future__ import annotations
 
+import hashlib
 import time
 from dataclasses import dataclass, field
 
@@ -64,6 +65,8 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
     rounds = []
     status, fixed = "broken", None
     undo = None                     # (mesh, origin, broken points) before the last round's merge
+    banned = set()                  # patches that made the mesh worse (undone): never again
+    last_prints = set()
     for r in range(1, cfg.T + 2):
         t = time.perf_counter()
         det = detect(cur, reference, det_cfg)
@@ -82,7 +85,11 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
                     e["undone"], e["fixed_by"] = e["fixed_by"], None
             rec["verdict"] = f"worse after round {r - 1} ({n_points} > {undo[2]} broken points): its patches undone"
             status = "broken"
-            break
+            # the next round starts again from the mesh as it was, with those patches barred
+            # (ours): the repairers' next candidates get their turn
+            banned |= last_prints
+            undo = None
+            continue
         if n_points == 0 or n_points <= cfg.tau_fp:
             status, fixed = ("clean", 0) if r == 1 else ("repaired", r - 1)
             rec["verdict"] = "no defect" if n_points == 0 else f"{n_points} points <= tau_fp"
@@ -114,6 +121,8 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
                 for p in patches:
                     res, welded = gate_mod.check(cur_u, target, context, p, ref_normals, gate_cfg,
                                                  seed=_round_seed(cfg.seed, r, gi))
+                    if res.ok and _fingerprint(target, welded) in banned:
+                        res.ok, res.reason = False, "made the mesh worse in an earlier round (undone)"
                     if res.ok and accepted and _clashes(cur_u, accepted, target, welded):
                         res.ok, res.reason = False, "closes a hole another patch of this round closes"
                     verdicts.append(res)
@@ -139,6 +148,7 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
             # nothing changed: the next detection would find the same; stop here
             break
         undo = (cur, origin, n_points)
+        last_prints = {_fingerprint(t, w) for t, w in accepted}
         merged_u = gate_mod.apply(cur_u, accepted)
         # back to input coordinates: old vertices exactly, new ones mapped
         new_v = frame.invert(merged_u.vertices[cur.n_vertices:])
@@ -151,6 +161,14 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
     secs["total"] = time.perf_counter() - t_all
     return RepairResult(cur, status, fixed, rounds, {k: round(v, 3) for k, v in secs.items()},
                         faces_changed=n_input - kept_input, faces_added=int((origin < 0).sum()))
+
+
+def _fingerprint(target, welded) -> str:
+    """A patch's identity on the mesh it was made for: its target and its welded geometry."""
+    h = hashlib.sha1(np.asarray(target, np.int64).tobytes())
+    h.update(np.ascontiguousarray(welded.vertices, np.float64).tobytes())
+    h.update(np.ascontiguousarray(welded.faces, np.int64).tobytes())
+    return h.hexdigest()
 
 
 def _clashes(mesh_u, accepted, target, welded) -> bool:

@@ -110,7 +110,7 @@ class _InvertingRepairer:
         return [SimpleNamespace(patch=Patch(np.zeros((0, 3)), flip_faces(mesh, target).faces[target], "meshfim"))]
 
 
-def test_a_round_that_leaves_the_mesh_worse_is_undone(sphere):
+def test_a_round_that_leaves_the_mesh_worse_is_undone_and_its_patches_never_return(sphere):
     from bench.inject import subdivide_reference
     from configs import GateConfig
 
@@ -121,6 +121,10 @@ def test_a_round_that_leaves_the_mesh_worse_is_undone(sphere):
     assert first["accepted"] >= 1 and second["broken_points"] > first["broken_points"]   # it was worse ...
     assert second["verdict"].startswith("worse after round 1")                            # ... and undone
     assert all(e["fixed_by"] is None and e["undone"] == "meshfim" for e in first["regions"])
+    # the next round starts again from the mesh as it was, the undone patch barred
+    third = res.rounds[2]
+    assert third["broken_points"] == first["broken_points"] and third["accepted"] == 0
+    assert all("made the mesh worse in an earlier round (undone)" in e["tried"][0]["reasons"] for e in third["regions"])
     assert res.status == "broken" and res.faces_changed == 0 and res.faces_added == 0
     assert np.array_equal(res.mesh.faces, bad.faces) and np.array_equal(res.mesh.vertices, bad.vertices)
 

@@ -105,13 +105,13 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
             target, context = np.asarray(grp.target), np.asarray(grp.context)
             entry = {"target_faces": int(len(target)), "center": frame.invert(
                 cur_u.face_centroids()[target].mean(0)).tolist(), "tried": [], "fixed_by": None}
+            closed = {lp for _, w in accepted for lp in w.info.get("loops", ())}   # holes closed this round
             for name in cfg.repairers:
                 if name in ("liepa", "refill") and not cfg.liepa:
                     continue
                 t = time.perf_counter()
                 patches = _propose(name, cur_u, target, context, ref_u, ref_normals, gate_cfg, cfg,
-                                   meshfim, _round_seed(cfg.seed, r, gi), seen,
-                                   {lp for _, w in accepted for lp in w.info.get("loops", ())})
+                                   meshfim, _round_seed(cfg.seed, r, gi), seen, closed)
                 secs["generate"] += time.perf_counter() - t
                 if patches is None:
                     entry["tried"].append({"repairer": name, "result": "not applicable"})

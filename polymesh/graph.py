@@ -294,24 +294,23 @@ def boundary_loops(mesh: PolyMesh) -> list[np.ndarray]:
 def region_boundary_vertices(mesh: PolyMesh, region) -> np.ndarray:
     """Vertices on the edges between `region` and the rest of the mesh (the exposed
     boundary once the region is removed)."""
-    he, face_of = directed_edges(mesh)
+    he, _ = directed_edges(mesh)
     _, inv, _ = edge_groups(mesh)
+    return np.unique(he[_shared_edges(mesh, region)[inv]])
+
+
+def _shared_edges(mesh: PolyMesh, region) -> np.ndarray:
+    """Per undirected edge (`edge_groups` order): is it used both by a face of `region` and
+    by a face outside it?"""
+    uniq, inv, _ = edge_groups(mesh)
+    _, face_of = directed_edges(mesh)            # edge_groups' half-edges, in the same order
     inside = _mask(mesh.n_faces, region)[face_of]
-    n_edges = inv.max() + 1
-    in_count = np.bincount(inv[inside], minlength=n_edges)
-    out_count = np.bincount(inv[~inside], minlength=n_edges)
-    shared = (in_count > 0) & (out_count > 0)
-    return np.unique(he[shared[inv]])
+    in_count = np.bincount(inv[inside], minlength=len(uniq))
+    out_count = np.bincount(inv[~inside], minlength=len(uniq))
+    return (in_count > 0) & (out_count > 0)
 
 
 def edge_island(mesh: PolyMesh, faces) -> bool:
     """Does no edge of the `faces` belong to a face outside them (loose fragments, joined to
     the rest of the mesh at most by vertices)?"""
-    uniq, inverse, _ = edge_groups(mesh)
-    _, face_of = directed_edges(mesh)            # edge_groups' half-edges, in the same order
-    inside = _mask(mesh.n_faces, faces)[face_of]
-    mine = np.zeros(len(uniq), bool)
-    mine[inverse[inside]] = True
-    theirs = np.zeros(len(uniq), bool)
-    theirs[inverse[~inside]] = True
-    return not (mine & theirs).any()
+    return not _shared_edges(mesh, faces).any()

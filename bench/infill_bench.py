@@ -8,7 +8,9 @@ computed against the clean mesh:
 - MeshFIM (the shipped weights or --weights), K candidates, the best by the stated score;
 - Liepa: the target removed and its loops filled (no training);
 - Modified Butterfly: one level of global subdivision, the target's children kept (no training);
-- no edit: the target itself (the reference for OvR and A-Overflow).
+- no edit: the target itself (the reference for OvR and A-Overflow);
+- target fitted: the target's own faces, its vertices off the boundary fitted to the reference
+  (repair/fit.py, the step MeshFIM's candidates also get): what that fit alone does.
 
     .venv/bin/python -m bench.infill_bench [--meshes 20] [--regions 4] [--samples 8] [--weights CKPT]
                                            [--ablate]
@@ -35,7 +37,9 @@ from polymesh.sampling import sample_surface
 from polymesh.transform import Similarity
 from repair.fim.data import context_of, sample_target
 from repair.butterfly import butterfly_patch
+from repair.fit import fit_patch
 from repair.liepa import fill_region
+from polymesh.triangulate import triangulate
 from repair.metrics import N_GT, aggregate, score_sample
 
 
@@ -43,6 +47,19 @@ def repeats_a_face(faces: np.ndarray) -> bool:
     """Two faces of the patch on the same vertex set (the loop of a decoder that repeats itself)."""
     keys = {tuple(sorted(int(x) for x in f if x >= 0)) for f in np.asarray(faces)}
     return len(keys) < len(faces)
+
+
+def fitted_target(mesh: PolyMesh, target: np.ndarray, reference: PolyMesh):
+    """The target's own faces with its vertices off the boundary fitted to the reference
+    (repair/fit.py, no model): what the fit alone does.  (new vertices, faces)"""
+    f = mesh.faces[target]
+    inner = np.setdiff1d(np.unique(f[f >= 0]), region_boundary_vertices(mesh, target))
+    remap = np.arange(mesh.n_vertices)
+    remap[inner] = mesh.n_vertices + np.arange(len(inner))
+    faces = np.where(f >= 0, remap[np.maximum(f, 0)], -1)
+    tris, _ = triangulate(reference)
+    nv, _, _ = fit_patch(mesh.vertices, mesh.vertices[inner], faces, reference.vertices, tris)
+    return nv, faces
 
 
 def main(argv=None):
@@ -69,8 +86,10 @@ def main(argv=None):
                                                                 args.samples)
             variants["MeshFIM, not held to the reference"] = (base.with_sampling(on_reference=False),
                                                                args.samples)
+            variants["MeshFIM, not fitted to the reference"] = (base.with_sampling(fit_iterations=0),
+                                                                 args.samples)
     dcfg = DataConfig(min_faces=8, max_faces=48)
-    scores = {**{k: [] for k in variants}, "Liepa": [], "Butterfly": [], "no edit": []}
+    scores = {**{k: [] for k in variants}, "Liepa": [], "Butterfly": [], "no edit": [], "target fitted": []}
     diag = {k: {"ended": 0, "repeat": 0, "faces": 0, "new": 0} for k in variants}
     interior = 0           # target vertices off the boundary, summed over regions
     secs = {k: 0.0 for k in scores}
@@ -99,6 +118,11 @@ def main(argv=None):
             scores["no edit"].append(score_sample(gt_u, mesh_u, target, context, np.zeros((0, 3)),
                                                   mesh_u.faces[target], seed=seed, gt_tree=tree))
             secs["no edit"] += time.perf_counter() - t
+            t = time.perf_counter()
+            nv, faces = fitted_target(mesh_u, target, gt_u)
+            secs["target fitted"] += time.perf_counter() - t
+            scores["target fitted"].append(score_sample(gt_u, mesh_u, target, context, nv, faces, seed=seed,
+                                                        gt_tree=tree))
             t = time.perf_counter()
             lp = fill_region(mesh_u, target)
             secs["Liepa"] += time.perf_counter() - t

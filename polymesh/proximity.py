@@ -83,3 +83,70 @@ def distance_to_triangles(points: np.ndarray, vertices: np.ndarray, tris: np.nda
     """Distance from each point to the nearest of the triangles (exact); see
     `closest_on_triangles` for `max_dist`."""
     return closest_on_triangles(points, vertices, tris, max_dist, chunk)[0]
+
+
+class TriangleLocator:
+    """Exact closest points on a triangle set, through a KD-tree of samples: the triangles are
+    sampled (corners, centroid, and fans of points at most `spacing` apart), so the closest
+    triangle of a point at distance D owns a sample within D + spacing, and the nearest sample
+    is at least D away: the triangles of the samples within (nearest sample + spacing) hold the
+    answer."""
+
+    def __init__(self, vertices: np.ndarray, tris: np.ndarray, spacing: float):
+        from scipy.spatial import cKDTree
+
+        from .sampling import sample_segments
+
+        self.tv = vertices[tris]                                        # (T, 3, 3)
+        a, b, c = self.tv[:, 0], self.tv[:, 1], self.tv[:, 2]
+        self.normals = np.cross(b - a, c - a)
+        # spokes from each triangle's first corner to points of its opposite edge
+        on_edge, edge_of = sample_segments(b, c, spacing)
+        fan, fan_of = sample_segments(a[edge_of], on_edge, spacing)
+        self.owner = np.concatenate([edge_of[fan_of], np.arange(len(tris))])
+        self.tree = cKDTree(np.concatenate([fan, self.tv.mean(1)]))
+        # no two neighbouring samples of a triangle are farther apart than its longest edge
+        longest = np.linalg.norm(self.tv - np.roll(self.tv, 1, axis=1), axis=2).max() if len(tris) else 0.0
+        self.spacing = min(spacing, float(longest))
+
+    def candidates(self, points: np.ndarray, k: int = 16) -> np.ndarray:
+        """(n, k') triangle ids per point, -1 padded, that hold each point's closest triangle."""
+        n, m = len(points), len(self.owner)
+        k = min(k, m)
+        d, j = self.tree.query(points, k=k)
+        d, j = d.reshape(n, k), j.reshape(n, k)
+        short = d[:, -1] <= d[:, 0] + self.spacing        # the ball may hold more samples than k
+        while short.any() and k < m:
+            k = min(4 * k, m)
+            d2, j2 = self.tree.query(points[short], k=k)
+            d = np.pad(d, ((0, 0), (0, k - d.shape[1])), constant_values=np.inf)
+            j = np.pad(j, ((0, 0), (0, k - j.shape[1])), constant_values=m)
+            d[short], j[short] = d2.reshape(-1, k), j2.reshape(-1, k)
+            short = short & (d[:, -1] <= d[:, 0] + self.spacing)
+        keep = (d <= d[:, :1] + self.spacing) & (j < m)
+        owner = np.append(self.owner, -1)
+        tri = np.sort(np.where(keep, owner[np.minimum(j, m)], -1), axis=1)
+        tri[:, 1:][tri[:, 1:] == tri[:, :-1]] = -1          # each triangle once per point
+        tri = -np.sort(-tri, axis=1)
+        return tri[:, :max(1, int((tri >= 0).sum(1).max()))]
+
+    def closest(self, points: np.ndarray, normals: np.ndarray | None = None):
+        """(distance (n,), closest point (n, 3)).  With `normals` (n, 3), only triangles facing
+        the point's way (positive dot product) count, looked for among the candidates of the
+        closest triangle overall: a point with none of them there gets inf and NaN."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        n = len(points)
+        if n == 0 or len(self.owner) == 0:
+            return np.full(n, np.inf), np.full((n, 3), np.nan)
+        cand = self.candidates(points)
+        k = cand.shape[1]
+        flat = np.maximum(cand.reshape(-1), 0)
+        rep = np.repeat(points, k, axis=0)
+        cp = closest_points_on_triangles(rep, self.tv[flat, 0], self.tv[flat, 1], self.tv[flat, 2]).reshape(n, k, 3)
+        d = np.where(cand >= 0, np.linalg.norm(cp - points[:, None], axis=2), np.inf)
+        if normals is not None:
+            d = np.where(np.einsum("nkj,nj->nk", self.normals[np.maximum(cand, 0)], normals) > 0, d, np.inf)
+        j = d.argmin(1)
+        dist = d[np.arange(n), j]
+        near = np.where(np.isfinite(dist)[:, None], cp[np.arange(n), j], np.nan)
+        return dist, near

@@ -21,6 +21,7 @@ from polymesh.proximity import distance_to_triangles
 from polymesh.sampling import sample_surface
 from polymesh.triangulate import triangulate
 
+from .fit import fit_patch
 from .gate import Patch, overflow_ratio
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "meshfim-tiny.pt"
@@ -122,6 +123,9 @@ class MeshFIMRepairer:
                 continue
             if surface is not None:
                 nv = surface.onto(nv, ex.frame.step())
+            if sc.fit_iterations > 0:
+                nv, _, _ = fit_patch(mesh.vertices, nv, faces, reference.vertices, r_tris,
+                                     iterations=sc.fit_iterations, density=sc.fit_density)
             p = Patch(nv, faces, "meshfim", {"candidate": i, "ended": bool(r["ended"]), "faces": int(len(faces))})
             pm = PolyMesh(np.concatenate([mesh.vertices, nv]), faces)
             pts, _ = sample_surface(pm, 500, np.random.default_rng(seed))

@@ -1,0 +1,91 @@
+"""Fitting a patch's new vertices to the reference (repair/fit.py) and the triangle locator."""
+import numpy as np
+import trimesh
+
+from polymesh.proximity import TriangleLocator, closest_on_triangles
+from repair.fit import fit_patch
+
+
+def _sphere():
+    s = trimesh.creation.icosphere(4)
+    return np.asarray(s.vertices, float), np.asarray(s.faces, np.int64)
+
+
+def _cap(center_z):
+    """A fan of 8 triangles: a ring on the unit sphere at polar angle 0.5 (fixed) and one new
+    vertex in the middle at height `center_z`, wound outwards."""
+    ang = np.linspace(0, 2 * np.pi, 9)[:-1]
+    ring = np.stack([np.sin(0.5) * np.cos(ang), np.sin(0.5) * np.sin(ang), np.full(8, np.cos(0.5))], 1)
+    faces = np.array([[i, (i + 1) % 8, 8] for i in range(8)])
+    return ring, np.array([[0.03, -0.02, center_z]]), faces
+
+
+def _exact_mean(V, faces, rv, rt, n=4000):
+    rng = np.random.default_rng(0)
+    t = faces[rng.integers(len(faces), size=n)]
+    u = rng.dirichlet(np.ones(3), size=n)
+    p = (u[:, :, None] * V[t]).sum(1)
+    return closest_on_triangles(p, rv, rt)[0].mean()
+
+
+def test_triangle_locator_is_exact_near_the_surface():
+    rv, rt = _sphere()
+    rng = np.random.default_rng(1)
+    p = rng.normal(size=(3000, 3))
+    p = p / np.linalg.norm(p, axis=1, keepdims=True) * rng.uniform(0.97, 1.03, (3000, 1))
+    d, q = TriangleLocator(rv, rt, spacing=0.02).closest(p)
+    d0, q0 = closest_on_triangles(p, rv, rt)
+    np.testing.assert_allclose(d, d0, atol=1e-12)
+    np.testing.assert_allclose(q, q0, atol=1e-12)
+
+
+def test_fit_brings_a_chord_patch_onto_a_curved_reference():
+    rv, rt = _sphere()
+    ring, new, faces = _cap(np.cos(0.5))          # the new vertex on the ring's chord plane
+    nv, before, after = fit_patch(ring, new, faces, rv, rt)
+    assert after < before / 3
+    V0, V1 = np.concatenate([ring, new]), np.concatenate([ring, nv])
+    assert _exact_mean(V1, faces, rv, rt) < _exact_mean(V0, faces, rv, rt) / 3
+    n = lambda V: np.cross(V[faces[:, 1]] - V[faces[:, 0]], V[faces[:, 2]] - V[faces[:, 0]])
+    assert (np.einsum("ij,ij->i", n(V1), n(V0)) > 0).all()     # nothing turned over
+
+
+def test_fit_leaves_a_patch_on_a_flat_reference_where_it_is():
+    rv = np.array([[-2, -2, 0], [2, -2, 0], [2, 2, 0], [-2, 2, 0]], float)
+    rt = np.array([[0, 1, 2], [0, 2, 3]])
+    ring = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], float)
+    new = np.array([[0.2, 0.1, 0.0]])
+    faces = np.array([[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
+    nv, before, after = fit_patch(ring, new, faces, rv, rt)
+    assert before < 1e-12 and after < 1e-12
+    np.testing.assert_allclose(nv, new, atol=1e-9)
+
+
+def test_fit_is_pulled_only_by_reference_faces_wound_its_way():
+    """A two-sided plate: the top layer faces +z, the bottom layer (0.01 below) faces -z.  The
+    patch faces +z with its new vertex nearer the bottom layer; it must go up to the top."""
+    sq = np.array([[-2, -2], [2, -2], [2, 2], [-2, 2]], float)
+    top = np.c_[sq, np.zeros(4)]
+    bottom = np.c_[sq, np.full(4, -0.01)]
+    rv = np.concatenate([top, bottom])
+    rt = np.array([[0, 1, 2], [0, 2, 3], [4, 6, 5], [4, 7, 6]])
+    ring = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], float)
+    faces = np.array([[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
+    nv, before, after = fit_patch(ring, np.array([[0.0, 0.0, -0.008]]), faces, rv, rt)
+    assert after < before
+    assert nv[0, 2] > -0.001
+
+
+def test_a_fit_never_makes_a_patch_farther_or_turns_a_triangle_over():
+    rv, rt = _sphere()
+    rng = np.random.default_rng(3)
+    for trial in range(10):
+        ring, new, faces = _cap(np.cos(0.5))
+        new = new + rng.normal(0, 0.05, new.shape)
+        nv, before, after = fit_patch(ring, new, faces, rv, rt, iterations=int(rng.integers(1, 6)))
+        assert after <= before
+        if after == before:
+            np.testing.assert_array_equal(nv, new)
+        V0, V1 = np.concatenate([ring, new]), np.concatenate([ring, nv])
+        n = lambda V: np.cross(V[faces[:, 1]] - V[faces[:, 0]], V[faces[:, 2]] - V[faces[:, 0]])
+        assert (np.einsum("ij,ij->i", n(V1), n(V0)) > 0).all()

@@ -37,7 +37,7 @@ from polymesh.sampling import sample_surface
 from polymesh.transform import Similarity
 from repair.fim.data import context_of, sample_target
 from repair.butterfly import butterfly_patch
-from repair.fit import fit_patch
+from repair.fit import fit_patch, patch_locator
 from repair.liepa import fill_region
 from polymesh.triangulate import triangulate
 from repair.metrics import N_GT, aggregate, score_sample
@@ -58,7 +58,8 @@ def fitted_target(mesh: PolyMesh, target: np.ndarray, reference: PolyMesh):
     remap[inner] = mesh.n_vertices + np.arange(len(inner))
     faces = np.where(f >= 0, remap[np.maximum(f, 0)], -1)
     tris, _ = triangulate(reference)
-    nv, _, _ = fit_patch(mesh.vertices, mesh.vertices[inner], faces, reference.vertices, tris)
+    nv, _, _ = fit_patch(mesh.vertices, mesh.vertices[inner], faces,
+                         patch_locator(mesh.vertices, mesh.faces[target], reference.vertices, tris))
     return nv, faces
 
 

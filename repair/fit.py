@@ -34,31 +34,46 @@ def _normals(V: np.ndarray, tris: np.ndarray) -> np.ndarray:
     return np.cross(b - a, c - a)
 
 
-def fit_patch(vertices: np.ndarray, new_vertices: np.ndarray, faces: np.ndarray, ref_vertices: np.ndarray,
-              ref_tris: np.ndarray, iterations: int = 4, density: int = 4, tether: float = 1e-3,
+def reference_locator(ref_vertices: np.ndarray, ref_tris: np.ndarray, lo, hi, spacing: float) -> TriangleLocator:
+    """The reference triangles that reach into the box [lo, hi], ready for closest-point
+    queries (build it once per region; every candidate's fit uses it)."""
+    rv = ref_vertices[ref_tris]
+    near = (rv.min(1) <= np.asarray(hi)).all(1) & (rv.max(1) >= np.asarray(lo)).all(1)
+    return TriangleLocator(ref_vertices, ref_tris[near], spacing)
+
+
+def patch_locator(vertices: np.ndarray, faces: np.ndarray, ref_vertices: np.ndarray,
+                  ref_tris: np.ndarray) -> TriangleLocator:
+    """`reference_locator` for one patch: its box grown by its diagonal, samples a quarter
+    of its median edge apart."""
+    f = np.asarray(faces)
+    p = vertices[np.unique(f[f >= 0])]
+    grow = float(np.linalg.norm(p.max(0) - p.min(0)))
+    tris, _ = triangulate(PolyMesh(vertices, f))
+    edge = np.linalg.norm(vertices[tris] - vertices[np.roll(tris, 1, axis=1)], axis=2)
+    return reference_locator(ref_vertices, ref_tris, p.min(0) - grow, p.max(0) + grow,
+                             max(float(np.median(edge)) / 4, 1e-6))
+
+
+def fit_patch(vertices: np.ndarray, new_vertices: np.ndarray, faces: np.ndarray, locator: TriangleLocator,
+              iterations: int = 4, density: int = 4, tether: float = 1e-3,
               reach: float | None = None) -> tuple[np.ndarray, float, float]:
     """New vertex positions fitted to the reference, and the patch's mean distance to the
     reference before and after (lattice points, weighted by area).
 
     `vertices` are the mesh's (fixed), `new_vertices` the patch's own (faces index
-    `vertices` then `new_vertices`).  `reach`: how far a lattice point looks for the reference
-    (default: the patch's bounding-box diagonal); points that find none do not pull."""
+    `vertices` then `new_vertices`); `locator`: the reference near the patch
+    (`reference_locator`, `patch_locator`).  `reach`: how far a lattice point looks for the
+    reference (default: the patch's bounding-box diagonal); points that find none do not pull."""
     new_vertices = np.asarray(new_vertices, dtype=np.float64).reshape(-1, 3)
     n0, nn = len(vertices), len(new_vertices)
     allv = np.concatenate([vertices, new_vertices])
     tris, _ = triangulate(PolyMesh(allv, np.asarray(faces)))
-    if nn == 0 or len(tris) == 0 or len(ref_tris) == 0:
+    if nn == 0 or len(tris) == 0 or len(locator.owner) == 0:
         return new_vertices, np.nan, np.nan
-    used = np.unique(tris)
-    pv = allv[used]
+    pv = allv[np.unique(tris)]
     if reach is None:
         reach = float(np.linalg.norm(pv.max(0) - pv.min(0))) + 1e-9
-    lo, hi = pv.min(0) - reach, pv.max(0) + reach
-    rv = ref_vertices[ref_tris]
-    near = (rv.min(1) <= hi).all(1) & (rv.max(1) >= lo).all(1)
-    rt = ref_tris[near]
-    if len(rt) == 0:
-        return new_vertices, np.nan, np.nan
 
     L = lattice(density)                                            # (P, 3)
     T, P = len(tris), len(L)
@@ -74,8 +89,6 @@ def fit_patch(vertices: np.ndarray, new_vertices: np.ndarray, faces: np.ndarray,
         area = 0.5 * np.linalg.norm(_normals(V, tris), axis=1)
         return np.repeat(area / P, P)
 
-    edge = np.linalg.norm(allv[tris] - allv[np.roll(tris, 1, axis=1)], axis=2)
-    locator = TriangleLocator(ref_vertices, rt, spacing=max(float(np.median(edge)) / 4, reach / 64))
     pn = np.repeat(n_ref, P, 0)
 
     def distance(V):

@@ -21,7 +21,7 @@ from polymesh.proximity import distance_to_triangles
 from polymesh.sampling import sample_surface
 from polymesh.triangulate import triangulate
 
-from .fit import fit_patch
+from .fit import fit_patch, reference_locator
 from .gate import Patch, overflow_ratio
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "meshfim-tiny.pt"
@@ -84,6 +84,19 @@ class MeshFIMRepairer:
         extra = None if self.cfgs["model"].pointer else ex.frame.quantize(p)
         return SurfaceCells.of(reference, ex.frame, lo - grow, hi + grow, extra, r_tris)
 
+    @staticmethod
+    def _locator(mesh: PolyMesh, target, ctx, reference: PolyMesh, r_tris):
+        """The reference near the region (its box grown by its size) for every candidate's
+        fit, samples a quarter of the region's median edge apart."""
+        f = mesh.faces[np.concatenate([target, ctx])]
+        p = mesh.vertices[np.unique(f[f >= 0])]
+        lo, hi = p.min(0), p.max(0)
+        tris, _ = triangulate(PolyMesh(mesh.vertices, mesh.faces[target]))
+        edge = np.linalg.norm(mesh.vertices[tris] - mesh.vertices[np.roll(tris, 1, axis=1)], axis=2)
+        grow = float((hi - lo).max())
+        return reference_locator(reference.vertices, r_tris, lo - grow, hi + grow,
+                                 max(float(np.median(edge)) / 4, 1e-6))
+
     def candidates(self, mesh: PolyMesh, target: np.ndarray, reference: PolyMesh, k: int = 8,
                    seed: int = 0, gate_cfg: GateConfig = GateConfig(), context: np.ndarray | None = None) -> list[Scored]:
         """Ranked candidate patches for `target` (all unit-sphere frame)."""
@@ -116,16 +129,24 @@ class MeshFIMRepairer:
         rest[target] = False
         rest[ctx] = False
         K = PolyMesh(mesh.vertices, mesh.faces[rest])
-        out = []
+        decoded = []
         for i, r in enumerate(runs):
             nv, faces = decode(r["blocks"], ex, mesh.vertices)
             if len(faces) == 0:
                 continue
             if surface is not None:
                 nv = surface.onto(nv, ex.frame.step())
-            if sc.fit_iterations > 0:
-                nv, _, _ = fit_patch(mesh.vertices, nv, faces, reference.vertices, r_tris,
-                                     iterations=sc.fit_iterations, density=sc.fit_density)
+            decoded.append((i, r, nv, faces, int(np.isin(bd, faces).sum())))
+        # the fit cannot change how many boundary vertices a candidate uses, the first key of
+        # the ranking: only the candidates that use the most are fitted
+        most = max((d[-1] for d in decoded), default=0)
+        locator = (self._locator(mesh, target, ctx, reference, r_tris)
+                   if sc.fit_iterations > 0 and decoded else None)
+        out = []
+        for i, r, nv, faces, matched in decoded:
+            if locator is not None and matched == most:
+                nv, _, _ = fit_patch(mesh.vertices, nv, faces, locator, iterations=sc.fit_iterations,
+                                     density=sc.fit_density)
             p = Patch(nv, faces, "meshfim", {"candidate": i, "ended": bool(r["ended"]), "faces": int(len(faces))})
             pm = PolyMesh(np.concatenate([mesh.vertices, nv]), faces)
             pts, _ = sample_surface(pm, 500, np.random.default_rng(seed))
@@ -133,7 +154,7 @@ class MeshFIMRepairer:
                 continue
             ovf = overflow_ratio(pts, K, gate_cfg.eps_ovf)
             ch = float(distance_to_triangles(pts, reference.vertices, r_tris).mean())
-            out.append(Scored(p, int(np.isin(bd, faces).sum()), len(bd), ovf, ch, ovf > gate_cfg.theta_ovf))
+            out.append(Scored(p, matched, len(bd), ovf, ch, ovf > gate_cfg.theta_ovf))
         out.sort(key=Scored.key)
         return out
 

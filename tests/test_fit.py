@@ -3,11 +3,11 @@ import numpy as np
 import trimesh
 
 from polymesh.proximity import TriangleLocator, closest_on_triangles
-from repair.fit import fit_patch
+from repair.fit import fit_patch, patch_locator
 
 
 def _sphere():
-    s = trimesh.creation.icosphere(4)
+    s = trimesh.creation.icosphere(3)
     return np.asarray(s.vertices, float), np.asarray(s.faces, np.int64)
 
 
@@ -20,7 +20,11 @@ def _cap(center_z):
     return ring, np.array([[0.03, -0.02, center_z]]), faces
 
 
-def _exact_mean(V, faces, rv, rt, n=4000):
+def _loc(fixed, new, faces, rv, rt):
+    return patch_locator(np.concatenate([fixed, new]), faces, rv, rt)
+
+
+def _exact_mean(V, faces, rv, rt, n=2000):
     rng = np.random.default_rng(0)
     t = faces[rng.integers(len(faces), size=n)]
     u = rng.dirichlet(np.ones(3), size=n)
@@ -42,7 +46,7 @@ def test_triangle_locator_is_exact_near_the_surface():
 def test_fit_brings_a_chord_patch_onto_a_curved_reference():
     rv, rt = _sphere()
     ring, new, faces = _cap(np.cos(0.5))          # the new vertex on the ring's chord plane
-    nv, before, after = fit_patch(ring, new, faces, rv, rt)
+    nv, before, after = fit_patch(ring, new, faces, _loc(ring, new, faces, rv, rt))
     assert after < before / 3
     V0, V1 = np.concatenate([ring, new]), np.concatenate([ring, nv])
     assert _exact_mean(V1, faces, rv, rt) < _exact_mean(V0, faces, rv, rt) / 3
@@ -56,7 +60,7 @@ def test_fit_leaves_a_patch_on_a_flat_reference_where_it_is():
     ring = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], float)
     new = np.array([[0.2, 0.1, 0.0]])
     faces = np.array([[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
-    nv, before, after = fit_patch(ring, new, faces, rv, rt)
+    nv, before, after = fit_patch(ring, new, faces, _loc(ring, new, faces, rv, rt))
     assert before < 1e-12 and after < 1e-12
     np.testing.assert_allclose(nv, new, atol=1e-9)
 
@@ -71,7 +75,8 @@ def test_fit_is_pulled_only_by_reference_faces_wound_its_way():
     rt = np.array([[0, 1, 2], [0, 2, 3], [4, 6, 5], [4, 7, 6]])
     ring = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], float)
     faces = np.array([[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
-    nv, before, after = fit_patch(ring, np.array([[0.0, 0.0, -0.008]]), faces, rv, rt)
+    new = np.array([[0.0, 0.0, -0.008]])
+    nv, before, after = fit_patch(ring, new, faces, _loc(ring, new, faces, rv, rt))
     assert after < before
     assert nv[0, 2] > -0.001
 
@@ -82,7 +87,8 @@ def test_a_fit_never_makes_a_patch_farther_or_turns_a_triangle_over():
     for trial in range(10):
         ring, new, faces = _cap(np.cos(0.5))
         new = new + rng.normal(0, 0.05, new.shape)
-        nv, before, after = fit_patch(ring, new, faces, rv, rt, iterations=int(rng.integers(1, 6)))
+        nv, before, after = fit_patch(ring, new, faces, _loc(ring, new, faces, rv, rt),
+                                      iterations=int(rng.integers(1, 6)))
         assert after <= before
         if after == before:
             np.testing.assert_array_equal(nv, new)

@@ -13,7 +13,7 @@ computed against the clean mesh:
   (repair/fit.py, the step MeshFIM's candidates also get): what that fit alone does.
 
     .venv/bin/python -m bench.infill_bench [--meshes 20] [--regions 4] [--samples 8] [--weights CKPT]
-                                           [--ablate]
+                                           [--ablate] [--sampling NAME=VALUE ...]
 
 --ablate adds MeshFIM rows that each change one decoding choice of the default (K = 1; no
 done signal, i.e. neither cover_boundary nor stop_when_closed; block order off, so decoding
@@ -23,6 +23,7 @@ whose patch ended by [eos], patches that repeat a face, faces and new vertices p
 from __future__ import annotations
 
 import argparse
+import json
 import time
 from pathlib import Path
 
@@ -73,11 +74,15 @@ def main(argv=None):
     ap.add_argument("--sigma", type=float, default=0.004)
     ap.add_argument("--no-meshfim", action="store_true")
     ap.add_argument("--ablate", action="store_true", help="MeshFIM rows changing one decoding choice each")
+    ap.add_argument("--sampling", action="append", default=[], metavar="NAME=VALUE",
+                    help="a SamplingConfig field for the MeshFIM rows (repeatable)")
     args = ap.parse_args(argv)
     variants = {}          # row name -> (repairer, K)
     if not args.no_meshfim:
         from repair.infill import MeshFIMRepairer
         base = MeshFIMRepairer(args.weights)
+        if args.sampling:
+            base = base.with_sampling(**{k: json.loads(v) for k, v in (kv.split("=", 1) for kv in args.sampling)})
         variants["MeshFIM"] = (base, args.samples)
         if args.ablate:
             variants["MeshFIM, K = 1"] = (base, 1)

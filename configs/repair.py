@@ -48,6 +48,8 @@ class SamplingConfig(Overridable):
     top_p: float = 0.95
     cover_boundary: bool = True   # "done" signal: [eos] only once every exposed boundary vertex is used
     stop_when_closed: bool = True # ... and [eos] forced once the patch closes the hole exactly
+    close_before_eos: bool = False  # ... and [eos] only then (else decoding runs to the face budget)
+    new_vertex_bias: float = 0.0  # added to the logits of a new vertex's first token over the pointer's
     strict_order: bool = True     # each face strictly after the previous one: decoding cannot loop
     on_reference: bool = True     # new vertices only in cells the reference surface crosses, then onto it
     reference_margin: float = 0.25  # ... within the region's box grown by this share of its size

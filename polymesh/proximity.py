@@ -97,6 +97,7 @@ class TriangleLocator:
 
         from .sampling import sample_segments
 
+        self.vertices, self.tris = vertices, tris
         self.tv = vertices[tris]                                        # (T, 3, 3)
         a, b, c = self.tv[:, 0], self.tv[:, 1], self.tv[:, 2]
         self.normals = np.cross(b - a, c - a)
@@ -150,3 +151,18 @@ class TriangleLocator:
         dist = d[np.arange(n), j]
         near = np.where(np.isfinite(dist)[:, None], cp[np.arange(n), j], np.nan)
         return dist, near
+
+
+def distance_near(points: np.ndarray, locator: TriangleLocator, vertices: np.ndarray, tris: np.ndarray,
+                  lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """Exact distance from each point to the triangles `tris`, of which `locator` holds the
+    ones reaching into the box [lo, hi]: a point whose distance to the locator's triangles is
+    within its distance to the box's outside has its answer there (a nearer triangle would
+    reach into the box and be among them); the others are measured against every triangle."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    d, _ = locator.closest(points)
+    inside = np.minimum(points - lo, hi - points).min(1)
+    far = ~(d <= inside)
+    if far.any():
+        d[far] = distance_to_triangles(points[far], vertices, tris)
+    return d

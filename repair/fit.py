@@ -36,10 +36,14 @@ def _normals(V: np.ndarray, tris: np.ndarray) -> np.ndarray:
 
 def reference_locator(ref_vertices: np.ndarray, ref_tris: np.ndarray, lo, hi, spacing: float) -> TriangleLocator:
     """The reference triangles that reach into the box [lo, hi], ready for closest-point
-    queries (build it once per region; every candidate's fit uses it)."""
+    queries (build it once per region; every candidate's fit uses it); the box is kept as
+    `.box` for `polymesh.proximity.distance_near`."""
     rv = ref_vertices[ref_tris]
-    near = (rv.min(1) <= np.asarray(hi)).all(1) & (rv.max(1) >= np.asarray(lo)).all(1)
-    return TriangleLocator(ref_vertices, ref_tris[near], spacing)
+    lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    near = (rv.min(1) <= hi).all(1) & (rv.max(1) >= lo).all(1)
+    loc = TriangleLocator(ref_vertices, ref_tris[near], spacing)
+    loc.box = (lo, hi)
+    return loc
 
 
 def patch_locator(vertices: np.ndarray, faces: np.ndarray, ref_vertices: np.ndarray,

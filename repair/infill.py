@@ -17,7 +17,7 @@ import numpy as np
 from configs import GateConfig, SamplingConfig
 from polymesh import PolyMesh
 from polymesh.graph import region_boundary_vertices
-from polymesh.proximity import distance_to_triangles
+from polymesh.proximity import distance_near
 from polymesh.sampling import sample_surface
 from polymesh.triangulate import triangulate
 
@@ -140,11 +140,10 @@ class MeshFIMRepairer:
         # the fit cannot change how many boundary vertices a candidate uses, the first key of
         # the ranking: only the candidates that use the most are fitted
         most = max((d[-1] for d in decoded), default=0)
-        locator = (self._locator(mesh, target, ctx, reference, r_tris)
-                   if sc.fit_iterations > 0 and decoded else None)
+        locator = self._locator(mesh, target, ctx, reference, r_tris) if decoded else None
         out = []
         for i, r, nv, faces, matched in decoded:
-            if locator is not None and matched == most:
+            if sc.fit_iterations > 0 and matched == most:
                 nv, _, _ = fit_patch(mesh.vertices, nv, faces, locator, iterations=sc.fit_iterations,
                                      density=sc.fit_density)
             p = Patch(nv, faces, "meshfim", {"candidate": i, "ended": bool(r["ended"]), "faces": int(len(faces))})
@@ -153,7 +152,7 @@ class MeshFIMRepairer:
             if len(pts) == 0:
                 continue
             ovf = overflow_ratio(pts, K, gate_cfg.eps_ovf)
-            ch = float(distance_to_triangles(pts, reference.vertices, r_tris).mean())
+            ch = float(distance_near(pts, locator, reference.vertices, r_tris, *locator.box).mean())
             out.append(Scored(p, matched, len(bd), ovf, ch, ovf > gate_cfg.theta_ovf))
         out.sort(key=Scored.key)
         return out

@@ -2,8 +2,8 @@
 import numpy as np
 import trimesh
 
-from polymesh.proximity import TriangleLocator, closest_on_triangles
-from repair.fit import fit_patch, patch_locator
+from polymesh.proximity import TriangleLocator, closest_on_triangles, distance_near, distance_to_triangles
+from repair.fit import fit_patch, patch_locator, reference_locator
 
 
 def _sphere():
@@ -41,6 +41,15 @@ def test_triangle_locator_is_exact_near_the_surface():
     d0, q0 = closest_on_triangles(p, rv, rt)
     np.testing.assert_allclose(d, d0, atol=1e-12)
     np.testing.assert_allclose(q, q0, atol=1e-12)
+
+
+def test_distance_near_a_box_is_exact_inside_and_outside_it():
+    rv, rt = _sphere()
+    rng = np.random.default_rng(2)
+    loc = reference_locator(rv, rt, np.array([0.2, -0.3, 0.5]), np.array([0.7, 0.3, 1.0]), spacing=0.05)
+    assert 0 < len(loc.tv) < len(rt)
+    p = rng.uniform(-1.2, 1.2, (3000, 3))
+    np.testing.assert_allclose(distance_near(p, loc, rv, rt, *loc.box), distance_to_triangles(p, rv, rt), atol=1e-12)
 
 
 def test_fit_brings_a_chord_patch_onto_a_curved_reference():

@@ -7,7 +7,8 @@ sequences:
   used by a generated face; a block may then not start past the lowest boundary vertex still
   unused (faces come in the order of their lowest vertex, so that one could never be used);
 - [eos] forced (`stop_when_closed`) once the faces so far close the hole exactly: every rim
-  edge used once, every other edge of the patch twice;
+  edge used once, every other edge of the patch twice; with `close_before_eos`, [eos] only
+  then (a patch that stops short of closing leaves open edges the gate refuses);
 - PAD only at the 4th vertex (a triangle), which then pads the block to its end;
 - each block strictly after the previous one in token order (the canonical face order; a
   repeated face is impossible, so decoding cannot loop), no face on the vertex set of an
@@ -82,9 +83,11 @@ def _lex_ge(a, b, strict=False) -> bool:
 
 class Sampler:
     def __init__(self, model: MeshFIM, cover_boundary: bool = False, strict_order: bool = True,
-                 stop_when_closed: bool = False):
+                 stop_when_closed: bool = False, close_before_eos: bool = False, new_vertex_bias: float = 0.0):
         self.cover_boundary, self.strict_order = cover_boundary, strict_order
-        self.stop_when_closed = stop_when_closed
+        self.new_vertex_bias = new_vertex_bias
+        self.stop_when_closed = stop_when_closed or close_before_eos
+        self.close_before_eos = close_before_eos
         self.m = model.eval()
         self.cfg = model.cfg
         self.L = model.cfg.levels
@@ -94,7 +97,8 @@ class Sampler:
     def from_config(cls, model: MeshFIM, sc) -> "Sampler":
         """A sampler with the grammar switches of a `configs.SamplingConfig`."""
         return cls(model, cover_boundary=sc.cover_boundary, strict_order=sc.strict_order,
-                   stop_when_closed=sc.stop_when_closed)
+                   stop_when_closed=sc.stop_when_closed, close_before_eos=sc.close_before_eos,
+                   new_vertex_bias=sc.new_vertex_bias)
 
     # --- caches -------------------------------------------------------------------------
     @staticmethod
@@ -174,7 +178,7 @@ class Sampler:
         if s == 9:   # a triangle: [PAD PAD PAD] as one choice, compared as a triple
             ok[PAD] = not (eq and prev[9] >= L) and frozenset(face_verts) not in c.facesets
         if s == 0 and len(c.blocks) >= 1:
-            ok[EOS] = not (self.cover_boundary and not bdry <= c.used)
+            ok[EOS] = not (self.cover_boundary and not bdry <= c.used) and (c.closed or not self.close_before_eos)
         if k == 0 and self.cfg.pointer:
             avail = list(range(n_ctx)) + [n_ctx + i for i, f in enumerate(c.new_face) if f < len(c.blocks)]
             for a in avail:
@@ -278,6 +282,8 @@ class Sampler:
                     if s % 3 != 0 or not cfg.pointer:
                         ok[self.L + 2:] = False
                     lg = logits[i].float().masked_fill(~torch.from_numpy(ok).to(dev), NEG)
+                    if self.new_vertex_bias and s % 3 == 0 and cfg.pointer:
+                        lg[:self.L] += self.new_vertex_bias     # a new vertex over naming one
                     if record:
                         logs[i].append(logits[i].float().clone())
                     if not ok.any():

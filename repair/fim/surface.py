@@ -34,25 +34,28 @@ def _lattice(m: int) -> np.ndarray:
     return np.stack([1 - a - b, a, b], 1)
 
 
-def surface_points(vertices: np.ndarray, tris: np.ndarray, spacing: float) -> np.ndarray:
-    """Points on the triangles, no two lattice neighbours farther apart than `spacing`."""
+def _surface_point_groups(vertices: np.ndarray, tris: np.ndarray, spacing: float, chunk: int = 2_000_000):
+    """Points on the triangles, no two lattice neighbours farther apart than `spacing`, in
+    groups of at most about `chunk` points (so a dense reference never needs them all at once)."""
     if len(tris) == 0:
-        return np.zeros((0, 3))
+        return
     corners = vertices[tris]                                        # (T, 3, 3)
     edge = np.linalg.norm(corners - corners[:, [1, 2, 0]], axis=2).max(1)
     m = np.clip(np.ceil(edge / spacing).astype(np.int64), 1, MAX_LATTICE)
-    out = []
     for mi in np.unique(m):
         w = _lattice(int(mi))
-        out.append(np.einsum("pk,tkd->tpd", w, corners[m == mi]).reshape(-1, 3))
-    return np.concatenate(out)
+        group = corners[m == mi]
+        step = max(1, chunk // len(w))
+        for s in range(0, len(group), step):
+            yield np.matmul(w[None], group[s:s + step]).reshape(-1, 3)
 
 
 class SurfaceCells:
     """Sorted lexicographic keys of token cells the reference surface crosses."""
 
     def __init__(self, keys: np.ndarray, levels: int, vertices: np.ndarray, tris: np.ndarray):
-        self.keys = np.unique(np.asarray(keys, dtype=np.int64))
+        k = np.sort(np.asarray(keys, dtype=np.int64).reshape(-1))   # (np.unique hashes: slower here)
+        self.keys = k[np.r_[True, k[1:] != k[:-1]]] if len(k) else k
         self.L = levels
         self._first = np.zeros(levels, bool)
         self._first[self.keys // (levels * levels)] = True
@@ -70,9 +73,11 @@ class SurfaceCells:
         V = reference.vertices
         c = V[tris] if len(tris) else np.zeros((0, 3, 3))
         near = tris[(c.max(1) >= lo).all(1) & (c.min(1) <= hi).all(1)]
-        pts = surface_points(V, near, frame.step() / SPACING)
-        pts = pts[((pts >= lo) & (pts <= hi)).all(1)]
-        keys = [_lex_key(frame.quantize(pts), frame.levels)]
+        seen = np.zeros(frame.levels ** 3, bool)           # one flag per cell (16 MiB at 8 bits)
+        for pts in _surface_point_groups(V, near, frame.step() / SPACING):
+            pts = pts[((pts >= lo) & (pts <= hi)).all(1)]
+            seen[_lex_key(frame.quantize(pts), frame.levels)] = True
+        keys = [np.flatnonzero(seen)]
         if extra_tokens is not None and len(extra_tokens):
             keys.append(_lex_key(np.asarray(extra_tokens).reshape(-1, 3), frame.levels))
         return cls(np.concatenate(keys), frame.levels, V, near)

@@ -243,14 +243,18 @@ def test_sampled_blocks_obey_the_grammar():
             assert all(v[0] == pad for v in blk.tolist()[len(real):])
 
 
-def test_done_signal_ends_only_after_every_boundary_vertex_is_used():
+def eos_hungry():
+    """An untrained model that wants [eos] right away, one example and its batch."""
     torch.manual_seed(4)
     m = MeshFIM(SMALL).eval()
     with torch.no_grad():
-        m.head.bias[-1] += 8.0       # an untrained model that wants [eos] right away
+        m.head.bias[-1] += 8.0
     items, _ = one_batch(seed=5)
-    ex = items[0][0]
-    bt = to_torch(collate(items, 128, with_labels=False), "cpu")
+    return m, items[0][0], to_torch(collate(items, 128, with_labels=False), "cpu")
+
+
+def test_done_signal_ends_only_after_every_boundary_vertex_is_used():
+    m, ex, bt = eos_hungry()
     bdry = {tuple(t) for t in ex.cand[ex.cand_bdry].tolist()}
     assert len(bdry) >= 3
     free = Sampler(m).generate(bt, k=4, temperature=1.0, max_faces=40, seed=1)
@@ -268,12 +272,7 @@ def test_done_signal_ends_only_after_every_boundary_vertex_is_used():
 
 def test_close_before_eos_never_ends_a_patch_that_leaves_the_rim_open():
     from repair.fim.sample import closes_hole, edge_counts
-    torch.manual_seed(4)
-    m = MeshFIM(SMALL).eval()
-    with torch.no_grad():
-        m.head.bias[-1] += 8.0       # an untrained model that wants [eos] right away
-    items, _ = one_batch(seed=5)
-    bt = to_torch(collate(items, 128, with_labels=False), "cpu")
+    m, _, bt = eos_hungry()
     pad, _ = special_tokens(128)
     rim = Sampler(m, stop_when_closed=True)._rim(bt)
     free = Sampler(m, cover_boundary=True, stop_when_closed=True).generate(

@@ -242,9 +242,11 @@ def test_shipped_model_puts_every_new_vertex_on_the_reference():
         c = r.candidates(mesh_u, target, ref_u, k=4, seed=0)
         return np.concatenate([x.patch.vertices for x in c] + [np.zeros((0, 3))])
 
-    held = new_vertices(rep)
+    # decoded and held (before the fit, which may move a vertex off the reference to bring
+    # the patch's faces nearer it: tests/test_fit.py)
+    held = new_vertices(rep.with_sampling(fit_iterations=0))
     assert len(held) and distance_to_triangles(held, ref_u.vertices, tris).max() < 1e-9
-    free = new_vertices(rep.with_sampling(on_reference=False))
+    free = new_vertices(rep.with_sampling(on_reference=False, fit_iterations=0))
     assert len(free) and distance_to_triangles(free, ref_u.vertices, tris).max() > 1e-3
 
 

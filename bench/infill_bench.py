@@ -36,11 +36,11 @@ from polymesh import PolyMesh, load
 from polymesh.graph import region_boundary_vertices
 from polymesh.sampling import sample_surface
 from polymesh.transform import Similarity
+from polymesh.triangulate import triangulate
 from repair.fim.data import context_of, sample_target
 from repair.butterfly import butterfly_patch
 from repair.fit import fit_patch, patch_locator
 from repair.liepa import fill_region
-from polymesh.triangulate import triangulate
 from repair.metrics import N_GT, aggregate, score_sample
 
 

@@ -92,12 +92,15 @@ class TriangleLocator:
     is at least D away: the triangles of the samples within (nearest sample + spacing) hold the
     answer."""
 
-    def __init__(self, vertices: np.ndarray, tris: np.ndarray, spacing: float):
+    def __init__(self, vertices: np.ndarray, tris: np.ndarray, spacing: float,
+                 box: tuple[np.ndarray, np.ndarray] | None = None):
+        """`box` (lo, hi): when `tris` are a larger set's triangles reaching into that box,
+        `distance_near` can tell which points they answer for."""
         from scipy.spatial import cKDTree
 
         from .sampling import sample_segments
 
-        self.vertices, self.tris = vertices, tris
+        self.box = box
         self.tv = vertices[tris]                                        # (T, 3, 3)
         a, b, c = self.tv[:, 0], self.tv[:, 1], self.tv[:, 2]
         self.normals = np.cross(b - a, c - a)
@@ -153,14 +156,14 @@ class TriangleLocator:
         return dist, near
 
 
-def distance_near(points: np.ndarray, locator: TriangleLocator, vertices: np.ndarray, tris: np.ndarray,
-                  lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+def distance_near(points: np.ndarray, locator: TriangleLocator, vertices: np.ndarray, tris: np.ndarray) -> np.ndarray:
     """Exact distance from each point to the triangles `tris`, of which `locator` holds the
-    ones reaching into the box [lo, hi]: a point whose distance to the locator's triangles is
+    ones reaching into its box [lo, hi]: a point whose distance to the locator's triangles is
     within its distance to the box's outside has its answer there (a nearer triangle would
     reach into the box and be among them); the others are measured against every triangle."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     d, _ = locator.closest(points)
+    lo, hi = locator.box
     inside = np.minimum(points - lo, hi - points).min(1)
     far = ~(d <= inside)
     if far.any():

@@ -30,6 +30,15 @@ def sample_surface(mesh: PolyMesh, n: int, rng: np.random.Generator | int | None
     return pts, face_of[pick]
 
 
+def barycentric_lattice(m: int) -> np.ndarray:
+    """Barycentric weights (P, 3) of the points i/m, j/m (i + j <= m) of a triangle:
+    (m + 1)(m + 2) / 2 of them, corners and edges included."""
+    i, j = np.meshgrid(np.arange(m + 1), np.arange(m + 1), indexing="ij")
+    keep = i + j <= m
+    a, b = i[keep] / m, j[keep] / m
+    return np.stack([1 - a - b, a, b], 1)
+
+
 def sample_segments(a: np.ndarray, b: np.ndarray, spacing: float) -> tuple[np.ndarray, np.ndarray]:
     """Points along each segment a[i]-b[i], both ends included, at most `spacing` apart, and
     the segment of each point."""

@@ -20,13 +20,8 @@ import numpy as np
 
 from polymesh import PolyMesh
 from polymesh.proximity import TriangleLocator
+from polymesh.sampling import barycentric_lattice
 from polymesh.triangulate import triangulate
-
-
-def lattice(m: int) -> np.ndarray:
-    """Barycentric points (i, j, k) / m with i + j + k = m: (m + 1)(m + 2) / 2 of them."""
-    ij = [(i, j) for i in range(m + 1) for j in range(m + 1 - i)]
-    return np.array([(i, j, m - i - j) for i, j in ij], dtype=np.float64) / m
 
 
 def _normals(V: np.ndarray, tris: np.ndarray) -> np.ndarray:
@@ -36,14 +31,18 @@ def _normals(V: np.ndarray, tris: np.ndarray) -> np.ndarray:
 
 def reference_locator(ref_vertices: np.ndarray, ref_tris: np.ndarray, lo, hi, spacing: float) -> TriangleLocator:
     """The reference triangles that reach into the box [lo, hi], ready for closest-point
-    queries (build it once per region; every candidate's fit uses it); the box is kept as
-    `.box` for `polymesh.proximity.distance_near`."""
+    queries (build it once per region; every candidate's fit uses it)."""
     rv = ref_vertices[ref_tris]
     lo, hi = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
     near = (rv.min(1) <= hi).all(1) & (rv.max(1) >= lo).all(1)
-    loc = TriangleLocator(ref_vertices, ref_tris[near], spacing)
-    loc.box = (lo, hi)
-    return loc
+    return TriangleLocator(ref_vertices, ref_tris[near], spacing, box=(lo, hi))
+
+
+def locator_spacing(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """A quarter of the faces' median (triangulated) edge: the locator's sample spacing."""
+    tris, _ = triangulate(PolyMesh(vertices, np.asarray(faces)))
+    edge = np.linalg.norm(vertices[tris] - vertices[np.roll(tris, 1, axis=1)], axis=2)
+    return max(float(np.median(edge)) / 4, 1e-6)
 
 
 def patch_locator(vertices: np.ndarray, faces: np.ndarray, ref_vertices: np.ndarray,
@@ -53,10 +52,8 @@ def patch_locator(vertices: np.ndarray, faces: np.ndarray, ref_vertices: np.ndar
     f = np.asarray(faces)
     p = vertices[np.unique(f[f >= 0])]
     grow = float(np.linalg.norm(p.max(0) - p.min(0)))
-    tris, _ = triangulate(PolyMesh(vertices, f))
-    edge = np.linalg.norm(vertices[tris] - vertices[np.roll(tris, 1, axis=1)], axis=2)
     return reference_locator(ref_vertices, ref_tris, p.min(0) - grow, p.max(0) + grow,
-                             max(float(np.median(edge)) / 4, 1e-6))
+                             locator_spacing(vertices, f))
 
 
 def fit_patch(vertices: np.ndarray, new_vertices: np.ndarray, faces: np.ndarray, locator: TriangleLocator,
@@ -79,7 +76,7 @@ def fit_patch(vertices: np.ndarray, new_vertices: np.ndarray, faces: np.ndarray,
     if reach is None:
         reach = float(np.linalg.norm(pv.max(0) - pv.min(0))) + 1e-9
 
-    L = lattice(density)                                            # (P, 3)
+    L = barycentric_lattice(density)                                # (P, 3)
     T, P = len(tris), len(L)
     corner = np.repeat(tris[:, None, :], P, 1).reshape(-1, 3)       # (T * P, 3) vertex ids
     bary = np.tile(L, (T, 1))                                       # (T * P, 3) weights
@@ -110,16 +107,16 @@ def fit_patch(vertices: np.ndarray, new_vertices: np.ndarray, faces: np.ndarray,
     fixed = (np.where(free, 0.0, bary)[:, :, None] * allv[corner]).sum(1)
 
     def mean_distance(V):
-        d, _ = distance(V)
+        """(area-weighted mean distance, closest points, weights) of the patch at V."""
+        d, q = distance(V)
         w = weights(V)
         ok = np.isfinite(d)
-        return float((w[ok] * d[ok]).sum() / max(w[ok].sum(), 1e-300)), d, w
+        return float((w[ok] * d[ok]).sum() / max(w[ok].sum(), 1e-300)), q, w
 
     V = allv.copy()
-    before, _, w = mean_distance(V)
+    before, q, w = mean_distance(V)
     best_v, best = V[n0:].copy(), before
     for _ in range(iterations):
-        _, q = distance(V)
         ok = np.isfinite(q).all(1)
         if not ok.any():
             break
@@ -137,7 +134,7 @@ def fit_patch(vertices: np.ndarray, new_vertices: np.ndarray, faces: np.ndarray,
         else:
             break
         V = trial
-        now, _, w = mean_distance(V)
+        now, q, w = mean_distance(V)
         if now < best:
             best_v, best = V[n0:].copy(), now
     return best_v, before, best

@@ -21,7 +21,7 @@ from polymesh.proximity import distance_near
 from polymesh.sampling import sample_surface
 from polymesh.triangulate import triangulate
 
-from .fit import fit_patch, reference_locator
+from .fit import fit_patch, locator_spacing, reference_locator
 from .gate import Patch, overflow_ratio
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "meshfim-tiny.pt"
@@ -91,11 +91,9 @@ class MeshFIMRepairer:
         f = mesh.faces[np.concatenate([target, ctx])]
         p = mesh.vertices[np.unique(f[f >= 0])]
         lo, hi = p.min(0), p.max(0)
-        tris, _ = triangulate(PolyMesh(mesh.vertices, mesh.faces[target]))
-        edge = np.linalg.norm(mesh.vertices[tris] - mesh.vertices[np.roll(tris, 1, axis=1)], axis=2)
         grow = float((hi - lo).max())
         return reference_locator(reference.vertices, r_tris, lo - grow, hi + grow,
-                                 max(float(np.median(edge)) / 4, 1e-6))
+                                 locator_spacing(mesh.vertices, mesh.faces[target]))
 
     def candidates(self, mesh: PolyMesh, target: np.ndarray, reference: PolyMesh, k: int = 8,
                    seed: int = 0, gate_cfg: GateConfig = GateConfig(), context: np.ndarray | None = None) -> list[Scored]:
@@ -152,7 +150,7 @@ class MeshFIMRepairer:
             if len(pts) == 0:
                 continue
             ovf = overflow_ratio(pts, K, gate_cfg.eps_ovf)
-            ch = float(distance_near(pts, locator, reference.vertices, r_tris, *locator.box).mean())
+            ch = float(distance_near(pts, locator, reference.vertices, r_tris).mean())
             out.append(Scored(p, matched, len(bd), ovf, ch, ovf > gate_cfg.theta_ovf))
         out.sort(key=Scored.key)
         return out

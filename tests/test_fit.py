@@ -49,7 +49,7 @@ def test_distance_near_a_box_is_exact_inside_and_outside_it():
     loc = reference_locator(rv, rt, np.array([0.2, -0.3, 0.5]), np.array([0.7, 0.3, 1.0]), spacing=0.05)
     assert 0 < len(loc.tv) < len(rt)
     p = rng.uniform(-1.2, 1.2, (3000, 3))
-    np.testing.assert_allclose(distance_near(p, loc, rv, rt, *loc.box), distance_to_triangles(p, rv, rt), atol=1e-12)
+    np.testing.assert_allclose(distance_near(p, loc, rv, rt), distance_to_triangles(p, rv, rt), atol=1e-12)
 
 
 def test_fit_brings_a_chord_patch_onto_a_curved_reference():

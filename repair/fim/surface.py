@@ -18,20 +18,13 @@ import numpy as np
 
 from polymesh import PolyMesh
 from polymesh.proximity import closest_on_triangles
+from polymesh.sampling import barycentric_lattice
 from polymesh.triangulate import triangulate
 
 from .tokenizer import Frame, _lex_key
 
 MAX_LATTICE = 256      # lattice divisions per triangle edge at most (a huge triangle is sampled coarser)
 SPACING = 3           # lattice points per cell edge: the cells a lattice point falls in (>= 99.5% of the area)
-
-
-def _lattice(m: int) -> np.ndarray:
-    """Barycentric weights (P, 3) of the points i/m, j/m (i + j <= m) of a triangle."""
-    i, j = np.meshgrid(np.arange(m + 1), np.arange(m + 1), indexing="ij")
-    keep = i + j <= m
-    a, b = i[keep] / m, j[keep] / m
-    return np.stack([1 - a - b, a, b], 1)
 
 
 def _surface_point_groups(vertices: np.ndarray, tris: np.ndarray, spacing: float, chunk: int = 2_000_000):
@@ -43,7 +36,7 @@ def _surface_point_groups(vertices: np.ndarray, tris: np.ndarray, spacing: float
     edge = np.linalg.norm(corners - corners[:, [1, 2, 0]], axis=2).max(1)
     m = np.clip(np.ceil(edge / spacing).astype(np.int64), 1, MAX_LATTICE)
     for mi in np.unique(m):
-        w = _lattice(int(mi))
+        w = barycentric_lattice(int(mi))
         group = corners[m == mi]
         step = max(1, chunk // len(w))
         for s in range(0, len(group), step):

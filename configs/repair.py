@@ -12,6 +12,11 @@ class GateConfig(Overridable):
     theta_ovf: float = 0.01       # reject when more than this share of the patch overflows (paper)
     tau_weld: float = 1e-6        # weld tolerance (paper)
     n_points: int = 2000          # points sampled on a patch for the overflow ratio (ours)
+    # ours: while a verdict is within `recheck_sigmas` standard errors of the threshold, it
+    # is measured on twice as many more points (pooled), up to this many in all, so that it
+    # does not hang on the sample (the paper's metric uses 20,000 points on a patch)
+    n_points_recheck: int = 20000
+    recheck_sigmas: float = 3.0
     # ours: overflow counted beyond the region's own no-edit overflow (the target faces as they
     # are), so geometry that already touches K (two-sided walls, unwelded seams) is not held
     # against a patch; False = the paper's absolute test

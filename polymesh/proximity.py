@@ -1,6 +1,8 @@
 """Exact point-to-surface distances (closest points on triangles), vectorized."""
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 
 
@@ -83,6 +85,41 @@ def distance_to_triangles(points: np.ndarray, vertices: np.ndarray, tris: np.nda
     """Distance from each point to the nearest of the triangles (exact); see
     `closest_on_triangles` for `max_dist`."""
     return closest_on_triangles(points, vertices, tris, max_dist, chunk)[0]
+
+
+def within_distance(points: np.ndarray, vertices: np.ndarray, tris: np.ndarray, eps: float,
+                    chunk: int = 2_000_000) -> np.ndarray:
+    """Whether each point lies within eps of one of the triangles (exact, as
+    `distance_to_triangles(...) <= eps`).  Only the pairs that can be that close are measured:
+    a point within eps of a triangle is within eps + R of its centroid, R the farthest
+    corner's distance from it (a KD-tree on the points finds them)."""
+    from scipy.spatial import cKDTree
+
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    out = np.zeros(len(points), bool)
+    if len(points) == 0 or len(tris) == 0:
+        return out
+    tv = vertices[tris]
+    lo, hi = points.min(0) - eps, points.max(0) + eps
+    tv = tv[(tv.min(1) <= hi).all(1) & (tv.max(1) >= lo).all(1)]
+    if len(tv) == 0:
+        return out
+    centre = tv.mean(1)
+    radius = np.linalg.norm(tv - centre[:, None], axis=2).max(1) + eps
+    tree = cKDTree(points)
+    step = max(1, chunk // max(1, len(points)))
+    for s in range(0, len(tv), step):
+        balls = tree.query_ball_point(centre[s:s + step], radius[s:s + step])
+        sizes = np.fromiter(map(len, balls), np.int64, len(balls))
+        if not sizes.any():
+            continue
+        pi = np.fromiter(itertools.chain.from_iterable(balls), np.int64, int(sizes.sum()))
+        ti = np.repeat(np.arange(s, s + len(balls)), sizes)
+        pi, ti = pi[~out[pi]], ti[~out[pi]]         # points already found need no more pairs
+        cp = closest_points_on_triangles(points[pi], tv[ti, 0], tv[ti, 1], tv[ti, 2])
+        hit = np.linalg.norm(cp - points[pi], axis=1) <= eps
+        out[pi[hit]] = True
+    return out
 
 
 class TriangleLocator:

@@ -24,7 +24,7 @@ from configs import GateConfig
 from polymesh import PolyMesh
 from polymesh.graph import boundary_edges, edge_island, nonmanifold_edges, region_boundary_vertices
 from polymesh.facing import inverted_faces
-from polymesh.proximity import closest_on_triangles, distance_to_triangles
+from polymesh.proximity import closest_on_triangles, distance_to_triangles, within_distance
 from polymesh.sampling import sample_surface
 from polymesh.rays import RayScene
 from polymesh.triangulate import triangle_normals, triangulate
@@ -63,6 +63,10 @@ class ReferenceNormals(RayScene):
 
     def distance(self, points: np.ndarray, max_dist: float) -> np.ndarray:
         return distance_to_triangles(points, self.mesh.vertices, self.tris, max_dist=max_dist)
+
+    def within(self, points: np.ndarray, eps: float) -> np.ndarray:
+        """Whether each point lies within eps of the reference (exact)."""
+        return within_distance(points, self.mesh.vertices, self.tris, eps)
 
 
 def _edge_set(edges: np.ndarray) -> set:
@@ -166,17 +170,13 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
     sv = f[(f >= 0) & (f < mesh.n_vertices)]
     seam[sv[rim[sv]]] = True
     rest &= ~seam[np.where(mesh.faces >= 0, mesh.faces, mesh.n_vertices)].any(1)
-    pts, pf = sample_surface(pm, cfg.n_points, np.random.default_rng(seed))
-    if len(pts) == 0:
-        return GateResult(False, "patch has no area"), patch
     K = PolyMesh(mesh.vertices, mesh.faces[rest])
     layered = ref if cfg.layered_overflow else None
-    overflow = overflow_ratio(pts, K, cfg.eps_ovf, layered, pm.face_normals()[pf])
-    baseline = 0.0
-    if cfg.relative_overflow:
-        tm = PolyMesh(mesh.vertices, mesh.faces[target])
-        base_pts, bf = sample_surface(tm, cfg.n_points, np.random.default_rng(seed))
-        baseline = overflow_ratio(base_pts, K, cfg.eps_ovf, layered, tm.face_normals()[bf])
+    tm = PolyMesh(mesh.vertices, mesh.faces[target]) if cfg.relative_overflow else None
+    measured = _overflows(pm, tm, K, cfg, layered, seed)
+    if measured is None:
+        return GateResult(False, "patch has no area"), patch
+    overflow, baseline, pts = measured
     res = GateResult(True, "", overflow=overflow, baseline_overflow=baseline)
     if overflow > baseline + cfg.theta_ovf:
         res.ok, res.reason = False, (f"overflow {100 * overflow:.1f}% > {100 * cfg.theta_ovf:.0f}%"
@@ -204,7 +204,7 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
             res.ok, res.reason = False, f"{n_new} new {what} edges"
             return res, patch
     if cfg.max_off_reference < 1 and ref is not None:
-        off = float((ref.distance(pts, cfg.reference_gap) > cfg.reference_gap).mean())
+        off = float((~ref.within(pts, cfg.reference_gap)).mean())
         res.off_reference = off
         if off > cfg.max_off_reference:
             res.ok, res.reason = False, f"{100 * off:.0f}% of the patch is off the reference"
@@ -217,6 +217,31 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
     return res, patch
 
 
+def _overflows(pm: PolyMesh, tm: PolyMesh | None, K: PolyMesh, cfg: GateConfig, layered, seed: int):
+    """(overflow of the patch pm, of the target tm as it is (0 without), the first sample of
+    the patch's points), or None when the patch has no area.  Measured on cfg.n_points points
+    each; while overflow - baseline is within cfg.recheck_sigmas standard errors of theta_ovf,
+    on twice as many more again (fresh samples, pooled), up to cfg.n_points_recheck in all."""
+    total, hit_p, hit_t, first, n = 0, 0.0, 0.0, None, cfg.n_points
+    while n > 0:
+        pts, pf = sample_surface(pm, n, np.random.default_rng(seed))
+        if len(pts) == 0:
+            return None
+        first = pts if first is None else first
+        hit_p += n * overflow_ratio(pts, K, cfg.eps_ovf, layered, pm.face_normals()[pf])
+        if tm is not None:
+            base_pts, bf = sample_surface(tm, n, np.random.default_rng(seed))
+            hit_t += n * overflow_ratio(base_pts, K, cfg.eps_ovf, layered, tm.face_normals()[bf])
+        total += n
+        overflow, baseline = hit_p / total, hit_t / total
+        # the standard error of overflow - baseline (each a share of `total` independent points)
+        se = np.sqrt((overflow * (1 - overflow) + baseline * (1 - baseline)) / total)
+        if abs(overflow - baseline - cfg.theta_ovf) > cfg.recheck_sigmas * max(se, 1 / total):
+            break
+        n, seed = min(2 * total, cfg.n_points_recheck - total), seed + 1
+    return overflow, baseline, first
+
+
 def overflow_ratio(points: np.ndarray, K: PolyMesh, eps: float, ref=None, normals=None) -> float:
     """Share of `points` within eps of the mesh K (exact point-triangle distances).  With a
     reference (ours, `GateConfig.layered_overflow`), a point where the reference itself has
@@ -226,7 +251,7 @@ def overflow_ratio(points: np.ndarray, K: PolyMesh, eps: float, ref=None, normal
     if len(points) == 0 or K.n_faces == 0:
         return 0.0
     tris, _ = triangulate(K)
-    near = distance_to_triangles(points, K.vertices, tris, max_dist=eps) <= eps
+    near = within_distance(points, K.vertices, tris, eps)
     if ref is not None and normals is not None and near.any():
         i = np.flatnonzero(near)
         near[i[reference_layers(ref, points[i], normals[i], 2 * eps) >= 2]] = False

@@ -352,7 +352,7 @@ def _fit(V: np.ndarray, tris: np.ndarray, loop: np.ndarray, reference, projectio
         # where an interior edge still runs off the curved reference (its midpoint farther
         # than tol), split it and move the midpoint onto the reference; up to 3 times
         def off(P, e):
-            return reference.distance(P[e].mean(1), 4 * tol) > tol
+            return ~reference.within(P[e].mean(1), tol)
 
         for _ in range(3):
             extra, fill2 = refine(np.concatenate([V, new_v]), fill, 0.0, levels=1, split_if=off)
@@ -531,7 +531,7 @@ def _fill(mesh: PolyMesh, target: np.ndarray, keep: list, reference, projection:
 
     def off(Vx, new_v, f) -> bool:
         pts, _ = sample_surface(PolyMesh(np.concatenate([Vx, new_v]), f), 200, np.random.default_rng(0))
-        return bool(len(pts)) and (reference.distance(pts, gap) > gap).mean() > max_off
+        return bool(len(pts)) and (~reference.within(pts, gap)).mean() > max_off
 
     def turned(Vx, new_v, f) -> np.ndarray:
         """The faces of a fill turned away from the reference (the gate's facing test)."""

@@ -640,3 +640,27 @@ def test_a_loose_fragment_is_never_dropped_where_only_a_surface_facing_the_other
     (p,) = drop_candidates(mesh, target)
     res, _ = check(mesh, target, np.zeros(0, np.int64), p, ReferenceNormals(sheet))
     assert not res.ok and "loses surface" in res.reason
+
+
+@pytest.mark.parametrize("share, ok", [(0.013, False), (0.007, True)])
+def test_an_overflow_near_the_threshold_does_not_hang_on_the_gates_seed(ref, share, ok):
+    """The unchanged target plus a small copy of a face of K lying on it, sized so that
+    `share` of the patch's area overflows (the threshold is 1%).  Measured on the first 2,000
+    points alone, the verdict changes with the seed; measured again on 20,000 where it is
+    within 3 standard errors of the threshold, all 20 seeds give the true verdict."""
+    from polymesh.triangulate import triangle_areas, triangulate
+
+    t, c = region(ref)
+    k = np.setdiff1d(np.arange(ref.n_faces), np.concatenate([t, c]))[0]        # a face of K
+    area = lambda f: triangle_areas(ref.vertices, triangulate(PolyMesh(ref.vertices, f))[0]).sum()
+    a_t, a_k = area(ref.faces[t]), area(ref.faces[[k]])
+    s = np.sqrt(share * a_t / (1 - share) / a_k)
+    corners = ref.vertices[ref.faces[k]]
+    small = corners.mean(0) + s * (corners - corners.mean(0))            # on K's face, share of the area
+    faces = np.concatenate([ref.faces[t], ref.n_vertices + np.arange(4)[None]])
+    patch = Patch(small, faces)
+    cfg = GateConfig(relative_overflow=False, forbid_new_open=False, forbid_new_nonmanifold=False)
+    noisy = [check(ref, t, c, patch, None, cfg.override(n_points_recheck=0), seed=s)[0] for s in range(20)]
+    assert len({r.ok for r in noisy}) == 2                             # the sample decides
+    steady = [check(ref, t, c, patch, None, cfg, seed=s)[0] for s in range(20)]
+    assert all(r.ok == ok for r in steady), [r.overflow for r in steady]

@@ -192,3 +192,24 @@ def test_face_widths_are_the_narrowest_triangle_heights():
     m = PolyMesh(v, np.array([[0, 1, 2, 3], [0, 1, 4, -1]]))
     # the 2 x 1 quad's fan triangles have height 2 / sqrt(5) over their diagonal; the sliver 0.01
     assert np.allclose(face_widths(m), [2 / np.sqrt(5), 0.01])
+
+
+def test_within_distance_is_the_exact_distance_test():
+    """Against brute force, on points around a sphere and triangles of every size (a big one
+    across it too), for several eps, and in chunks of a few triangles."""
+    import trimesh
+
+    from polymesh.proximity import distance_to_triangles, within_distance
+
+    s = trimesh.creation.icosphere(2)
+    v = np.concatenate([np.asarray(s.vertices), [[-1.0, -1.0, 0.0], [1.0, -1.0, 0.0], [0.0, 1.5, 0.0]]])
+    t = np.concatenate([np.asarray(s.faces), [[len(v) - 3, len(v) - 2, len(v) - 1]]])
+    rng = np.random.default_rng(3)
+    p = rng.normal(size=(4000, 3))
+    p = p / np.linalg.norm(p, axis=1, keepdims=True) * rng.uniform(0.9, 1.1, (4000, 1))
+    d = distance_to_triangles(p, v, t)
+    for eps in (1 / 256, 0.02, 0.1):
+        exact = d <= eps
+        assert 0 < exact.sum() < len(p)
+        np.testing.assert_array_equal(within_distance(p, v, t, eps), exact)
+        np.testing.assert_array_equal(within_distance(p, v, t, eps, chunk=20000), exact)

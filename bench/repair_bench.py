@@ -8,6 +8,9 @@ and holes (1-30 faces); every fourth mesh also gives a jittered clean copy.  The
 no open edge the clean mesh does not have, no face wound against the clean mesh, the removed
 surface covered (95% of points sampled on it within 0.01 of the output, unit-sphere frame),
 and the input's kept faces unchanged and in order.  Clean copies must come back byte-identical.
+Each damaged copy's ground truth (its clean faces on its jittered vertices: the damage
+undone) is run through the detector too: where the detector flags it, no repair could meet the
+paper's criterion, and the rate is also printed without those meshes.
 
     .venv/bin/python -m bench.repair_bench [--meshes 40] [--workers 1] [--repairers flip,liepa]
 """
@@ -99,6 +102,16 @@ def independent_checks(clean: PolyMesh, damaged: PolyMesh, out: PolyMesh, truth:
     return res
 
 
+def ground_truth_flagged(clean: PolyMesh, damaged: PolyMesh, reference: PolyMesh) -> int:
+    """Broken points the detector finds on the damage undone: the clean mesh's faces on the
+    damaged copy's vertices (holes keep their vertices, flips their positions)."""
+    from configs import DetectConfig
+    from detection.detect import detect
+
+    det = detect(PolyMesh(damaged.vertices, clean.faces), reference, DetectConfig())
+    return int(sum(c.size for c in det.clusters))
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default="../shared/data")
@@ -122,6 +135,7 @@ def main(argv=None):
     fails = {"no_new_open": 0, "no_inverted": 0, "covered": 0, "outside_unchanged": 0}
     by_kind = {}
     failed_checks = []            # repaired by the paper's criterion, failing an independent check
+    gt_flagged = {}               # damaged copies whose damage undone the detector flags
     for n in damaged:
         r = recs[n]
         t = truth[n]
@@ -139,6 +153,9 @@ def main(argv=None):
                 failed_checks.append(f"{n}: " + ", ".join(k for k, v in chk.items() if not v))
         ok_paper += paper
         ok_all += good
+        ref = load(next((root / "set" / "refs").glob(Path(n).stem + ".*")))
+        if (b := ground_truth_flagged(load(t["clean"]), load(root / "set" / "in" / n), ref)) > RoundsConfig().tau_fp:
+            gt_flagged[n] = (b, paper, good)
         k = by_kind.setdefault(t["kind"], [0, 0, 0])
         k[0] += 1
         k[1] += paper
@@ -150,6 +167,14 @@ def main(argv=None):
           f"repairers {args.repairers}; {args.workers} worker(s)")
     print(f"repaired by the paper's criterion (no broken point): {ok_paper}/{nd} = {100 * ok_paper / max(nd, 1):.1f}%")
     print(f"... and passing every independent check: {ok_all}/{nd} = {100 * ok_all / max(nd, 1):.1f}%")
+    if gt_flagged:
+        fair = nd - len(gt_flagged)
+        p2 = ok_paper - sum(v[1] for v in gt_flagged.values())
+        a2 = ok_all - sum(v[2] for v in gt_flagged.values())
+        for n, (b, _, _) in gt_flagged.items():
+            print(f"  the damage undone is flagged too ({b} broken points): {n}")
+        print(f"without those: paper's criterion {p2}/{fair} = {100 * p2 / max(fair, 1):.1f}%, "
+              f"every check {a2}/{fair} = {100 * a2 / max(fair, 1):.1f}%")
     for line in failed_checks:
         print(f"  no detected defect, but failing a check: {line}")
     print("by kind: " + ", ".join(f"{k} {v[1]}/{v[0]} paper, {v[2]}/{v[0]} all checks" for k, v in by_kind.items()))

@@ -54,6 +54,8 @@ class SamplingConfig(Overridable):
     cover_boundary: bool = True   # "done" signal: [eos] only once every exposed boundary vertex is used
     stop_when_closed: bool = True # ... and [eos] forced once the patch closes the hole exactly
     close_before_eos: bool = False  # ... and [eos] only then (else decoding runs to the face budget)
+    face_retries: int = 2         # a finished face is drawn again up to this often (0: never) ...
+    face_on_share: float = 0.75   # ... while less than this share of it lies in or next to a reference cell
     new_vertex_bias: float = 0.0  # added to the logits of a new vertex's first token over the pointer's
     strict_order: bool = True     # each face strictly after the previous one: decoding cannot loop
     on_reference: bool = True     # new vertices only in cells the reference surface crosses, then onto it

@@ -243,10 +243,11 @@ def test_shipped_model_puts_every_new_vertex_on_the_reference():
         return np.concatenate([x.patch.vertices for x in c] + [np.zeros((0, 3))])
 
     # decoded and held (before the fit, which may move a vertex off the reference to bring
-    # the patch's faces nearer it: tests/test_fit.py)
-    held = new_vertices(rep.with_sampling(fit_iterations=0))
+    # the patch's faces nearer it: tests/test_fit.py); without face redraws, which hold every
+    # draw the same way but here keep to context vertices alone
+    held = new_vertices(rep.with_sampling(fit_iterations=0, face_retries=0))
     assert len(held) and distance_to_triangles(held, ref_u.vertices, tris).max() < 1e-9
-    free = new_vertices(rep.with_sampling(on_reference=False, fit_iterations=0))
+    free = new_vertices(rep.with_sampling(on_reference=False, fit_iterations=0, face_retries=0))
     assert len(free) and distance_to_triangles(free, ref_u.vertices, tris).max() > 1e-3
 
 

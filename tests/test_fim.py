@@ -202,8 +202,12 @@ def test_gate_starts_near_sigmoid_minus_4():
     assert float((z_hat - z_gt).abs().max()) < 0.03 * float(z_gt.abs().max())
 
 
-@pytest.mark.parametrize("ctx_tokens", [False, True])
-def test_kv_cache_decoding_equals_full_recomputation(ctx_tokens):
+@pytest.mark.parametrize("ctx_tokens, retries", [(False, 0), (True, 0), (True, 2)])
+def test_kv_cache_decoding_equals_full_recomputation(ctx_tokens, retries):
+    """With retries, every face is drawn 3 times (no face can reach a share of 1.01) and the
+    token cache is rewritten each time: the draws that stand still equal the full pass."""
+    from repair.fim.surface import SurfaceCells
+
     torch.manual_seed(2)
     m = MeshFIM(SMALL.override(ctx_tokens=ctx_tokens)).eval()
     with torch.no_grad():
@@ -211,7 +215,9 @@ def test_kv_cache_decoding_equals_full_recomputation(ctx_tokens):
     items, b = one_batch(seed=3, n=1)
     ex, clouds = items[0]
     bt = to_torch(collate(items, 128, with_labels=False), "cpu")
-    r = Sampler(m).generate(bt, k=1, temperature=0.0, max_faces=8, record=True)[0]
+    every_cell = SurfaceCells(np.arange(128 ** 3), 128, np.zeros((0, 3)), np.zeros((0, 3), np.int64))
+    r = Sampler(m, face_retries=retries, face_on_share=1.01).generate(
+        bt, k=1, temperature=0.0, max_faces=8, record=True, surface=every_cell if retries else None)[0]
     assert len(r["blocks"]) >= 2
     ex2 = Example(ex.ctx, ex.ctx_bdry, r["blocks"], ex.cand, ex.cand_bdry, ex.ctx_inc, ex.frame, ex.ctx_vid)
     with torch.no_grad():
@@ -472,9 +478,41 @@ def test_sampler_holds_every_new_vertex_to_the_surface_cells():
         return [v for v in out if v not in ctx]
 
     free = new_vertices(Sampler(m).generate(bt, k=4, temperature=1.0, max_faces=10, seed=1))
-    held = new_vertices(Sampler(m).generate(bt, k=4, temperature=1.0, max_faces=10, seed=1, surface=cells))
     assert free and any(_lex_key(np.array(v), 128) not in keys for v in free)  # untrained: anywhere
-    assert held and all(int(_lex_key(np.array(v), 128)) in keys for v in held)
+    for redraws in (0, 2):                      # every draw of a face is held the same way
+        held = new_vertices(Sampler(m, face_retries=redraws).generate(
+            bt, k=4, temperature=1.0, max_faces=10, seed=1, surface=cells))
+        assert held and all(int(_lex_key(np.array(v), 128)) in keys for v in held)
+
+
+def test_face_share_counts_the_lattice_on_or_next_to_the_surface_cells():
+    from repair.fim.surface import SurfaceCells
+    from repair.fim.tokenizer import _lex_key
+
+    plane = np.stack(np.meshgrid(np.arange(128), np.arange(128), indexing="ij"), -1).reshape(-1, 2)
+    cells = SurfaceCells(_lex_key(np.c_[np.full(len(plane), 60), plane], 128), 128,
+                         np.zeros((0, 3)), np.zeros((0, 3), np.int64))     # the slab y = 60
+    tri = lambda y0, y1: np.array([[[y0, 10, 10], [y0, 40, 10], [y1, 10, 40]]], float)
+    assert cells.face_share(tri(60, 60)) == 1.0
+    assert cells.face_share(tri(61, 61)) == 1.0                       # next to the cells
+    assert cells.face_share(tri(70, 70)) == 0.0
+    assert 0.2 < cells.face_share(tri(60, 90)) < 0.4                  # leaves them a quarter of the way
+
+
+def test_face_retries_change_nothing_when_no_face_is_off_the_surface():
+    from repair.fim.surface import SurfaceCells
+
+    torch.manual_seed(4)
+    m = MeshFIM(SMALL).eval()
+    items, _ = one_batch(seed=5)
+    bt = to_torch(collate(items, 128, with_labels=False), "cpu")
+    every_cell = SurfaceCells(np.arange(128 ** 3), 128, np.zeros((0, 3)), np.zeros((0, 3), np.int64))
+    runs = [Sampler(m, face_retries=n, face_on_share=share).generate(
+        bt, k=4, temperature=1.0, max_faces=10, seed=1, surface=every_cell) for n, share in ((0, 0.75), (3, 0.75))]
+    assert all(np.array_equal(a["blocks"], b["blocks"]) for a, b in zip(*runs))
+    redrawn = Sampler(m, face_retries=3, face_on_share=1.01).generate(
+        bt, k=4, temperature=1.0, max_faces=10, seed=1, surface=every_cell)
+    assert not all(np.array_equal(a["blocks"], b["blocks"]) for a, b in zip(runs[0], redrawn))
 
 
 def test_onto_surface_moves_only_points_within_one_cell_and_lands_them_on_it():

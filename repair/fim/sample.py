@@ -83,9 +83,13 @@ def _lex_ge(a, b, strict=False) -> bool:
 
 class Sampler:
     def __init__(self, model: MeshFIM, cover_boundary: bool = False, strict_order: bool = True,
-                 stop_when_closed: bool = False, close_before_eos: bool = False, new_vertex_bias: float = 0.0):
+                 stop_when_closed: bool = False, close_before_eos: bool = False, new_vertex_bias: float = 0.0,
+                 face_retries: int = 0, face_on_share: float = 0.75, retry_temperature: float = 0.8):
         self.cover_boundary, self.strict_order = cover_boundary, strict_order
         self.new_vertex_bias = new_vertex_bias
+        # a finished face with less than face_on_share of its area on the reference's cells
+        # is drawn again, up to face_retries times (at retry_temperature at least)
+        self.face_retries, self.face_on_share, self.retry_temperature = face_retries, face_on_share, retry_temperature
         self.stop_when_closed = stop_when_closed or close_before_eos
         self.close_before_eos = close_before_eos
         self.m = model.eval()
@@ -98,7 +102,8 @@ class Sampler:
         """A sampler with the grammar switches of a `configs.SamplingConfig`."""
         return cls(model, cover_boundary=sc.cover_boundary, strict_order=sc.strict_order,
                    stop_when_closed=sc.stop_when_closed, close_before_eos=sc.close_before_eos,
-                   new_vertex_bias=sc.new_vertex_bias)
+                   new_vertex_bias=sc.new_vertex_bias, face_retries=sc.face_retries,
+                   face_on_share=sc.face_on_share, retry_temperature=sc.temperature)
 
     # --- caches -------------------------------------------------------------------------
     @staticmethod
@@ -258,46 +263,75 @@ class Sampler:
         logs = [[] for _ in range(k)]
         for j in range(max_faces + 1):
             up = m.upsample(h_last)                          # (k, dt)
-            prev_e = None
-            for s in range(SLOTS):
-                item = up + m.slot.weight[s]
-                if s > 0:
-                    item = item + prev_e
-                tm = (torch.arange(tpos + 1, device=dev) <= tpos) & tvalid[:tpos + 1]
-                y = item[:, None]
-                for blk, c in zip(m.token_blocks, tc):
-                    y = blk(y, mask=tm[None, None, None], cache=c, pos=tpos)
-                y = m.ln_out(y)[:, 0]
-                logits = m.head(y)
-                if cfg.pointer:
-                    sc = (m.ptr_q(y)[:, None] * keys).sum(-1) / np.sqrt(cfg.d_tok)
-                    logits = torch.cat([logits, sc], -1)
-                tpos += 1
-                chosen = []
-                for i, c in enumerate(cands):
-                    if c.done:
-                        chosen.append((self.PAD, False))
-                        continue
-                    ok = self._allowed(c, cand_tok, n_ctx, n_slots, bdry, surface)
-                    if s % 3 != 0 or not cfg.pointer:
-                        ok[self.L + 2:] = False
-                    lg = logits[i].float().masked_fill(~torch.from_numpy(ok).to(dev), NEG)
-                    if self.new_vertex_bias and s % 3 == 0 and cfg.pointer:
-                        lg[:self.L] += self.new_vertex_bias     # a new vertex over naming one
-                    if record:
-                        logs[i].append(logits[i].float().clone())
-                    if not ok.any():
-                        c.done = True                       # dead end: drop the partial block
-                        c.cur, c.copied, c.forced = [], [], []
-                        chosen.append((self.PAD, False))
-                        continue
-                    t = self._pick(lg, temperature, top_p, gen)
-                    chosen.append(self._apply(c, t, cand_tok, n_ctx, s))
-                toks = torch.tensor([t for t, _ in chosen], device=dev)
-                cop = torch.tensor([cp for _, cp in chosen], device=dev, dtype=dtype)
-                prev_e = m.tok(toks) + (cop[:, None] * m.copied if cfg.pointer else 0)
-                if all(c.done for c in cands):
+            tpos0 = tpos
+            before = [(list(c.cur), list(c.copied), list(c.forced), c.done, c.ended, len(logs[i]))
+                      for i, c in enumerate(cands)]
+            kept = [None] * k          # rows whose face of an earlier draw stands: its (token, copy) per slot
+            retries = self.face_retries if surface is not None else 0
+            for attempt in range(retries + 1):
+                tpos, prev_e = tpos0, None
+                fed = [[] for _ in range(k)]
+                temp = temperature if attempt == 0 else max(temperature, self.retry_temperature)
+                for s in range(SLOTS):
+                    item = up + m.slot.weight[s]
+                    if s > 0:
+                        item = item + prev_e
+                    tm = (torch.arange(tpos + 1, device=dev) <= tpos) & tvalid[:tpos + 1]
+                    y = item[:, None]
+                    for blk, c in zip(m.token_blocks, tc):
+                        y = blk(y, mask=tm[None, None, None], cache=c, pos=tpos)
+                    y = m.ln_out(y)[:, 0]
+                    logits = m.head(y)
+                    if cfg.pointer:
+                        sc = (m.ptr_q(y)[:, None] * keys).sum(-1) / np.sqrt(cfg.d_tok)
+                        logits = torch.cat([logits, sc], -1)
+                    tpos += 1
+                    chosen = []
+                    for i, c in enumerate(cands):
+                        if kept[i] is not None:
+                            chosen.append(kept[i][s])       # fed again as drawn (same cache)
+                            continue
+                        if c.done:
+                            chosen.append((self.PAD, False))
+                            continue
+                        ok = self._allowed(c, cand_tok, n_ctx, n_slots, bdry, surface)
+                        if s % 3 != 0 or not cfg.pointer:
+                            ok[self.L + 2:] = False
+                        lg = logits[i].float().masked_fill(~torch.from_numpy(ok).to(dev), NEG)
+                        if self.new_vertex_bias and s % 3 == 0 and cfg.pointer:
+                            lg[:self.L] += self.new_vertex_bias     # a new vertex over naming one
+                        if record:
+                            logs[i].append(logits[i].float().clone())
+                        if not ok.any():
+                            c.done = True                       # dead end: drop the partial block
+                            c.cur, c.copied, c.forced = [], [], []
+                            chosen.append((self.PAD, False))
+                            continue
+                        t = self._pick(lg, temp, top_p, gen)
+                        chosen.append(self._apply(c, t, cand_tok, n_ctx, s))
+                    for i in range(k):
+                        fed[i].append(chosen[i])
+                    toks = torch.tensor([t for t, _ in chosen], device=dev)
+                    cop = torch.tensor([cp for _, cp in chosen], device=dev, dtype=dtype)
+                    prev_e = m.tok(toks) + (cop[:, None] * m.copied if cfg.pointer else 0)
+                    if all(c.done for c in cands):
+                        break
+                if attempt == retries:
                     break
+                # a face off the reference is drawn again (the rows whose face stands are fed
+                # the same tokens, so the token cache they share is rewritten as it was)
+                again = [i for i, c in enumerate(cands) if kept[i] is None and not c.done
+                         and len(c.cur) == SLOTS and surface.face_share(self._corners(c, cand_tok, n_ctx)) < self.face_on_share]
+                if not again:
+                    break
+                for i in range(k):
+                    if kept[i] is None and i not in again:
+                        kept[i] = fed[i]
+                for i in again:
+                    c = cands[i]
+                    c.cur, c.copied, c.forced, c.done, c.ended = (list(before[i][0]), list(before[i][1]),
+                                                                  list(before[i][2]), before[i][3], before[i][4])
+                    del logs[i][before[i][5]:]             # record the draw that stands only
             if all(c.done for c in cands) or j == max_faces:
                 break
             # close block j: face level step, new vertices become pointer candidates
@@ -343,6 +377,12 @@ class Sampler:
                 r["logits"] = torch.stack(logs[i]) if logs[i] else torch.zeros(0)
             out.append(r)
         return out
+
+    def _corners(self, c: _Cand, cand_tok, n_ctx: int) -> np.ndarray:
+        """The current block's triangles (T, 3, 3) in token coordinates (a quad as two)."""
+        v = [tuple(c.cur[3 * i:3 * i + 3]) for i in range(4) if c.cur[3 * i] != self.PAD]
+        tris = [(0, 1, 2)] + ([(0, 2, 3)] if len(v) == 4 else [])
+        return np.array([[v[a] for a in t] for t in tris], np.float64)
 
     def _rim(self, b: dict) -> frozenset:
         """The hole's rim in token space: edges between two boundary vertices that one context

@@ -79,6 +79,18 @@ class SurfaceCells:
         """`onto_surface` on the reference triangles near the region."""
         return _onto(points, self.vertices, self.tris, max_move)
 
+    def face_share(self, corners: np.ndarray, m: int = 4) -> float:
+        """Share of the lattice points (m per edge) of triangles given in token coordinates
+        (T, 3, 3) whose cell, or a cell next to it, the reference crosses."""
+        pts = np.matmul(barycentric_lattice(m)[None], corners).reshape(-1, 3)
+        cell = np.rint(pts).astype(np.int64)
+        off = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
+        nb = np.clip(cell[:, None] + off[None], 0, self.L - 1)
+        key = _lex_key(nb, self.L)
+        i = np.minimum(np.searchsorted(self.keys, key), max(len(self.keys) - 1, 0))
+        hit = (self.keys[i] == key).any(1) if len(self.keys) else np.zeros(len(pts), bool)
+        return float(hit.mean())
+
     def allowed(self, part) -> np.ndarray:
         """Boolean mask over the L values of the next coordinate, given the vertex's
         coordinates so far (`part`: 0, 1 or 2 tokens)."""

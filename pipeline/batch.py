@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from configs import DetectConfig, GateConfig, RegionConfig, RoundsConfig
+from configs import DetectConfig, GateConfig, RegionConfig, RoundsConfig, SamplingConfig
 from polymesh import MeshError, load, save
 from polymesh.io import atomic_write_bytes
 
@@ -43,13 +43,14 @@ def mesh_seed(seed: int, rel: str) -> int:
 class Worker:
     """Holds the MeshFIM model (loaded once) and repairs meshes one at a time."""
 
-    def __init__(self, weights: str | None, use_meshfim: bool, threads: int = 1):
+    def __init__(self, weights: str | None, use_meshfim: bool, threads: int = 1,
+                 sampling: SamplingConfig = SamplingConfig()):
         self.meshfim = None
         self.warning = None
         if use_meshfim:
             try:
                 from repair.infill import MeshFIMRepairer
-                self.meshfim = MeshFIMRepairer(weights, threads=threads)
+                self.meshfim = MeshFIMRepairer(weights, threads=threads, sampling=sampling)
             except FileNotFoundError as exc:
                 self.warning = f"MeshFIM repairer off: {exc}"
 
@@ -174,7 +175,7 @@ def _ray_start(workers: int, address: str | None):
 def repair_batch(meshes: Path, ref_dir: Path | None, out: Path, workers: int = 0, address: str | None = None,
                  rounds: RoundsConfig = RoundsConfig(), det_cfg: DetectConfig = DetectConfig(),
                  gate_cfg: GateConfig = GateConfig(), weights: str | None = None, use_meshfim: bool = True,
-                 progress: bool = True, ref: Path | None = None) -> dict:
+                 progress: bool = True, ref: Path | None = None, sampling: SamplingConfig = SamplingConfig()) -> dict:
     meshes, out = Path(meshes), Path(out)
     if meshes.is_dir() and (out.resolve() == meshes.resolve() or meshes.resolve() in out.resolve().parents):
         raise ValueError("OUT must not be inside the input folder (the input is never written)")
@@ -206,7 +207,7 @@ def repair_batch(meshes: Path, ref_dir: Path | None, out: Path, workers: int = 0
         return f"repaired {fixed}/{dam} damaged" if dam else ""
 
     if jobs and workers == 0:
-        w = Worker(weights, use)
+        w = Worker(weights, use, sampling=sampling)
         for job in jobs:
             r = w.run(job)
             records[r["name"]] = r
@@ -217,7 +218,7 @@ def repair_batch(meshes: Path, ref_dir: Path | None, out: Path, workers: int = 0
         try:
             Actor = ray.remote(num_cpus=1)(Worker)
             n = workers if not address else max(1, int(ray.cluster_resources().get("CPU", 1)))
-            actors = [Actor.remote(weights, use) for _ in range(min(n, len(jobs)))]
+            actors = [Actor.remote(weights, use, sampling=sampling) for _ in range(min(n, len(jobs)))]
             pool = ray.util.ActorPool(actors)
             for r in pool.map_unordered(lambda a, j: a.run.remote(j), jobs):
                 records[r["name"]] = r

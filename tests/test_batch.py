@@ -320,3 +320,19 @@ def test_a_hole_one_patch_of_the_round_closes_is_left_out_of_the_next_regions_fi
     merged = gate.apply(holed, [(first, w1), (second, w2)])
     assert len(nonmanifold_edges(merged)) == 0
     assert len(boundary_edges(merged)) == len(boundary_edges(clean))
+
+
+def test_repair_takes_meshfims_sampling_settings(tmp_path, capsys):
+    """`--set sampling.NAME=V` reaches the MeshFIM repairer each worker loads; an unknown name
+    is a one-line error and exit 2, before any mesh is touched."""
+    from configs import SamplingConfig
+    from pipeline.batch import Worker
+    from pipeline.cli import main
+
+    w = Worker(None, True, sampling=SamplingConfig().override(face_retries=0))
+    assert w.meshfim.sampling.face_retries == 0 and w.meshfim.sampler.face_retries == 0
+    assert Worker(None, True).meshfim.sampler.face_retries == SamplingConfig().face_retries
+    rc = main(["repair", str(SAMPLES / "meshes"), "--ref-dir", str(SAMPLES / "refs"), "--out", str(tmp_path / "o"),
+               "--workers", "0", "--quiet", "--set", "sampling.no_such_setting=1"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and "no_such_setting" in err[0] and not (tmp_path / "o").exists()

@@ -87,8 +87,9 @@ class Sampler:
                  face_retries: int = 0, face_on_share: float = 0.75, retry_temperature: float = 0.8):
         self.cover_boundary, self.strict_order = cover_boundary, strict_order
         self.new_vertex_bias = new_vertex_bias
-        # a finished face with less than face_on_share of its area on the reference's cells
-        # is drawn again, up to face_retries times (at retry_temperature at least)
+        # a finished face with less than face_on_share of its lattice points on (or next to)
+        # the reference's cells is drawn again, up to face_retries times (at retry_temperature
+        # at least)
         self.face_retries, self.face_on_share, self.retry_temperature = face_retries, face_on_share, retry_temperature
         self.stop_when_closed = stop_when_closed or close_before_eos
         self.close_before_eos = close_before_eos
@@ -320,8 +321,8 @@ class Sampler:
                     break
                 # a face off the reference is drawn again (the rows whose face stands are fed
                 # the same tokens, so the token cache they share is rewritten as it was)
-                again = [i for i, c in enumerate(cands) if kept[i] is None and not c.done
-                         and len(c.cur) == SLOTS and surface.face_share(self._corners(c, cand_tok, n_ctx)) < self.face_on_share]
+                again = [i for i, c in enumerate(cands) if kept[i] is None and not c.done and len(c.cur) == SLOTS
+                         and surface.face_share(self._corners(c)) < self.face_on_share]
                 if not again:
                     break
                 for i in range(k):
@@ -378,7 +379,7 @@ class Sampler:
             out.append(r)
         return out
 
-    def _corners(self, c: _Cand, cand_tok, n_ctx: int) -> np.ndarray:
+    def _corners(self, c: _Cand) -> np.ndarray:
         """The current block's triangles (T, 3, 3) in token coordinates (a quad as two)."""
         v = [tuple(c.cur[3 * i:3 * i + 3]) for i in range(4) if c.cur[3 * i] != self.PAD]
         tris = [(0, 1, 2)] + ([(0, 2, 3)] if len(v) == 4 else [])

@@ -141,11 +141,11 @@ def main(argv=None):
         t = truth[n]
         paper = r["status"] == "repaired"
         good = False
+        clean, dmg = load(t["clean"]), load(root / "set" / "in" / n)
         if r["status"] in ("repaired", "broken"):
-            dmg = load(root / "set" / "in" / n)
             out = load(root / "out" / "meshes" / n)
             kept = dmg.n_faces - r.get("faces_changed", 0)
-            chk = independent_checks(load(t["clean"]), dmg, out, t, kept)
+            chk = independent_checks(clean, dmg, out, t, kept)
             for k, v in chk.items():
                 fails[k] += int(not v)
             good = paper and all(chk.values())
@@ -154,7 +154,7 @@ def main(argv=None):
         ok_paper += paper
         ok_all += good
         ref = load(next((root / "set" / "refs").glob(Path(n).stem + ".*")))
-        if (b := ground_truth_flagged(load(t["clean"]), load(root / "set" / "in" / n), ref)) > RoundsConfig().tau_fp:
+        if (b := ground_truth_flagged(clean, dmg, ref)) > RoundsConfig().tau_fp:
             gt_flagged[n] = (b, paper, good)
         k = by_kind.setdefault(t["kind"], [0, 0, 0])
         k[0] += 1

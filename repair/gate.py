@@ -223,15 +223,17 @@ def _overflows(pm: PolyMesh, tm: PolyMesh | None, K: PolyMesh, cfg: GateConfig, 
     each; while overflow - baseline is within cfg.recheck_sigmas standard errors of theta_ovf,
     on twice as many more again (fresh samples, pooled), up to cfg.n_points_recheck in all."""
     total, hit_p, hit_t, first, n = 0, 0.0, 0.0, None, cfg.n_points
+    pn = pm.face_normals()
+    tn = tm.face_normals() if tm is not None else None
     while n > 0:
         pts, pf = sample_surface(pm, n, np.random.default_rng(seed))
         if len(pts) == 0:
             return None
         first = pts if first is None else first
-        hit_p += n * overflow_ratio(pts, K, cfg.eps_ovf, layered, pm.face_normals()[pf])
+        hit_p += n * overflow_ratio(pts, K, cfg.eps_ovf, layered, pn[pf])
         if tm is not None:
             base_pts, bf = sample_surface(tm, n, np.random.default_rng(seed))
-            hit_t += n * overflow_ratio(base_pts, K, cfg.eps_ovf, layered, tm.face_normals()[bf])
+            hit_t += n * overflow_ratio(base_pts, K, cfg.eps_ovf, layered, tn[bf])
         total += n
         overflow, baseline = hit_p / total, hit_t / total
         # the standard error of overflow - baseline (each a share of `total` independent points)

@@ -262,13 +262,13 @@ class Sampler:
             keys[:, :n_ctx] = ctx_keys[0, :n_ctx]
         cands = [_Cand() for _ in range(k)]
         logs = [[] for _ in range(k)]
+        retries = self.face_retries if surface is not None else 0     # redraws need the cells
         for j in range(max_faces + 1):
             up = m.upsample(h_last)                          # (k, dt)
             tpos0 = tpos
             before = [(list(c.cur), list(c.copied), list(c.forced), c.done, c.ended, len(logs[i]))
                       for i, c in enumerate(cands)]
             kept = [None] * k          # rows whose face of an earlier draw stands: its (token, copy) per slot
-            retries = self.face_retries if surface is not None else 0
             for attempt in range(retries + 1):
                 tpos, prev_e = tpos0, None
                 fed = [[] for _ in range(k)]

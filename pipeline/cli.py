@@ -19,7 +19,10 @@ def _parse_set(items: list[str]) -> dict:
             try:
                 out[k] = int(v)
             except ValueError:
-                out[k] = float(v)
+                try:
+                    out[k] = float(v)
+                except ValueError:
+                    out[k] = v          # a string setting: tokenizer.frame=mesh, model.lp_encoder=off
     return out
 
 

@@ -401,6 +401,20 @@ def test_meshfim_train_tiny_cuts_the_loss_on_unseen_meshes(tmp_path):
     assert model_ck["step"] == 60 and model_ck["configs"]["tokenizer"]["bits"] == 8
 
 
+def test_meshfim_train_takes_string_settings(tmp_path):
+    """`--set` gives booleans, numbers and strings their own types: the checkpoint's configs
+    hold lp_encoder 'off', frame 'mesh', pointer False and 2 warm-up steps as given."""
+    from pipeline.cli import main
+    data = varied_corpus(tmp_path / "meshes", n=4)
+    rc = main(["train", "--model", "tiny", "--data", str(data), "--steps", "1", "--out", str(tmp_path / "t.pt"),
+               "--quiet", "--set", "train.workers=0", "--set", "model.lp_encoder=off", "--set", "tokenizer.frame=mesh",
+               "--set", "model.pointer=false", "--set", "train.warmup=2"])
+    assert rc == 0
+    cfg = torch.load(tmp_path / "t.pt", weights_only=True)["configs"]
+    assert cfg["model"]["lp_encoder"] == "off" and cfg["tokenizer"]["frame"] == "mesh"
+    assert cfg["model"]["pointer"] is False and cfg["train"]["warmup"] == 2
+
+
 def test_paper_preset_is_the_papers_scale():
     from configs import load_preset
     cfgs = load_preset("paper")

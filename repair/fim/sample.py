@@ -47,6 +47,24 @@ class _Cand:
     done: bool = False
     ended: bool = False                            # reached [eos] (not cut by the face cap)
 
+    def face_state(self) -> "_FaceState":
+        """What drawing one face changes (the finished blocks and the vertex lists change only
+        when the face closes), so that a redraw can start the face from here again."""
+        return _FaceState(list(self.cur), list(self.copied), list(self.forced), self.done, self.ended)
+
+    def restore(self, st: "_FaceState") -> None:
+        self.cur, self.copied, self.forced = list(st.cur), list(st.copied), list(st.forced)
+        self.done, self.ended = st.done, st.ended
+
+
+@dataclass(frozen=True)
+class _FaceState:
+    cur: list
+    copied: list
+    forced: list
+    done: bool
+    ended: bool
+
 
 def _block_edges(blk, pad: int, boundary=None) -> list:
     """A block's edges as frozensets of two vertex triples (its polygon, PAD slots dropped);
@@ -266,8 +284,8 @@ class Sampler:
         for j in range(max_faces + 1):
             up = m.upsample(h_last)                          # (k, dt)
             tpos0 = tpos
-            before = [(list(c.cur), list(c.copied), list(c.forced), c.done, c.ended, len(logs[i]))
-                      for i, c in enumerate(cands)]
+            before = [c.face_state() for c in cands]
+            n_logged = [len(lg) for lg in logs]
             kept = [None] * k          # rows whose face of an earlier draw stands: its (token, copy) per slot
             for attempt in range(retries + 1):
                 tpos, prev_e = tpos0, None
@@ -329,10 +347,8 @@ class Sampler:
                     if kept[i] is None and i not in again:
                         kept[i] = fed[i]
                 for i in again:
-                    c = cands[i]
-                    c.cur, c.copied, c.forced, c.done, c.ended = (list(before[i][0]), list(before[i][1]),
-                                                                  list(before[i][2]), before[i][3], before[i][4])
-                    del logs[i][before[i][5]:]             # record the draw that stands only
+                    cands[i].restore(before[i])
+                    del logs[i][n_logged[i]:]              # record the draw that stands only
             if all(c.done for c in cands) or j == max_faces:
                 break
             # close block j: face level step, new vertices become pointer candidates

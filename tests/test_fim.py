@@ -202,33 +202,41 @@ def test_gate_starts_near_sigmoid_minus_4():
     assert float((z_hat - z_gt).abs().max()) < 0.03 * float(z_gt.abs().max())
 
 
-@pytest.mark.parametrize("ctx_tokens, retries", [(False, 0), (True, 0), (True, 2)])
-def test_kv_cache_decoding_equals_full_recomputation(ctx_tokens, retries):
+@pytest.mark.parametrize("ctx_tokens, retries, pointer", [(False, 0, True), (True, 0, True), (True, 2, True),
+                                                        (False, 0, False), (False, 2, False)])
+def test_kv_cache_decoding_equals_full_recomputation(ctx_tokens, retries, pointer):
     """With retries, every face is drawn 3 times (no face can reach a share of 1.01) and the
-    token cache is rewritten each time: the draws that stand still equal the full pass."""
+    token cache is rewritten each time: the draws that stand still equal the full pass.  A
+    model without the pointer (every vertex spelled out) decodes the same way."""
     from repair.fim.surface import SurfaceCells
 
     torch.manual_seed(2)
-    m = MeshFIM(SMALL.override(ctx_tokens=ctx_tokens)).eval()
-    with torch.no_grad():
-        m.ptr_q.weight.mul_(30)     # make copies likely so the pointer path is exercised too
+    m = MeshFIM(SMALL.override(ctx_tokens=ctx_tokens, pointer=pointer)).eval()
+    if pointer:
+        with torch.no_grad():
+            m.ptr_q.weight.mul_(30)     # make copies likely so the pointer path is exercised too
     items, b = one_batch(seed=3, n=1)
     ex, clouds = items[0]
-    bt = to_torch(collate(items, 128, with_labels=False), "cpu")
+    bt = to_torch(collate(items, 128, with_labels=False, pointer=pointer), "cpu")
     every_cell = SurfaceCells(np.arange(128 ** 3), 128, np.zeros((0, 3)), np.zeros((0, 3), np.int64))
     r = Sampler(m, face_retries=retries, face_on_share=1.01).generate(
         bt, k=1, temperature=0.0, max_faces=8, record=True, surface=every_cell if retries else None)[0]
     assert len(r["blocks"]) >= 2
     ex2 = Example(ex.ctx, ex.ctx_bdry, r["blocks"], ex.cand, ex.cand_bdry, ex.ctx_inc, ex.frame, ex.ctx_vid)
     with torch.no_grad():
-        full = m(to_torch(collate([(ex2, clouds)], 128, with_labels=False), "cpu"))[0]
-    ptr = pointer_targets(ex2, 128)
-    nv, nc, nt = m.n_vocab, len(ex.cand), int((ptr == -1).sum())
+        full = m(to_torch(collate([(ex2, clouds)], 128, with_labels=False, pointer=pointer), "cpu"))[0]
+    nv = m.n_vocab
     n = len(r["blocks"]) * 12 + (1 if r["ended"] else 0)
     rec = r["logits"][:n]
-    cached = torch.cat([rec[:, :nv + nc], rec[:, nv + nc:nv + nc + nt]], 1)
+    if pointer:
+        ptr = pointer_targets(ex2, 128)
+        nc, nt = len(ex.cand), int((ptr == -1).sum())
+        cached = torch.cat([rec[:, :nv + nc], rec[:, nv + nc:nv + nc + nt]], 1)
+    else:
+        assert full.shape[1] == nv and rec.shape[1] == nv       # tokens only, no pointer choices
+        cached = rec
     fin = torch.isfinite(full[:n])
-    assert int(fin.sum()) > n * nv
+    assert int(fin.sum()) > n * nv if pointer else bool(fin.all())
     assert float((cached - full[:n])[fin].abs().max()) < 1e-4
 
 

@@ -274,7 +274,7 @@ class Sampler:
         cand_tok = all_tok[:n_ctx]
         rim = self._rim(b) if self.stop_when_closed else frozenset()
         bdry = frozenset(tuple(int(x) for x in t) for t in all_tok[b["cand_bdry"][0, :nc_all].cpu().numpy()])
-        n_slots = n_ctx + 4 * max_faces
+        n_slots = n_ctx + 4 * max_faces if cfg.pointer else 0   # pointer choices after the L + 2 tokens
         keys = torch.zeros(k, n_slots, cfg.d_tok, device=dev, dtype=dtype)
         if cfg.pointer and n_ctx:
             keys[:, :n_ctx] = ctx_keys[0, :n_ctx]

@@ -13,12 +13,14 @@ computed against the clean mesh:
   (repair/fit.py, the step MeshFIM's candidates also get): what that fit alone does.
 
     .venv/bin/python -m bench.infill_bench [--meshes 20] [--regions 4] [--samples 8] [--weights CKPT]
-                                           [--ablate] [--sampling NAME=VALUE ...]
+                                           [--ablate] [--sampling NAME=VALUE ...] [--compare LABEL=CKPT ...]
 
 --ablate adds MeshFIM rows that each change one decoding choice of the default (K = 1; no
 done signal, i.e. neither cover_boundary nor stop_when_closed; block order off, so decoding
 can loop; new vertices not held to the reference surface), with four diagnostics per row: regions
 whose patch ended by [eos], patches that repeat a face, faces and new vertices per patch.
+--compare adds one MeshFIM row per checkpoint (same decoding, same regions): how the training
+choices of bench/train_ablation.sh compare after the same budget.
 """
 from __future__ import annotations
 
@@ -76,6 +78,8 @@ def main(argv=None):
     ap.add_argument("--ablate", action="store_true", help="MeshFIM rows changing one decoding choice each")
     ap.add_argument("--sampling", action="append", default=[], metavar="NAME=VALUE",
                     help="a SamplingConfig field for the MeshFIM rows (repeatable)")
+    ap.add_argument("--compare", action="append", default=[], metavar="LABEL=CKPT",
+                    help="a MeshFIM row with these weights, the same decoding (repeatable)")
     args = ap.parse_args(argv)
     variants = {}          # row name -> (repairer, K)
     if not args.no_meshfim:
@@ -84,6 +88,10 @@ def main(argv=None):
         if args.sampling:
             base = base.with_sampling(**{k: json.loads(v) for k, v in (kv.split("=", 1) for kv in args.sampling)})
         variants["MeshFIM"] = (base, args.samples)
+        for item in args.compare:
+            label, _, ckpt = item.partition("=")
+            other = MeshFIMRepairer(ckpt, sampling=base.sampling)
+            variants[f"MeshFIM, {label}"] = (other, args.samples)
         if args.ablate:
             variants["MeshFIM, K = 1"] = (base, 1)
             variants["MeshFIM, no done signal"] = (base.with_sampling(cover_boundary=False, stop_when_closed=False),

@@ -2,7 +2,10 @@
 step (forward, backward, AdamW) on real training batches, with the context carried at the
 face level only (the default) and with the token level run over the context too.
 
-    .venv/bin/python -m bench.train_bench [--model tiny] [--steps 6] [--batches 4]
+    .venv/bin/python -m bench.train_bench [--model tiny] [--steps 6] [--batches 4] [--bf16]
+
+--bf16 runs each step under bf16 autocast (what train.bf16=true does), to see whether this
+CPU has the native bf16 that makes it pay.
 
 Batches are built first (in training the loader builds them in a worker process, in
 parallel), so the figures are the model's cost.
@@ -27,6 +30,7 @@ def main(argv=None):
     ap.add_argument("--steps", type=int, default=6)
     ap.add_argument("--batches", type=int, default=4)
     ap.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's default)")
+    ap.add_argument("--bf16", action="store_true", help="bf16 autocast (train.bf16=true)")
     args = ap.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
@@ -37,7 +41,8 @@ def main(argv=None):
     t = time.time()
     batches = [ds[i] for i in range(args.batches)]
     build = (time.time() - t) / args.batches
-    print(f"preset {args.model}: batch {tc.batch}, {torch.get_num_threads()} torch threads; "
+    print(f"preset {args.model}: batch {tc.batch}, {torch.get_num_threads()} torch threads, "
+          f"{'bf16 autocast' if args.bf16 else 'fp32'}; "
           f"building one batch takes {build:.2f} s (in the loader's worker)")
     print("| context at | params (M) | s/step | tokens/s | samples/s |")
     print("|---|---|---|---|---|")
@@ -50,7 +55,8 @@ def main(argv=None):
         for i in range(args.steps + 1):
             b = tb[i % len(tb)]
             t = time.time()
-            loss = m.loss(b)
+            with torch.autocast(device_type="cpu", dtype=torch.bfloat16, enabled=args.bf16):
+                loss = m.loss(b)
             opt.zero_grad()
             loss.backward()
             opt.step()

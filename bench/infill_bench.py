@@ -20,7 +20,7 @@ done signal, i.e. neither cover_boundary nor stop_when_closed; block order off, 
 can loop; new vertices not held to the reference surface), with four diagnostics per row: regions
 whose patch ended by [eos], patches that repeat a face, faces and new vertices per patch.
 --compare adds one MeshFIM row per checkpoint (same decoding, same regions): how the training
-choices of bench/train_ablation.sh compare after the same budget.
+choices of bench/train_ablation.py compare after the same budget.
 """
 from __future__ import annotations
 

@@ -32,7 +32,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 VARIANTS = {
     "full": [],
@@ -74,10 +73,7 @@ def nats_per_face(model, batches) -> float:
     model.eval()
     total, faces = 0.0, 0
     for b in batches:
-        tb = to_torch(b, "cpu")
-        logits = model.forward(tb)
-        total += float(F.cross_entropy(logits.flatten(0, 1).float(), tb["labels"].flatten(),
-                                       ignore_index=-100, reduction="sum"))
+        total += float(model.loss(to_torch(b, "cpu"), reduction="sum"))
         faces += int(b["n_tgt"].sum())
     return total / faces
 
@@ -100,11 +96,11 @@ def main(argv=None):
         if s:
             print(f"{label}: trained in {s / 60:.1f} min", flush=True)
 
-    from repair.fim.data import StepDataset
-    from repair.fim.train import load_checkpoint, split_paths
+    from repair.fim.train import load_checkpoint, split_paths, validation_set
 
     _, val_paths = split_paths(args.data)
-    print(f"\n{args.steps} steps each, batch 16, the same batches; likelihood on {args.batches * 16} dev regions\n")
+    print(f"\n{args.steps} steps each, the same batches; likelihood on {args.batches} dev batches "
+          "(the training's validation regions)\n")
     print("| variant | parameters | train loss (last 100 steps) | val loss (per predicted token) "
           "| nats per target face | minutes |")
     print("|---|---|---|---|---|---|")
@@ -112,9 +108,7 @@ def main(argv=None):
     for label in [*variants, *also]:
         ck = Path(also[label]) if label in also else out / f"{slug(label)}.pt"
         model, cfgs, meta = load_checkpoint(ck)
-        m = cfgs["model"]
-        ds = StepDataset(val_paths, cfgs["tokenizer"], cfgs["data"], 16, m.n_queries, m.max_tgt_faces,
-                         seed=10 ** 6, pointer=m.pointer)
+        ds = validation_set(val_paths, cfgs)     # the regions the training validated on
         npf = nats_per_face(model, [ds[i] for i in range(args.batches)])
         n_par = sum(p.numel() for p in model.parameters())
         log = out / f"{slug(label)}.jsonl"

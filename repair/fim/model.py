@@ -311,6 +311,9 @@ class MeshFIM(nn.Module):
         return up + shifted + self.slot.weight
 
     # --- loss -----------------------------------------------------------------------------
-    def loss(self, b: dict):
+    def loss(self, b: dict, reduction: str = "mean"):
+        """Cross-entropy over the labelled tokens: their mean, or ("sum") the whole batch's
+        negative log-likelihood."""
         logits = self.forward(b)
-        return F.cross_entropy(logits.flatten(0, 1).float(), b["labels"].flatten(), ignore_index=-100)
+        return F.cross_entropy(logits.flatten(0, 1).float(), b["labels"].flatten(), ignore_index=-100,
+                               reduction=reduction)

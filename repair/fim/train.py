@@ -97,6 +97,13 @@ def export_weights(src, dst, half: bool = True) -> Path:
     return dst
 
 
+def validation_set(val_paths, cfgs: dict) -> StepDataset:
+    """The dev batches a training run validates on (their own seed, the run's batch size)."""
+    mcfg, tcfg = cfgs["model"], cfgs["train"]
+    return StepDataset(val_paths, cfgs["tokenizer"], cfgs["data"], tcfg.batch, mcfg.n_queries,
+                       mcfg.max_tgt_faces, seed=10 ** 6 + tcfg.seed, pointer=mcfg.pointer)
+
+
 def use_bf16(cfg: TrainConfig, device) -> bool:
     if cfg.bf16 == "auto":
         return device.type == "cuda"
@@ -147,8 +154,7 @@ def train(model_spec: str, data, steps: int | None = None, out="ckpt.pt", resume
     mcfg = cfgs["model"]
     ds = StepDataset(train_paths, cfgs["tokenizer"], cfgs["data"], tcfg.batch, mcfg.n_queries,
                      mcfg.max_tgt_faces, seed=tcfg.seed, pointer=mcfg.pointer)
-    val_ds = StepDataset(val_paths, cfgs["tokenizer"], cfgs["data"], tcfg.batch, mcfg.n_queries,
-                         mcfg.max_tgt_faces, seed=10 ** 6 + tcfg.seed, pointer=mcfg.pointer)
+    val_ds = validation_set(val_paths, cfgs)
     val_batches = None
     loader = torch.utils.data.DataLoader(
         ds, batch_size=None, sampler=range(start, total if stop_after is None else min(total, start + stop_after)), num_workers=tcfg.workers,

@@ -361,6 +361,31 @@ def test_resume_continues_the_same_loss_curve(tmp_path):
     assert ck["step"] == 6
 
 
+def test_resuming_from_exported_weights_warms_the_learning_rate_up_again(tmp_path):
+    """Shipped weights carry no optimizer state: AdamW restarts with empty moments, so the
+    learning rate ramps up again over `warmup` steps from the resumed step, then follows the
+    schedule; a full checkpoint resumes on the schedule itself (the test above)."""
+    from repair.fim.train import configs_from_dict, export_weights, lr_at
+    data = synthetic_corpus(tmp_path)
+    spec = tmp_path / "small.json"
+    spec.write_text(json.dumps({"base": "tiny", "model": {k: getattr(SMALL, k) for k in
+                                ("d", "d_tok", "d_enc", "n_head", "n_face_layers", "n_token_layers",
+                                 "n_queries")},
+                                "data": {"n_points": 128, "max_faces": 10}, "tokenizer": {"bits": 7},
+                                "train": {"batch": 4, "warmup": 2, "workers": 0, "eval_every": 0,
+                                          "ckpt_every": 0}}))
+    train(str(spec), data, steps=4, out=tmp_path / "a.pt", progress=False)
+    export_weights(tmp_path / "a.pt", tmp_path / "w.pt")
+    train(None, data, steps=9, resume=tmp_path / "w.pt", out=tmp_path / "b.pt", log=tmp_path / "b.jsonl",
+          progress=False)
+    recs = [json.loads(x) for x in (tmp_path / "b.jsonl").read_text().splitlines()]
+    cfg = configs_from_dict(torch.load(tmp_path / "b.pt", weights_only=True)["configs"])["train"]
+    assert [r["step"] for r in recs] == list(range(5, 10))
+    want = [lr_at(s, cfg, 9) * min(1.0, (s - 4 + 1) / 2) for s in range(4, 9)]
+    assert np.allclose([r["lr"] for r in recs], want, rtol=1e-12)
+    assert recs[0]["lr"] < lr_at(4, cfg, 9) and recs[-1]["lr"] == lr_at(8, cfg, 9)
+
+
 def test_exported_weights_are_the_fp16_rounding_and_load_into_the_model(small_ckpt, tmp_path):
     from pipeline.cli import main
     from repair.fim.train import load_checkpoint

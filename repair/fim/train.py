@@ -148,6 +148,9 @@ def train(model_spec: str, data, steps: int | None = None, out="ckpt.pt", resume
         tcfg = cfgs["train"] = tcfg.override(steps=steps)
     total = tcfg.steps
     opt = make_optimizer(model, tcfg)
+    # resuming from shipped weights (`export_weights` keeps no optimizer state): AdamW starts
+    # with empty moments, so the learning rate warms up again over `warmup` steps from `start`
+    rewarm = ck is not None and not ck.get("opt")
     if ck is not None and ck.get("opt"):
         opt.load_state_dict(ck["opt"])
     train_paths, val_paths = split_paths(data)
@@ -168,8 +171,11 @@ def train(model_spec: str, data, steps: int | None = None, out="ckpt.pt", resume
     model.train()
     try:
         for step, batch in enumerate(loader, start):
+            lr = lr_at(step, tcfg, total)
+            if rewarm:
+                lr *= min(1.0, (step - start + 1) / tcfg.warmup)
             for g in opt.param_groups:
-                g["lr"] = lr_at(step, tcfg, total)
+                g["lr"] = lr
             tb = to_torch(batch, device)
             with torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=bf16):
                 loss = model.loss(tb)

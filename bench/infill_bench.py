@@ -17,8 +17,10 @@ computed against the clean mesh:
 
 --ablate adds MeshFIM rows that each change one decoding choice of the default (K = 1; no
 done signal, i.e. neither cover_boundary nor stop_when_closed; block order off, so decoding
-can loop; new vertices not held to the reference surface), with four diagnostics per row: regions
-whose patch ended by [eos], patches that repeat a face, faces and new vertices per patch.
+can loop; new vertices not held to the reference surface; not fitted; each face's winding as the
+model decoded it), with five diagnostics per row: regions whose patch ended by [eos], patches
+that repeat a face, patches wound coherently with the mesh around them (no edge traversed
+twice the same way), faces and new vertices per patch.
 --compare adds one MeshFIM row per checkpoint (same decoding, same regions): how the training
 choices of bench/train_ablation.py compare after the same budget.
 """
@@ -36,6 +38,7 @@ from bench.detection_bench import dev_meshes
 from configs import DataConfig
 from polymesh import PolyMesh, load
 from polymesh.graph import region_boundary_vertices
+from polymesh.orient import half_edges
 from polymesh.sampling import sample_surface
 from polymesh.transform import Similarity
 from polymesh.triangulate import triangulate
@@ -50,6 +53,13 @@ def repeats_a_face(faces: np.ndarray) -> bool:
     """Two faces of the patch on the same vertex set (the loop of a decoder that repeats itself)."""
     keys = {tuple(sorted(int(x) for x in f if x >= 0)) for f in np.asarray(faces)}
     return len(keys) < len(faces)
+
+
+def wound_coherently(kept_faces: np.ndarray, patch_faces: np.ndarray) -> bool:
+    """No edge traversed twice the same way in the mesh with the patch welded in: the patch's
+    faces are wound like each other and like the faces around them."""
+    he = np.concatenate([half_edges(kept_faces)[0], half_edges(patch_faces)[0]])
+    return len(np.unique(he, axis=0)) == len(he)
 
 
 def fitted_target(mesh: PolyMesh, target: np.ndarray, reference: PolyMesh):
@@ -102,9 +112,10 @@ def main(argv=None):
                                                                args.samples)
             variants["MeshFIM, not fitted to the reference"] = (base.with_sampling(fit_iterations=0),
                                                                  args.samples)
+            variants["MeshFIM, winding as decoded"] = (base.with_sampling(orient=False), args.samples)
     dcfg = DataConfig(min_faces=8, max_faces=48)
     scores = {**{k: [] for k in variants}, "Liepa": [], "Butterfly": [], "no edit": [], "target fitted": []}
-    diag = {k: {"ended": 0, "repeat": 0, "faces": 0, "new": 0} for k in variants}
+    diag = {k: {"ended": 0, "repeat": 0, "faces": 0, "new": 0, "coherent": 0} for k in variants}
     interior = 0           # target vertices off the boundary, summed over regions
     secs = {k: 0.0 for k in scores}
     paths = dev_meshes(Path(args.data), args.meshes)
@@ -160,6 +171,8 @@ def main(argv=None):
                     d["repeat"] += repeats_a_face(best.faces)
                     d["faces"] += len(best.faces)
                     d["new"] += len(best.vertices)
+                    kept = np.setdiff1d(np.arange(mesh_u.n_faces), target)
+                    d["coherent"] += wound_coherently(mesh_u.faces[kept], best.faces)
                 scores[name].append(score_sample(gt_u, mesh_u, target, context,
                                                  np.zeros((0, 3)) if best is None else best.vertices,
                                                  np.zeros((0, 3), np.int64) if best is None else best.faces,
@@ -177,11 +190,13 @@ def main(argv=None):
         row = aggregate(sc)
         print(f"| {name} | " + " | ".join(f"{row[c]:.2f}" for c in cols) + f" | {secs[name] / len(sc):.2f} |")
     if variants:
-        print("\n| MeshFIM decoding | ended by [eos] % | repeats a face % | faces per patch | new vertices per patch |")
-        print("|---|---|---|---|---|")
+        print("\n| MeshFIM decoding | ended by [eos] % | repeats a face % | wound coherently % "
+              "| faces per patch | new vertices per patch |")
+        print("|---|---|---|---|---|---|")
         for name, d in diag.items():
             m = max(1, len(scores[name]))
-            print(f"| {name} | {100 * d['ended'] / m:.1f} | {100 * d['repeat'] / m:.1f} | {d['faces'] / m:.1f} "
+            print(f"| {name} | {100 * d['ended'] / m:.1f} | {100 * d['repeat'] / m:.1f} "
+                  f"| {100 * d['coherent'] / m:.1f} | {d['faces'] / m:.1f} "
                   f"| {d['new'] / m:.1f} |")
         print(f"(the targets: {interior / max(1, n):.1f} vertices off the boundary per region)")
     ne = aggregate(scores["no edit"])

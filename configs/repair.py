@@ -62,5 +62,7 @@ class SamplingConfig(Overridable):
     reference_margin: float = 0.25  # ... within the region's box grown by this share of its size
     face_budget: float = 3.0      # at most this many faces per target face ...
     min_face_budget: int = 8      # ... and never fewer than this (capped by the model's max_tgt_faces)
+    manifold: bool = True         # no edge used by more than two faces or twice the same way (context included)
+    orient: bool = True           # each candidate's faces wound coherently with the rim (polymesh/orient.py)
     fit_iterations: int = 4       # new vertices then fitted to the reference (repair/fit.py); 0: not
     fit_density: int = 4          # ... lattice points per triangle edge in that fit

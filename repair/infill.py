@@ -17,6 +17,7 @@ import numpy as np
 from configs import GateConfig, SamplingConfig
 from polymesh import PolyMesh
 from polymesh.graph import region_boundary_vertices
+from polymesh.orient import orient_coherently
 from polymesh.proximity import distance_near
 from polymesh.sampling import sample_surface
 from polymesh.triangulate import triangulate
@@ -127,11 +128,14 @@ class MeshFIMRepairer:
         rest[target] = False
         rest[ctx] = False
         K = PolyMesh(mesh.vertices, mesh.faces[rest])
+        kept = mesh.faces[np.setdiff1d(np.arange(mesh.n_faces), target)]
         decoded = []
         for i, r in enumerate(runs):
             nv, faces = decode(r["blocks"], ex, mesh.vertices)
             if len(faces) == 0:
                 continue
+            if sc.orient:       # the model chooses each face's winding too; the rim decides it
+                faces, _ = orient_coherently(faces, kept)
             if surface is not None:
                 nv = surface.onto(nv, ex.frame.step())
             decoded.append((i, r, nv, faces, int(np.isin(bd, faces).sum())))

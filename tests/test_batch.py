@@ -251,6 +251,66 @@ def test_shipped_model_puts_every_new_vertex_on_the_reference():
     assert len(free) and distance_to_triangles(free, ref_u.vertices, tris).max() > 1e-3
 
 
+def test_shipped_model_candidates_are_wound_as_the_rim_decides():
+    """Each candidate's faces are the decoded faces turned over where the rim says so
+    (polymesh/orient.py): the same faces as without the step, with nothing left to turn, and
+    on this region some decoded faces were wound against their neighbours."""
+    from polymesh.graph import grow
+    from polymesh.orient import orient_coherently
+    from polymesh.transform import Similarity
+    from repair.infill import MeshFIMRepairer
+    mesh = load(SAMPLES / "meshes" / "well_clean.obj")
+    ref = load(SAMPLES / "refs" / "well_clean.ply")
+    fr = Similarity.unit_sphere(np.concatenate([ref.vertices, mesh.vertices]))
+    mesh_u, ref_u = fr.apply_mesh(mesh), fr.apply_mesh(ref)
+    target = grow(mesh_u, [10], 1)
+    kept = mesh_u.faces[np.setdiff1d(np.arange(mesh_u.n_faces), target)]
+    # without the manifold rule, which winds faces like the rim as they are decoded
+    rep = MeshFIMRepairer().with_sampling(fit_iterations=0, manifold=False)
+
+    def by_candidate(r):
+        return {c.patch.info["candidate"]: c.patch.faces for c in r.candidates(mesh_u, target, ref_u, k=8, seed=0)}
+
+    plain, oriented = by_candidate(rep.with_sampling(orient=False)), by_candidate(rep)
+    assert plain.keys() == oriented.keys() and len(plain)
+    turned = 0
+    for i, faces in plain.items():
+        want, flipped = orient_coherently(faces, kept)
+        assert np.array_equal(oriented[i], want)
+        assert not orient_coherently(oriented[i], kept)[1].any()      # nothing left to turn
+        turned += int(flipped.sum())
+    assert turned > 0
+
+
+def test_shipped_model_decodes_manifold_patches_wound_like_the_rim():
+    """With the manifold rule (the default) no candidate, as decoded (not turned over
+    afterwards), uses an edge more than twice or twice the same way, the mesh's faces around it
+    counted; without the rule some do on this region."""
+    from polymesh.graph import grow
+    from polymesh.orient import half_edges
+    from polymesh.transform import Similarity
+    from repair.infill import MeshFIMRepairer
+    mesh = load(SAMPLES / "meshes" / "well_clean.obj")
+    ref = load(SAMPLES / "refs" / "well_clean.ply")
+    fr = Similarity.unit_sphere(np.concatenate([ref.vertices, mesh.vertices]))
+    mesh_u, ref_u = fr.apply_mesh(mesh), fr.apply_mesh(ref)
+    target = grow(mesh_u, [10], 1)
+    kept = mesh_u.faces[np.setdiff1d(np.arange(mesh_u.n_faces), target)]
+    rep = MeshFIMRepairer().with_sampling(fit_iterations=0, orient=False)
+
+    def faults(r):
+        out = []
+        for c in r.candidates(mesh_u, target, ref_u, k=8, seed=0):
+            he = np.concatenate([half_edges(kept)[0], half_edges(c.patch.faces)[0]])
+            _, n = np.unique(np.sort(he, 1), axis=0, return_counts=True)
+            out.append((len(np.unique(he, axis=0)) < len(he)) or (n > 2).any())
+        return out
+
+    ruled, free = faults(rep), faults(rep.with_sampling(manifold=False))
+    assert len(ruled) and not any(ruled)
+    assert any(free)
+
+
 def test_infill_of_a_whole_separate_part_is_a_one_line_error(tmp_path, capsys):
     from conftest import cube_sphere
     from pipeline.cli import main

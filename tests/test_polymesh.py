@@ -213,3 +213,56 @@ def test_within_distance_is_the_exact_distance_test():
         assert 0 < exact.sum() < len(p)
         np.testing.assert_array_equal(within_distance(p, v, t, eps), exact)
         np.testing.assert_array_equal(within_distance(p, v, t, eps, chunk=20000), exact)
+
+
+# --- coherent winding -------------------------------------------------------------------------
+def _coherent(faces) -> bool:
+    """Every edge traversed at most once in each direction (no two faces wound against each other)."""
+    from polymesh.orient import half_edges
+    he, _ = half_edges(faces)
+    return len(np.unique(he, axis=0)) == len(he)
+
+
+def test_reversed_faces_keep_the_first_corner_and_the_padding():
+    from polymesh.orient import reversed_faces
+    f = np.array([[0, 1, 2, -1], [0, 1, 2, 3], [4, 5, 6, 7]])
+    assert reversed_faces(f, np.array([True, True, False])).tolist() == [[0, 2, 1, -1], [0, 3, 2, 1], [4, 5, 6, 7]]
+    assert np.array_equal(reversed_faces(reversed_faces(f)), f)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_orient_coherently_undoes_any_turned_over_faces_of_a_patch(sphere, seed):
+    """A patch of the sphere (quads and triangles) with random faces turned over comes back as
+    it was: coherent with itself and with the faces around it."""
+    from polymesh.orient import orient_coherently, reversed_faces
+    rng = np.random.default_rng(seed)
+    region = graph.grow(sphere, [int(rng.integers(sphere.n_faces))], 2)
+    quads = sphere.faces[region]
+    tris = np.concatenate([np.c_[quads[:, [0, 1, 2]], -np.ones(len(quads), int)],
+                           np.c_[quads[:, [0, 2, 3]], -np.ones(len(quads), int)]])
+    patch = np.concatenate([quads[::2], tris[1:len(quads):2], tris[len(quads) + 1::2]])   # a mixed patch
+    rest = remove_faces(sphere, region).faces
+    assert _coherent(np.concatenate([rest, patch]))
+    for turn in (rng.random(len(patch)) < 0.5, np.ones(len(patch), bool)):
+        wrong = reversed_faces(patch, turn)
+        assert not _coherent(np.concatenate([rest, wrong]))
+        fixed, flipped = orient_coherently(wrong, rest)
+        assert np.array_equal(fixed, patch) and np.array_equal(flipped, turn)
+
+
+def test_orient_coherently_leaves_what_it_cannot_decide(plane):
+    """A patch component that touches no fixed face, and a Moebius strip (no coherent winding
+    exists), stay as generated; so does an empty patch."""
+    from polymesh.orient import orient_coherently, reversed_faces
+    region = graph.grow(plane, [27], 1)
+    rest = remove_faces(plane, region).faces
+    far = plane.faces[region] + plane.n_vertices          # the same faces on vertices of their own
+    turned = reversed_faces(far, np.arange(len(far)) % 2 == 0)
+    fixed, flipped = orient_coherently(turned, rest)
+    assert not flipped.any() and np.array_equal(fixed, turned)
+    n = 6                                                  # top i, bottom n + i; the last quad twisted
+    strip = np.array([[i, n + i, n + i + 1, i + 1] for i in range(n - 1)] + [[n - 1, 2 * n - 1, 0, n]])
+    fixed, flipped = orient_coherently(strip, np.zeros((0, 4), np.int64))
+    assert not flipped.any() and np.array_equal(fixed, strip)
+    fixed, flipped = orient_coherently(np.zeros((0, 4), np.int64), rest)
+    assert fixed.shape == (0, 4) and flipped.shape == (0,)

@@ -16,6 +16,10 @@ sequences:
   vertex (every later vertex strictly after the first, in YXZ order), no vertex twice in a face
   (`strict_order=False` drops the block order, for measuring what it buys);
 - a new vertex may not equal a candidate vertex: the pointer is the one way to name it;
+- with `manifold` (a pointer model), no edge used by more than two faces or twice the same
+  way, the context's faces counted: a face that names two existing vertices in a row must
+  traverse that edge against the face already on it, so the patch is manifold and wound like
+  the rim by construction;
 - with `surface` (repair/fim/surface.py), a new vertex only in a cell the reference crosses.
 """
 from __future__ import annotations
@@ -43,6 +47,7 @@ class _Cand:
     used: set = field(default_factory=set)         # vertex triples of finished blocks
     facesets: set = field(default_factory=set)     # vertex sets of finished blocks (frozensets)
     edges: dict = field(default_factory=dict)      # edge (frozenset of 2 triples) -> faces using it
+    dedges: set = field(default_factory=set)       # directed edges (triple, triple) of finished blocks
     closed: bool = False                           # the blocks so far close the hole exactly
     done: bool = False
     ended: bool = False                            # reached [eos] (not cut by the face cap)
@@ -79,6 +84,12 @@ def _block_edges(blk, pad: int, boundary=None) -> list:
     return out
 
 
+def _block_dedges(blk, pad: int) -> list:
+    """A block's directed edges (triple, triple) in winding order, PAD slots dropped."""
+    vs = [tuple(blk[3 * i:3 * i + 3]) for i in range(4) if blk[3 * i] != pad]
+    return [(a, b) for a, b in zip(vs, vs[1:] + vs[:1]) if a != b]
+
+
 def edge_counts(blocks, pad: int) -> dict:
     """Edge (frozenset of two triples) -> how many of the blocks use it."""
     out: dict = {}
@@ -102,8 +113,10 @@ def _lex_ge(a, b, strict=False) -> bool:
 class Sampler:
     def __init__(self, model: MeshFIM, cover_boundary: bool = False, strict_order: bool = True,
                  stop_when_closed: bool = False, close_before_eos: bool = False, new_vertex_bias: float = 0.0,
-                 face_retries: int = 0, face_on_share: float = 0.75, retry_temperature: float = 0.8):
+                 face_retries: int = 0, face_on_share: float = 0.75, retry_temperature: float = 0.8,
+                 manifold: bool = False):
         self.cover_boundary, self.strict_order = cover_boundary, strict_order
+        self.manifold = manifold and model.cfg.pointer
         self.new_vertex_bias = new_vertex_bias
         # a finished face with less than face_on_share of its lattice points on (or next to)
         # the reference's cells is drawn again, up to face_retries times (at retry_temperature
@@ -122,7 +135,7 @@ class Sampler:
         return cls(model, cover_boundary=sc.cover_boundary, strict_order=sc.strict_order,
                    stop_when_closed=sc.stop_when_closed, close_before_eos=sc.close_before_eos,
                    new_vertex_bias=sc.new_vertex_bias, face_retries=sc.face_retries,
-                   face_on_share=sc.face_on_share, retry_temperature=sc.temperature)
+                   face_on_share=sc.face_on_share, retry_temperature=sc.temperature, manifold=sc.manifold)
 
     # --- caches -------------------------------------------------------------------------
     @staticmethod
@@ -142,10 +155,11 @@ class Sampler:
 
     # --- grammar ------------------------------------------------------------------------
     def _allowed(self, c: _Cand, cand_tok: np.ndarray, n_ctx: int, n_slots: int, bdry=frozenset(),
-                 surface=None):
+                 surface=None, ctx_edges=None):
         """Boolean mask over [coordinate values, PAD, EOS, candidates] at the next slot;
         `bdry`: the boundary vertex triples that must be used before [eos]; `surface`: the
-        SurfaceCells new vertices must lie in."""
+        SurfaceCells new vertices must lie in; `ctx_edges`: (directed edges, edge -> count) of
+        the context faces, for the manifold rule."""
         L, PAD, EOS = self.L, self.PAD, self.EOS
         s = len(c.cur)
         ok = np.zeros(L + 2 + n_slots, bool)
@@ -199,8 +213,16 @@ class Sampler:
         if surface is not None:
             coords &= surface.allowed(part)
         ok[:L] = coords
+        def edge_ok(a, b) -> bool:      # the manifold rule for the edge a -> b
+            if ctx_edges is None:
+                return True
+            d, n = ctx_edges
+            return ((a, b) not in d and (a, b) not in c.dedges
+                    and n.get(frozenset((a, b)), 0) + c.edges.get(frozenset((a, b)), 0) < 2)
+
         if s == 9:   # a triangle: [PAD PAD PAD] as one choice, compared as a triple
-            ok[PAD] = not (eq and prev[9] >= L) and frozenset(face_verts) not in c.facesets
+            ok[PAD] = (not (eq and prev[9] >= L) and frozenset(face_verts) not in c.facesets
+                       and edge_ok(face_verts[2], face_verts[0]))
         if s == 0 and len(c.blocks) >= 1:
             ok[EOS] = not (self.cover_boundary and not bdry <= c.used) and (c.closed or not self.close_before_eos)
         if k == 0 and self.cfg.pointer:
@@ -217,6 +239,8 @@ class Sampler:
                 if hi is not None and s == 0 and t > hi:
                     continue
                 if v == 3 and frozenset(face_verts + [t]) in c.facesets:
+                    continue
+                if v >= 1 and not (edge_ok(face_verts[-1], t) and (v < 3 or edge_ok(t, face_verts[0]))):
                     continue
                 ok[L + 2 + a] = True
         return ok
@@ -273,6 +297,7 @@ class Sampler:
         n_ctx = nc_all if cfg.pointer else 0
         cand_tok = all_tok[:n_ctx]
         rim = self._rim(b) if self.stop_when_closed else frozenset()
+        ctx_edges = self._ctx_edges(b) if self.manifold else None
         bdry = frozenset(tuple(int(x) for x in t) for t in all_tok[b["cand_bdry"][0, :nc_all].cpu().numpy()])
         n_slots = n_ctx + 4 * max_faces if cfg.pointer else 0   # pointer choices after the L + 2 tokens
         keys = torch.zeros(k, n_slots, cfg.d_tok, device=dev, dtype=dtype)
@@ -313,7 +338,7 @@ class Sampler:
                         if c.done:
                             chosen.append((self.PAD, False))
                             continue
-                        ok = self._allowed(c, cand_tok, n_ctx, n_slots, bdry, surface)
+                        ok = self._allowed(c, cand_tok, n_ctx, n_slots, bdry, surface, ctx_edges)
                         if s % 3 != 0 or not cfg.pointer:
                             ok[self.L + 2:] = False
                         lg = logits[i].float().masked_fill(~torch.from_numpy(ok).to(dev), NEG)
@@ -373,9 +398,10 @@ class Sampler:
                 c.used.update(tuple(c.cur[3 * vi:3 * vi + 3]) for vi in range(4))
                 c.facesets.add(frozenset(tuple(c.cur[3 * vi:3 * vi + 3]) for vi in range(4)
                                          if c.cur[3 * vi] != self.PAD))
+                for e in _block_edges(c.cur, self.PAD):
+                    c.edges[e] = c.edges.get(e, 0) + 1
+                c.dedges.update(_block_dedges(c.cur, self.PAD))
                 if self.stop_when_closed:
-                    for e in _block_edges(c.cur, self.PAD):
-                        c.edges[e] = c.edges.get(e, 0) + 1
                     c.closed = closes_hole(c.edges, rim)
                 for vi in range(4):
                     t = tuple(c.cur[3 * vi:3 * vi + 3])
@@ -400,6 +426,16 @@ class Sampler:
         v = [tuple(c.cur[3 * i:3 * i + 3]) for i in range(4) if c.cur[3 * i] != self.PAD]
         tris = [(0, 1, 2)] + ([(0, 2, 3)] if len(v) == 4 else [])
         return np.array([[v[a] for a in t] for t in tris], np.float64)
+
+    def _ctx_edges(self, b: dict) -> tuple[set, dict]:
+        """The context faces' directed edges and how many faces use each edge (token space)."""
+        ctx = b["ctx"][0][b["ctx_valid"][0]].cpu().numpy()
+        d, n = set(), {}
+        for blk in ctx.tolist():
+            d.update(_block_dedges(blk, self.PAD))
+            for e in _block_edges(blk, self.PAD):
+                n[e] = n.get(e, 0) + 1
+        return d, n
 
     def _rim(self, b: dict) -> frozenset:
         """The hole's rim in token space: edges between two boundary vertices that one context

@@ -18,8 +18,8 @@ computed against the clean mesh:
 --ablate adds MeshFIM rows that each change one decoding choice of the default (K = 1; no
 done signal, i.e. neither cover_boundary nor stop_when_closed; block order off, so decoding
 can loop; new vertices not held to the reference surface; not fitted; each face's winding as the
-model decoded it), with five diagnostics per row: regions whose patch ended by [eos], patches
-that repeat a face, patches wound coherently with the mesh around them (no edge traversed
+model decoded it), with six diagnostics per row: regions whose patch ended by [eos], patches
+that stopped at a dead end (a slot where the grammar allowed nothing), patches that repeat a face, patches wound coherently with the mesh around them (no edge traversed
 twice the same way), faces and new vertices per patch.
 --compare adds one MeshFIM row per checkpoint (same decoding, same regions): how the training
 choices of bench/train_ablation.py compare after the same budget.
@@ -115,7 +115,7 @@ def main(argv=None):
             variants["MeshFIM, winding as decoded"] = (base.with_sampling(orient=False), args.samples)
     dcfg = DataConfig(min_faces=8, max_faces=48)
     scores = {**{k: [] for k in variants}, "Liepa": [], "Butterfly": [], "no edit": [], "target fitted": []}
-    diag = {k: {"ended": 0, "repeat": 0, "faces": 0, "new": 0, "coherent": 0} for k in variants}
+    diag = {k: {"ended": 0, "repeat": 0, "faces": 0, "new": 0, "coherent": 0, "stuck": 0} for k in variants}
     interior = 0           # target vertices off the boundary, summed over regions
     secs = {k: 0.0 for k in scores}
     paths = dev_meshes(Path(args.data), args.meshes)
@@ -168,6 +168,7 @@ def main(argv=None):
                 if best is not None:
                     d = diag[name]
                     d["ended"] += bool(best.info["ended"])
+                    d["stuck"] += bool(best.info["stuck"])
                     d["repeat"] += repeats_a_face(best.faces)
                     d["faces"] += len(best.faces)
                     d["new"] += len(best.vertices)
@@ -190,12 +191,12 @@ def main(argv=None):
         row = aggregate(sc)
         print(f"| {name} | " + " | ".join(f"{row[c]:.2f}" for c in cols) + f" | {secs[name] / len(sc):.2f} |")
     if variants:
-        print("\n| MeshFIM decoding | ended by [eos] % | repeats a face % | wound coherently % "
-              "| faces per patch | new vertices per patch |")
-        print("|---|---|---|---|---|---|")
+        print("\n| MeshFIM decoding | ended by [eos] % | at a dead end % | repeats a face % "
+              "| wound coherently % | faces per patch | new vertices per patch |")
+        print("|---|---|---|---|---|---|---|")
         for name, d in diag.items():
             m = max(1, len(scores[name]))
-            print(f"| {name} | {100 * d['ended'] / m:.1f} | {100 * d['repeat'] / m:.1f} "
+            print(f"| {name} | {100 * d['ended'] / m:.1f} | {100 * d['stuck'] / m:.1f} | {100 * d['repeat'] / m:.1f} "
                   f"| {100 * d['coherent'] / m:.1f} | {d['faces'] / m:.1f} "
                   f"| {d['new'] / m:.1f} |")
         print(f"(the targets: {interior / max(1, n):.1f} vertices off the boundary per region)")

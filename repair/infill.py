@@ -148,7 +148,8 @@ class MeshFIMRepairer:
             if sc.fit_iterations > 0 and matched == most:
                 nv, _, _ = fit_patch(mesh.vertices, nv, faces, locator, iterations=sc.fit_iterations,
                                      density=sc.fit_density)
-            p = Patch(nv, faces, "meshfim", {"candidate": i, "ended": bool(r["ended"]), "faces": int(len(faces))})
+            p = Patch(nv, faces, "meshfim", {"candidate": i, "ended": bool(r["ended"]), "stuck": bool(r["stuck"]),
+                                            "faces": int(len(faces))})
             pm = PolyMesh(np.concatenate([mesh.vertices, nv]), faces)
             pts, _ = sample_surface(pm, 500, np.random.default_rng(seed))
             if len(pts) == 0:

@@ -51,6 +51,7 @@ class _Cand:
     closed: bool = False                           # the blocks so far close the hole exactly
     done: bool = False
     ended: bool = False                            # reached [eos] (not cut by the face cap)
+    stuck: bool = False                            # stopped where the grammar allowed nothing
 
     def face_state(self) -> "_FaceState":
         """What drawing one face changes (the finished blocks and the vertex lists change only
@@ -250,7 +251,8 @@ class Sampler:
     def generate(self, b: dict, k: int = 1, temperature: float = 0.0, top_p: float = 1.0,
                  max_faces: int | None = None, seed: int = 0, record: bool = False, surface=None):
         """b: a collated batch of ONE example (no labels).  Returns a list of k dicts with
-        'blocks' (n, 12) int tokens and 'ended' (reached [eos]); with record=True also the
+        'blocks' (n, 12) int tokens, 'ended' (reached [eos]) and 'stuck' (stopped at a slot where
+        the grammar allowed nothing, the partial face dropped); with record=True also the
         logits at every step (for the cached-vs-full test); `surface`: SurfaceCells that new
         vertices are held to (None: anywhere)."""
         m, cfg = self.m, self.cfg
@@ -347,7 +349,7 @@ class Sampler:
                         if record:
                             logs[i].append(logits[i].float().clone())
                         if not ok.any():
-                            c.done = True                       # dead end: drop the partial block
+                            c.done = c.stuck = True             # dead end: drop the partial block
                             c.cur, c.copied, c.forced = [], [], []
                             chosen.append((self.PAD, False))
                             continue
@@ -415,7 +417,7 @@ class Sampler:
                 c.cur, c.copied = [], []
         out = []
         for i, c in enumerate(cands):
-            r = {"blocks": np.array(c.blocks, np.int64).reshape(-1, SLOTS), "ended": c.ended}
+            r = {"blocks": np.array(c.blocks, np.int64).reshape(-1, SLOTS), "ended": c.ended, "stuck": c.stuck}
             if record:
                 r["logits"] = torch.stack(logs[i]) if logs[i] else torch.zeros(0)
             out.append(r)

@@ -13,6 +13,7 @@ undone) is run through the detector too: where the detector flags it, no repair 
 paper's criterion, and the rate is also printed without those meshes.
 
     .venv/bin/python -m bench.repair_bench [--meshes 40] [--workers 1] [--repairers flip,liepa]
+                                           [--weights CKPT] [--sampling NAME=VALUE ...]
 """
 from __future__ import annotations
 
@@ -25,7 +26,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from bench.detection_bench import dev_meshes
-from configs import RoundsConfig
+from configs import RoundsConfig, SamplingConfig
 from pipeline.batch import repair_batch
 from polymesh import PolyMesh, load, save
 from polymesh.graph import boundary_edges, directed_edges
@@ -119,7 +120,11 @@ def main(argv=None):
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--repairers", default="meshfim,flip,liepa,refill,drop")
     ap.add_argument("--out", default="bench_out/repair")
+    ap.add_argument("--weights", default=None, help="MeshFIM checkpoint (default: the shipped weights)")
+    ap.add_argument("--sampling", action="append", default=[], metavar="NAME=VALUE",
+                    help="a SamplingConfig field for MeshFIM (repeatable)")
     args = ap.parse_args(argv)
+    sampling = SamplingConfig().override(**{k: json.loads(v) for k, v in (kv.split("=", 1) for kv in args.sampling)})
     root = Path(args.out)
     paths = dev_meshes(Path(args.data), args.meshes)
     if not (root / "set" / "truth.json").exists():
@@ -127,7 +132,8 @@ def main(argv=None):
     truth = json.loads((root / "set" / "truth.json").read_text())
     t0 = time.time()
     stats = repair_batch(root / "set" / "in", root / "set" / "refs", root / "out", workers=args.workers,
-                         rounds=RoundsConfig(repairers=tuple(args.repairers.split(","))), progress=True)
+                         rounds=RoundsConfig(repairers=tuple(args.repairers.split(","))), progress=True,
+                         weights=args.weights, sampling=sampling)
     wall = time.time() - t0
     recs = {m["name"]: m for m in json.loads((root / "out" / "stats.json").read_text())["meshes"]}
     damaged = [n for n, t in truth.items() if t["kind"] != "clean"]

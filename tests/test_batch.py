@@ -251,20 +251,26 @@ def test_shipped_model_puts_every_new_vertex_on_the_reference():
     assert len(free) and distance_to_triangles(free, ref_u.vertices, tris).max() > 1e-3
 
 
-def test_shipped_model_candidates_are_wound_as_the_rim_decides():
-    """Each candidate's faces are the decoded faces turned over where the rim says so
-    (polymesh/orient.py): the same faces as without the step, with nothing left to turn, and
-    on this region some decoded faces were wound against their neighbours."""
+def well_region():
+    """The bundled well in the unit-sphere frame, its reference, a target (face 10 and its
+    ring) and the faces kept around it."""
     from polymesh.graph import grow
-    from polymesh.orient import orient_coherently
     from polymesh.transform import Similarity
-    from repair.infill import MeshFIMRepairer
     mesh = load(SAMPLES / "meshes" / "well_clean.obj")
     ref = load(SAMPLES / "refs" / "well_clean.ply")
     fr = Similarity.unit_sphere(np.concatenate([ref.vertices, mesh.vertices]))
     mesh_u, ref_u = fr.apply_mesh(mesh), fr.apply_mesh(ref)
     target = grow(mesh_u, [10], 1)
-    kept = mesh_u.faces[np.setdiff1d(np.arange(mesh_u.n_faces), target)]
+    return mesh_u, ref_u, target, mesh_u.faces[np.setdiff1d(np.arange(mesh_u.n_faces), target)]
+
+
+def test_shipped_model_candidates_are_wound_as_the_rim_decides():
+    """Each candidate's faces are the decoded faces turned over where the rim says so
+    (polymesh/orient.py): the same faces as without the step, with nothing left to turn, and
+    on this region some decoded faces were wound against their neighbours."""
+    from polymesh.orient import orient_coherently
+    from repair.infill import MeshFIMRepairer
+    mesh_u, ref_u, target, kept = well_region()
     # without the manifold rule, which winds faces like the rim as they are decoded
     rep = MeshFIMRepairer().with_sampling(fit_iterations=0, manifold=False)
 
@@ -286,16 +292,9 @@ def test_shipped_model_decodes_manifold_patches_wound_like_the_rim():
     """With the manifold rule (the default) no candidate, as decoded (not turned over
     afterwards), uses an edge more than twice or twice the same way, the mesh's faces around it
     counted; without the rule some do on this region."""
-    from polymesh.graph import grow
     from polymesh.orient import half_edges
-    from polymesh.transform import Similarity
     from repair.infill import MeshFIMRepairer
-    mesh = load(SAMPLES / "meshes" / "well_clean.obj")
-    ref = load(SAMPLES / "refs" / "well_clean.ply")
-    fr = Similarity.unit_sphere(np.concatenate([ref.vertices, mesh.vertices]))
-    mesh_u, ref_u = fr.apply_mesh(mesh), fr.apply_mesh(ref)
-    target = grow(mesh_u, [10], 1)
-    kept = mesh_u.faces[np.setdiff1d(np.arange(mesh_u.n_faces), target)]
+    mesh_u, ref_u, target, kept = well_region()
     rep = MeshFIMRepairer().with_sampling(fit_iterations=0, orient=False)
 
     def faults(r):

@@ -336,15 +336,22 @@ def test_tiny_model_overfits_one_sample():
     assert first > 3.0 and float(loss.detach()) < 0.05
 
 
-def test_resume_continues_the_same_loss_curve(tmp_path):
-    data = synthetic_corpus(tmp_path)
+def small_spec(tmp_path, **train_cfg):
+    """A model spec file: the SMALL model, 7-bit tokens, batch 4, 2 warm-up steps, no loader
+    process, no periodic checkpoint, plus `train_cfg`."""
     spec = tmp_path / "small.json"
     spec.write_text(json.dumps({"base": "tiny", "model": {k: getattr(SMALL, k) for k in
                                 ("d", "d_tok", "d_enc", "n_head", "n_face_layers", "n_token_layers",
                                  "n_queries")},
                                 "data": {"n_points": 128, "max_faces": 10}, "tokenizer": {"bits": 7},
-                                "train": {"batch": 4, "warmup": 2, "workers": 0, "eval_every": 3,
-                                          "eval_batches": 1, "ckpt_every": 0}}))
+                                "train": {"batch": 4, "warmup": 2, "workers": 0, "ckpt_every": 0,
+                                          **train_cfg}}))
+    return spec
+
+
+def test_resume_continues_the_same_loss_curve(tmp_path):
+    data = synthetic_corpus(tmp_path)
+    spec = small_spec(tmp_path, eval_every=3, eval_batches=1)
     train(str(spec), data, steps=6, out=tmp_path / "a.pt", log=tmp_path / "a.jsonl", progress=False)
     # an interrupted run: 3 steps of the same 6-step schedule, then --resume
     train(str(spec), data, steps=6, out=tmp_path / "b.pt", log=tmp_path / "b.jsonl", progress=False,
@@ -367,13 +374,7 @@ def test_resuming_from_exported_weights_warms_the_learning_rate_up_again(tmp_pat
     schedule; a full checkpoint resumes on the schedule itself (the test above)."""
     from repair.fim.train import configs_from_dict, export_weights, lr_at
     data = synthetic_corpus(tmp_path)
-    spec = tmp_path / "small.json"
-    spec.write_text(json.dumps({"base": "tiny", "model": {k: getattr(SMALL, k) for k in
-                                ("d", "d_tok", "d_enc", "n_head", "n_face_layers", "n_token_layers",
-                                 "n_queries")},
-                                "data": {"n_points": 128, "max_faces": 10}, "tokenizer": {"bits": 7},
-                                "train": {"batch": 4, "warmup": 2, "workers": 0, "eval_every": 0,
-                                          "ckpt_every": 0}}))
+    spec = small_spec(tmp_path, eval_every=0)
     train(str(spec), data, steps=4, out=tmp_path / "a.pt", progress=False)
     export_weights(tmp_path / "a.pt", tmp_path / "w.pt")
     train(None, data, steps=9, resume=tmp_path / "w.pt", out=tmp_path / "b.pt", log=tmp_path / "b.jsonl",

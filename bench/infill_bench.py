@@ -27,7 +27,6 @@ choices of bench/train_ablation.py compare after the same budget.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -36,9 +35,10 @@ from scipy.spatial import cKDTree
 
 from bench.detection_bench import dev_meshes
 from configs import DataConfig
+from pipeline.cli import parse_settings
 from polymesh import PolyMesh, load
 from polymesh.graph import region_boundary_vertices
-from polymesh.orient import half_edges
+from polymesh.graph import half_edges
 from polymesh.sampling import sample_surface
 from polymesh.transform import Similarity
 from polymesh.triangulate import triangulate
@@ -96,7 +96,7 @@ def main(argv=None):
         from repair.infill import MeshFIMRepairer
         base = MeshFIMRepairer(args.weights)
         if args.sampling:
-            base = base.with_sampling(**{k: json.loads(v) for k, v in (kv.split("=", 1) for kv in args.sampling)})
+            base = base.with_sampling(**parse_settings(args.sampling))
         variants["MeshFIM"] = (base, args.samples)
         for item in args.compare:
             label, _, ckpt = item.partition("=")

@@ -28,6 +28,7 @@ from scipy.spatial import cKDTree
 from bench.detection_bench import dev_meshes
 from configs import RoundsConfig, SamplingConfig
 from pipeline.batch import repair_batch
+from pipeline.cli import parse_settings
 from polymesh import PolyMesh, load, save
 from polymesh.graph import boundary_edges, directed_edges
 from polymesh.proximity import distance_to_triangles
@@ -124,7 +125,7 @@ def main(argv=None):
     ap.add_argument("--sampling", action="append", default=[], metavar="NAME=VALUE",
                     help="a SamplingConfig field for MeshFIM (repeatable)")
     args = ap.parse_args(argv)
-    sampling = SamplingConfig().override(**{k: json.loads(v) for k, v in (kv.split("=", 1) for kv in args.sampling)})
+    sampling = SamplingConfig().override(**parse_settings(args.sampling))
     root = Path(args.out)
     paths = dev_meshes(Path(args.data), args.meshes)
     if not (root / "set" / "truth.json").exists():

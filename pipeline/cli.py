@@ -6,7 +6,8 @@ import sys
 from pathlib import Path
 
 
-def _parse_set(items: list[str]) -> dict:
+def parse_settings(items: list[str]) -> dict:
+    """NAME=VALUE items as {NAME: value}: true/false, an int, a float, else the string."""
     out = {}
     for item in items or []:
         if "=" not in item:
@@ -42,7 +43,7 @@ def cmd_check(args) -> int:
         print(f"meshfim check: no such file or folder: {meshes}", file=sys.stderr)
         return 2
     try:
-        det_cfg = DetectConfig().override(**_parse_set(args.set))
+        det_cfg = DetectConfig().override(**parse_settings(args.set))
     except KeyError as exc:
         print(f"meshfim check: {exc.args[0]}", file=sys.stderr)
         return 2
@@ -70,7 +71,7 @@ def cmd_train(args) -> int:
             print(f"meshfim train: --set expects GROUP.NAME=VALUE (GROUP model/data/tokenizer/train), got {item!r}",
                   file=sys.stderr)
             return 2
-        overrides.setdefault(group, {}).update(_parse_set([f"{name}={item.split('=', 1)[1]}"]))
+        overrides.setdefault(group, {}).update(parse_settings([f"{name}={item.split('=', 1)[1]}"]))
     if not Path(args.data).exists():
         print(f"meshfim train: no such folder or manifest: {args.data}", file=sys.stderr)
         return 2
@@ -123,7 +124,7 @@ def cmd_repair(args) -> int:
                   f"got {item!r}",
                   file=sys.stderr)
             return 2
-        groups[group].update(_parse_set([f"{name}={val}"]))
+        groups[group].update(parse_settings([f"{name}={val}"]))
     try:
         det_cfg = DetectConfig().override(**groups["detect"])
         gate_cfg = GateConfig().override(**groups["gate"])

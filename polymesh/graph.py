@@ -9,18 +9,18 @@ from scipy.sparse import csgraph
 from .mesh import PolyMesh, _next_corner_index
 
 
+def half_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The half-edges (E, 2) as (from, to) in winding order of a padded face array (-1 for
+    missing corners), and the face of each."""
+    f = np.asarray(faces, dtype=np.int64)
+    valid = f >= 0
+    nxt = np.take_along_axis(f, _next_corner_index(f), axis=1)
+    return np.stack([f[valid], nxt[valid]], axis=1), np.nonzero(valid)[0]
+
+
 def directed_edges(mesh: PolyMesh) -> tuple[np.ndarray, np.ndarray]:
     """All half-edges (E, 2) as (from, to) in winding order, and the face of each."""
-
-    def build():
-        f = mesh.faces
-        valid = f >= 0
-        nxt = np.take_along_axis(f, _next_corner_index(f), axis=1)
-        edges = np.stack([f[valid], nxt[valid]], axis=1)
-        face_of = np.nonzero(valid)[0]
-        return edges, face_of
-
-    return mesh.cached("directed_edges", build)
+    return mesh.cached("directed_edges", lambda: half_edges(mesh.faces))
 
 
 def edge_groups(mesh: PolyMesh):

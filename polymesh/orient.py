@@ -21,16 +21,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse import csgraph
 
-from .mesh import _next_corner_index
-
-
-def half_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(from, to) half-edges (E, 2) of a padded face array (-1 for missing corners), and the
-    face of each."""
-    f = np.asarray(faces, dtype=np.int64)
-    valid = f >= 0
-    nxt = np.take_along_axis(f, _next_corner_index(f), axis=1)
-    return np.stack([f[valid], nxt[valid]], axis=1), np.nonzero(valid)[0]
+from .graph import half_edges
 
 
 def reversed_faces(faces: np.ndarray, which: np.ndarray | None = None) -> np.ndarray:

@@ -292,7 +292,7 @@ def test_shipped_model_decodes_manifold_patches_wound_like_the_rim():
     """With the manifold rule (the default) no candidate, as decoded (not turned over
     afterwards), uses an edge more than twice or twice the same way, the mesh's faces around it
     counted; without the rule some do on this region."""
-    from polymesh.orient import half_edges
+    from polymesh.graph import half_edges
     from repair.infill import MeshFIMRepairer
     mesh_u, ref_u, target, kept = well_region()
     rep = MeshFIMRepairer().with_sampling(fit_iterations=0, orient=False)

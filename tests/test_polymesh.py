@@ -218,7 +218,7 @@ def test_within_distance_is_the_exact_distance_test():
 # --- coherent winding -------------------------------------------------------------------------
 def _coherent(faces) -> bool:
     """Every edge traversed at most once in each direction (no two faces wound against each other)."""
-    from polymesh.orient import half_edges
+    from polymesh.graph import half_edges
     he, _ = half_edges(faces)
     return len(np.unique(he, axis=0)) == len(he)
 

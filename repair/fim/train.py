@@ -151,7 +151,7 @@ def train(model_spec: str, data, steps: int | None = None, out="ckpt.pt", resume
     # resuming from shipped weights (`export_weights` keeps no optimizer state): AdamW starts
     # with empty moments, so the learning rate warms up again over `warmup` steps from `start`
     rewarm = ck is not None and not ck.get("opt")
-    if ck is not None and ck.get("opt"):
+    if ck is not None and not rewarm:
         opt.load_state_dict(ck["opt"])
     train_paths, val_paths = split_paths(data)
     mcfg = cfgs["model"]

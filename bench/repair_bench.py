@@ -65,6 +65,14 @@ def build(paths, folder: Path):
     return truth
 
 
+def removed_faces(clean: PolyMesh, damaged: PolyMesh) -> np.ndarray:
+    """The clean mesh's faces a hole deleted: those the damaged copy (the same vertex ids, the
+    other faces in order) does not have.  The truth's `gt` are the damaged copy's faces around
+    the hole, the faces a repair region must reach, not the missing surface."""
+    have = set(map(tuple, damaged.faces.tolist()))
+    return np.array([i for i, f in enumerate(clean.faces.tolist()) if tuple(f) not in have], dtype=np.int64)
+
+
 def independent_checks(clean: PolyMesh, damaged: PolyMesh, out: PolyMesh, truth: dict, kept: int) -> dict:
     """Checks of a repaired mesh against its clean original (vertex ids shared by construction)."""
     res = {}
@@ -89,7 +97,7 @@ def independent_checks(clean: PolyMesh, damaged: PolyMesh, out: PolyMesh, truth:
     res["no_inverted"] = all(tuple(e) in che for e in ohe if tuple(sorted(e)) in und)
     # the removed surface covered
     if truth["kind"] == "hole":
-        gt = np.asarray(truth["gt"])
+        gt = removed_faces(clean, damaged)
         pts, _ = sample_surface(PolyMesh(fr.apply(clean.vertices), clean.faces[gt]), 400, np.random.default_rng(0))
         ou = fr.apply_mesh(out)
         tris, _ = triangulate(ou)

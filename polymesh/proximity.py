@@ -87,39 +87,58 @@ def distance_to_triangles(points: np.ndarray, vertices: np.ndarray, tris: np.nda
     return closest_on_triangles(points, vertices, tris, max_dist, chunk)[0]
 
 
-def within_distance(points: np.ndarray, vertices: np.ndarray, tris: np.ndarray, eps: float,
-                    chunk: int = 2_000_000) -> np.ndarray:
-    """Whether each point lies within eps of one of the triangles (exact, as
-    `distance_to_triangles(...) <= eps`).  Only the pairs that can be that close are measured:
-    a point within eps of a triangle is within eps + R of its centroid, R the farthest
-    corner's distance from it (a KD-tree on the points finds them)."""
+def _pairs_within(points: np.ndarray, tv: np.ndarray, eps: float, chunk: int, skip: np.ndarray | None = None):
+    """Chunks of (point, triangle) pairs closer than eps (exact), triangles `tv` (T, 3, 3).
+    Only the pairs that can be that close are measured: a point within eps of a triangle is
+    within eps + R of its centroid, R the farthest corner's distance from it (a KD-tree on the
+    points finds them).  `skip` (n,) bool: points that need no more pairs (read each chunk)."""
     from scipy.spatial import cKDTree
 
-    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    out = np.zeros(len(points), bool)
-    if len(points) == 0 or len(tris) == 0:
-        return out
-    tv = vertices[tris]
     lo, hi = points.min(0) - eps, points.max(0) + eps
-    tv = tv[(tv.min(1) <= hi).all(1) & (tv.max(1) >= lo).all(1)]
-    if len(tv) == 0:
-        return out
-    centre = tv.mean(1)
-    radius = np.linalg.norm(tv - centre[:, None], axis=2).max(1) + eps
+    keep = np.flatnonzero((tv.min(1) <= hi).all(1) & (tv.max(1) >= lo).all(1))
+    if len(keep) == 0:
+        return
+    centre = tv[keep].mean(1)
+    radius = np.linalg.norm(tv[keep] - centre[:, None], axis=2).max(1) + eps
     tree = cKDTree(points)
     step = max(1, chunk // max(1, len(points)))
-    for s in range(0, len(tv), step):
+    for s in range(0, len(keep), step):
         balls = tree.query_ball_point(centre[s:s + step], radius[s:s + step])
         sizes = np.fromiter(map(len, balls), np.int64, len(balls))
         if not sizes.any():
             continue
         pi = np.fromiter(itertools.chain.from_iterable(balls), np.int64, int(sizes.sum()))
-        ti = np.repeat(np.arange(s, s + len(balls)), sizes)
-        pi, ti = pi[~out[pi]], ti[~out[pi]]         # points already found need no more pairs
+        ti = keep[np.repeat(np.arange(s, s + len(balls)), sizes)]
+        if skip is not None:
+            pi, ti = pi[~skip[pi]], ti[~skip[pi]]
         cp = closest_points_on_triangles(points[pi], tv[ti, 0], tv[ti, 1], tv[ti, 2])
         hit = np.linalg.norm(cp - points[pi], axis=1) <= eps
-        out[pi[hit]] = True
+        yield pi[hit], ti[hit]
+
+
+def within_distance(points: np.ndarray, vertices: np.ndarray, tris: np.ndarray, eps: float,
+                    chunk: int = 2_000_000) -> np.ndarray:
+    """Whether each point lies within eps of one of the triangles (exact, as
+    `distance_to_triangles(...) <= eps`), measuring only the pairs that can be that close."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    out = np.zeros(len(points), bool)
+    if len(points) == 0 or len(tris) == 0:
+        return out
+    for pi, _ in _pairs_within(points, vertices[tris], eps, chunk, skip=out):
+        out[pi] = True              # points already found need no more pairs
     return out
+
+
+def labels_within(points: np.ndarray, vertices: np.ndarray, tris: np.ndarray, labels: np.ndarray,
+                  eps: float, chunk: int = 2_000_000) -> np.ndarray:
+    """How many distinct `labels` (one per triangle, e.g. its connected part) the triangles
+    within eps of each point carry (exact distances)."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(points) == 0 or len(tris) == 0:
+        return np.zeros(len(points), np.int64)
+    found = [np.stack([pi, labels[ti]], 1) for pi, ti in _pairs_within(points, vertices[tris], eps, chunk)]
+    pairs = np.unique(np.concatenate(found), axis=0) if found else np.zeros((0, 2), np.int64)
+    return np.bincount(pairs[:, 0], minlength=len(points))
 
 
 class TriangleLocator:

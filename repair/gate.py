@@ -18,13 +18,15 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from configs import GateConfig
 from polymesh import PolyMesh
 from polymesh.graph import boundary_edges, edge_island, nonmanifold_edges, region_boundary_vertices
 from polymesh.facing import inverted_faces
-from polymesh.proximity import closest_on_triangles, distance_to_triangles, within_distance
+from polymesh.proximity import closest_on_triangles, distance_to_triangles, labels_within, within_distance
 from polymesh.sampling import sample_surface
 from polymesh.rays import RayScene
 from polymesh.triangulate import triangle_normals, triangulate
@@ -67,6 +69,21 @@ class ReferenceNormals(RayScene):
     def within(self, points: np.ndarray, eps: float) -> np.ndarray:
         """Whether each point lies within eps of the reference (exact)."""
         return within_distance(points, self.mesh.vertices, self.tris, eps)
+
+    def parts_within(self, points: np.ndarray, eps: float) -> np.ndarray:
+        """How many of the reference's parts have a triangle within eps of each point (exact).
+        A part: triangles connected through shared corners, corners at the same position
+        counted as one (a triangle soup is still one part where it is closed)."""
+        def parts():
+            _, pos = np.unique(self.mesh.vertices, axis=0, return_inverse=True)
+            t = pos.reshape(-1)[self.tris]
+            e = np.concatenate([t[:, [0, 1]], t[:, [1, 2]]])
+            m = int(pos.max()) + 1 if len(pos) else 0
+            adj = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(m, m))
+            return connected_components(adj, directed=False)[1][t[:, 0]]
+
+        labels = self.mesh.cached("triangle_parts", parts)
+        return labels_within(points, self.mesh.vertices, self.tris, labels, eps)
 
 
 def _edge_set(edges: np.ndarray) -> set:
@@ -248,8 +265,11 @@ def overflow_ratio(points: np.ndarray, K: PolyMesh, eps: float, ref=None, normal
     """Share of `points` within eps of the mesh K (exact point-triangle distances).  With a
     reference (ours, `GateConfig.layered_overflow`), a point where the reference itself has
     two surfaces within 2 eps along the point's normal does not count: the patch lies on one
-    of them and K on the other (leaf cards stacked 0.002 apart, parts that touch), as in
-    the reference; a patch that lies over K where the reference has one surface still does."""
+    of them and K on the other (leaf cards stacked 0.002 apart), as in the reference; nor
+    does one within 2 eps of two of the reference's parts (parts that touch or pass through
+    each other, coplanar caps of wheels that overlap: Embree's repeated casts step over a
+    surface coincident with the one hit, so the rays alone miss those).  A patch that lies
+    over K where the reference has one surface of one part still does."""
     if len(points) == 0 or K.n_faces == 0:
         return 0.0
     tris, _ = triangulate(K)
@@ -257,6 +277,9 @@ def overflow_ratio(points: np.ndarray, K: PolyMesh, eps: float, ref=None, normal
     if ref is not None and normals is not None and near.any():
         i = np.flatnonzero(near)
         near[i[reference_layers(ref, points[i], normals[i], 2 * eps) >= 2]] = False
+        i = np.flatnonzero(near)
+        if len(i):
+            near[i[ref.parts_within(points[i], 2 * eps) >= 2]] = False
     return float(near.mean())
 
 

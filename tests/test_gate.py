@@ -489,6 +489,58 @@ def test_a_fill_between_stacked_cards_is_not_overflow_where_the_reference_is_sta
     assert not res.ok and res.reason.startswith("overflow")
 
 
+def test_a_fill_on_a_part_that_overlaps_another_coplanar_is_not_overflow_where_the_reference_has_both():
+    """Two coplanar quad sheets that overlap (wheels whose caps pass through each other), the
+    top one holed: its fill lies on the other sheet, as the clean one did.  Rays cast along
+    the normal see one surface there (Embree steps over the coincident one), so only counting
+    the reference's parts near the point excuses it; a reference with the other sheet alone
+    still refuses the same fill."""
+    from bench.inject import subdivide_reference
+    from conftest import grid_plane
+    from polymesh import PolyMesh
+    from repair.gate import reference_layers
+
+    a = grid_plane(8)
+    b = PolyMesh(a.vertices + [0.1, 0.05, 0.0], a.faces)         # no corner of b on a corner of a
+    clean = PolyMesh(np.concatenate([a.vertices, b.vertices]), np.concatenate([a.faces, b.faces + a.n_vertices]))
+    holed = remove_faces(clean, [27])
+    ref_n = ReferenceNormals(subdivide_reference(clean))
+    t = grow(holed, [26], 1)
+    t = t[t < 63]
+    c = np.concatenate(bfs_rings(holed, t, 1)[1:])
+    c = c[c < 63]
+    p = fill_candidates(holed, t, ref_n)[0]
+    on_fill = holed.vertices[holed.faces[26]].mean(0) + [0.2, 0, 0]   # in the hole, on b
+    assert reference_layers(ref_n, on_fill[None], np.array([[0, 0, 1.0]]), 2 / 256).tolist() == [1]
+    assert ref_n.parts_within(on_fill[None], 2 / 256).tolist() == [2]
+    absolute = GateConfig(relative_overflow=False)
+    res = check(holed, t, c, p, ref_n, absolute)[0]
+    assert res.ok and res.overflow == 0, res.reason
+    res = check(holed, t, c, p, ref_n, absolute.override(layered_overflow=False))[0]
+    assert not res.ok and res.reason.startswith("overflow")
+    single = ReferenceNormals(subdivide_reference(remove_faces(clean, np.arange(64))))   # b alone
+    res = check(holed, t, c, p, single, absolute)[0]
+    assert not res.ok and res.reason.startswith("overflow")
+
+
+def test_parts_within_counts_parts_not_triangles_and_merges_coincident_corners():
+    from conftest import grid_plane
+    from polymesh import PolyMesh
+    from polymesh.triangulate import triangulate
+
+    a = grid_plane(2)
+    tris, _ = triangulate(a)
+    soup = PolyMesh(a.vertices[tris].reshape(-1, 3), np.arange(3 * len(tris)).reshape(-1, 3))   # corners duplicated
+    far = PolyMesh(soup.vertices + [0, 0, 0.5], soup.faces)
+    two = PolyMesh(np.concatenate([soup.vertices, far.vertices]),
+                   np.concatenate([soup.faces, far.faces + soup.n_vertices]))
+    p = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, 0.25], [0.1, 0.1, 0.49], [5.0, 0, 0]])
+    assert ReferenceNormals(soup).parts_within(p, 0.02).tolist() == [1, 0, 0, 0]
+    assert ReferenceNormals(two).parts_within(p, 0.02).tolist() == [1, 0, 1, 0]
+    assert ReferenceNormals(two).parts_within(p, 0.3).tolist() == [1, 2, 1, 0]
+    assert ReferenceNormals(two).parts_within(p, 0.6).tolist() == [2, 2, 2, 0]
+
+
 def test_reference_layers_counts_the_surfaces_crossing_each_normal():
     from conftest import grid_plane
     from polymesh import PolyMesh

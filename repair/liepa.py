@@ -469,7 +469,7 @@ def _target_loops(mesh: PolyMesh, target: np.ndarray, reference=None,
                 out.append((t, lp, np.zeros((0, 3))))
                 done.add(frozenset(lp))
     tris, loops = fill_loops(mesh, he, fo, reference, on_target)
-    normals = None
+    normals, face_of_he, unclosed = None, None, []
     for t, lp in zip(tris, loops):
         if not on_target.intersection(lp) or frozenset(lp) in done:
             continue
@@ -496,15 +496,89 @@ def _target_loops(mesh: PolyMesh, target: np.ndarray, reference=None,
             # within half the gap the gate allows a new open edge to be off that rim
             path = _rim_path(mesh, reference, int(chain[0]), int(chain[-1]), gap, tol=gap / 2)
             if path is None:
-                path = np.zeros((0, 3))
-            poly = np.r_[chain, mesh.n_vertices + np.arange(len(path))]
-            if len(poly) < 3:
+                unclosed.append(chain)
+            else:
+                out.append(_chain_fill(mesh, reference, [chain], [path], normals, face_of_he))
+    # a chain the rim does not close back to itself may close through other chains: a band
+    # cut across a sheet leaves a chain on each side, joined along the rim on both edges
+    bridged = set()
+    for cycle, paths in _bridges(mesh, reference, unclosed, gap):
+        out.append(_chain_fill(mesh, reference, [unclosed[c] for c in cycle], paths, normals, face_of_he))
+        bridged.update(cycle)
+    for c, chain in enumerate(unclosed):        # else closed by the straight chord
+        if c not in bridged and len(chain) >= 3:
+            out.append(_chain_fill(mesh, reference, [chain], [np.zeros((0, 3))], normals, face_of_he))
+    return out
+
+
+def _chain_fill(mesh: PolyMesh, reference, chains: list, paths: list, normals, face_of_he) -> tuple:
+    """(triangles, polygon, rim points) of the polygon chain 0, path 0, chain 1, path 1, ...:
+    chains of mesh vertices in fill orientation, each followed by the reference rim points
+    (numbered after the mesh's vertices, in order) that lead to the next chain's start.  A
+    chain that ends where the next one starts (two rims pinched at a vertex) has it once."""
+    n_v = mesh.n_vertices
+    poly, adj, k = [], [], 0
+    for chain, path in zip(chains, paths):
+        poly += [np.asarray(chain), n_v + k + np.arange(len(path))]
+        # the normal across each chain edge (fill a -> b is the mesh half-edge b -> a); the rim: none
+        adj += [normals[face_of_he[(int(b), int(a))]] for a, b in zip(chain[:-1], chain[1:])]
+        adj += [np.zeros(3)] * (len(path) + 1)
+        k += len(path)
+    poly, adj = np.concatenate(poly), np.array(adj)       # adj[i]: the edge poly[i] -> poly[i + 1]
+    keep = poly != np.roll(poly, -1)
+    poly, adj = poly[keep], adj[keep]
+    extra = np.concatenate(paths)
+    P = np.concatenate([mesh.vertices, extra])[poly]
+    tris = poly[triangulate_loop(P, adj, mesh_chords(mesh, poly), reference)]
+    return tris, poly.tolist(), extra
+
+
+def _bridges(mesh: PolyMesh, reference, chains: list, gap: float) -> list:
+    """Cycles of hole chains joined along the reference's rim (ours): from each chain's end,
+    the reference's open rim is followed, on the side the mesh does not cover (half of it or
+    more farther than gap / 2 from the mesh), to the first start of another chain; a cycle
+    that comes back to its first chain is one polygon to fill (a strip cut across: the cut's
+    two sides).  Returns [(indices into chains, the rim points after each)]."""
+    if len(chains) < 2:
+        return []
+    loops, tree, which, at = reference.rim_loops()
+    if tree is None:
+        return []
+    V = mesh.vertices
+    (ds, i_s), (de, i_e) = tree.query(V[[c[0] for c in chains]]), tree.query(V[[c[-1] for c in chains]])
+    tris, _ = triangulate(mesh)
+    succ = {}
+    for k in range(len(chains)):
+        if de[k] > gap:
+            continue
+        L, j = which[i_e[k]], at[i_e[k]]
+        n = len(loops[L])
+        best = None
+        for step in (1, -1):
+            starts = [(((at[i_s[m]] - j) * step) % n, m) for m in range(len(chains))
+                      if ds[m] <= gap and which[i_s[m]] == L]
+            if not starts:
                 continue
-            P = np.concatenate([mesh.vertices[chain], path])
-            # the normal across each chain edge (fill a -> b is the mesh half-edge b -> a); the rim: none
-            adj = np.array([normals[face_of_he[(int(b), int(a))]] for a, b in zip(chain[:-1], chain[1:])]
-                           + [np.zeros(3)] * (len(path) + 1))
-            out.append((poly[triangulate_loop(P, adj, mesh_chords(mesh, chain), reference)], poly.tolist(), path))
+            steps, m = min(starts)
+            if m == k:                             # back to its own start first: the bite, refused
+                continue
+            pts = reference.mesh.vertices[loops[L][(j + step * np.arange(steps + 1)) % n]]
+            inner = pts[1:-1]
+            free = (distance_to_triangles(inner, V, tris, max_dist=gap) > gap / 2).mean() if len(inner) else 1.0
+            if free >= 0.5 and (best is None or free > best[0]):
+                best = (free, m, pts[_simplify(pts, gap / 2)][1:-1])
+        if best is not None:
+            succ[k] = best[1:]
+    used, out = set(), []
+    for k in succ:
+        cycle, cur = [k], succ[k][0]
+        while cur != k and cur in succ and cur not in cycle:
+            cycle.append(cur)
+            cur = succ[cur][0]
+        if cur != k or used.intersection(cycle):
+            continue
+        used.update(cycle)
+        out.append((cycle, [succ[c][1] for c in cycle]))
     return out
 
 

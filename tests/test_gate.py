@@ -275,6 +275,28 @@ def test_a_bite_out_of_a_sheets_border_is_filled_up_to_the_border(bite):
     assert distance_to_triangles(pts, out.vertices, tris).max() < 1e-9      # the bite is covered
 
 
+@pytest.mark.parametrize("band", [[3], [3, 4]])
+def test_a_band_cut_across_a_sheet_is_bridged_along_the_reference_rim(band):
+    """A band of columns removed right across a sheet leaves two pieces, each with a chain of
+    hole edges between two points of the outline: neither chain closes back to itself along
+    the reference's rim, but the two close through each other (the rim crossing the cut on
+    both sides).  The fill joins the pieces into one, open only where the sheet ends, and
+    covers the band."""
+    from conftest import grid_plane
+    from polymesh.graph import connected_components
+
+    clean = grid_plane(8)                      # face 8 i + j, i the column
+    cut = [8 * i + j for i in band for j in range(8)]
+    damaged = remove_faces(clean, cut)
+    assert len(connected_components(damaged)) == 2
+    rim = np.unique(clean.faces[cut])
+    seeds = [i for i in range(damaged.n_faces) if np.isin(damaged.faces[i], rim).any()]
+    out = _check_fill(clean, damaged, seeds)
+    assert len(connected_components(out)) == 1
+    assert ReferenceNormals(clean).along_rim(out.vertices, boundary_edges(out), 1e-3).all()
+    assert _covered(clean, cut, out) < 1e-3
+
+
 def _check_fill(clean, damaged, seeds):
     """Liepa's candidates for the region around `seeds`, gated; the merged mesh."""
     from bench.inject import subdivide_reference

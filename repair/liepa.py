@@ -470,6 +470,7 @@ def _target_loops(mesh: PolyMesh, target: np.ndarray, reference=None,
                 done.add(frozenset(lp))
     tris, loops = fill_loops(mesh, he, fo, reference, on_target)
     normals, face_of_he, unclosed = None, None, []
+    seen = set(done) | {frozenset(lp) for lp in loops}
     for t, lp in zip(tris, loops):
         if not on_target.intersection(lp) or frozenset(lp) in done:
             continue
@@ -500,15 +501,44 @@ def _target_loops(mesh: PolyMesh, target: np.ndarray, reference=None,
             else:
                 out.append(_chain_fill(mesh, reference, [chain], [path], normals, face_of_he))
     # a chain the rim does not close back to itself may close through other chains: a band
-    # cut across a sheet leaves a chain on each side, joined along the rim on both edges
+    # cut across a sheet leaves a chain on each side, joined along the rim at both ends; the
+    # others may lie off the target, or be what is left of a sheet: a loose face's outline
+    if reference is None:
+        return out
+    others = _loose_chains(mesh, he, on_rim, seen)
+    touching = [c for c in others if on_target.intersection(c.tolist())]
+    mine = len(unclosed) + len(touching)
+    if not mine:
+        return out
+    pool = unclosed + touching + [c for c in others if not on_target.intersection(c.tolist())]
+    if normals is None:
+        normals = mesh.face_normals()
+        face_of_he = {(int(u), int(v)): int(f) for (u, v), f in zip(he.tolist(), fo.tolist())}
     bridged = set()
-    for cycle, paths in _bridges(mesh, reference, unclosed, gap):
-        out.append(_chain_fill(mesh, reference, [unclosed[c] for c in cycle], paths, normals, face_of_he))
-        bridged.update(cycle)
-    for c, chain in enumerate(unclosed):        # else closed by the straight chord
+    for cycle, paths in _bridges(mesh, reference, pool, gap):
+        if min(cycle) < mine:                  # a cycle through a chain of this target
+            out.append(_chain_fill(mesh, reference, [pool[c] for c in cycle], paths, normals, face_of_he))
+            bridged.update(cycle)
+    for c, chain in enumerate(unclosed):       # else closed by the straight chord
         if c not in bridged and len(chain) >= 3:
             out.append(_chain_fill(mesh, reference, [chain], [np.zeros((0, 3))], normals, face_of_he))
     return out
+
+
+def _loose_chains(mesh: PolyMesh, he: np.ndarray, on_rim: dict, seen: set) -> list:
+    """The hole chains (runs of edges the reference does not share, in fill orientation) of
+    the open loops not among `seen` (frozensets of loop vertices), a loose face's outline
+    included (fill_loops leaves it out: filled alone, it would be its reversed twin)."""
+    chains = []
+    for verts, _ in rim_cycles(mesh, he):
+        lp = verts[::-1]
+        if frozenset(lp.tolist()) in seen:
+            continue
+        rim = np.array([on_rim[(int(b), int(a))] for a, b in zip(lp, np.roll(lp, -1))])
+        if rim.all() or not rim.any():
+            continue
+        chains += [lp[np.r_[run, (run[-1] + 1) % len(lp)]] for run in _runs(~rim)]
+    return chains
 
 
 def _chain_fill(mesh: PolyMesh, reference, chains: list, paths: list, normals, face_of_he) -> tuple:

@@ -275,13 +275,14 @@ def test_a_bite_out_of_a_sheets_border_is_filled_up_to_the_border(bite):
     assert distance_to_triangles(pts, out.vertices, tris).max() < 1e-9      # the bite is covered
 
 
-@pytest.mark.parametrize("band", [[3], [3, 4]])
-def test_a_band_cut_across_a_sheet_is_bridged_along_the_reference_rim(band):
+@pytest.mark.parametrize("band,sides", [([3], "both"), ([3, 4], "both"), ([3, 4], "one")])
+def test_a_band_cut_across_a_sheet_is_bridged_along_the_reference_rim(band, sides):
     """A band of columns removed right across a sheet leaves two pieces, each with a chain of
     hole edges between two points of the outline: neither chain closes back to itself along
     the reference's rim, but the two close through each other (the rim crossing the cut on
-    both sides).  The fill joins the pieces into one, open only where the sheet ends, and
-    covers the band."""
+    both sides), also when the region holds one side's faces only (the other side's points
+    may map elsewhere).  The fill joins the pieces into one, open only where the sheet ends,
+    and covers the band."""
     from conftest import grid_plane
     from polymesh.graph import connected_components
 
@@ -291,6 +292,9 @@ def test_a_band_cut_across_a_sheet_is_bridged_along_the_reference_rim(band):
     assert len(connected_components(damaged)) == 2
     rim = np.unique(clean.faces[cut])
     seeds = [i for i in range(damaged.n_faces) if np.isin(damaged.faces[i], rim).any()]
+    if sides == "one":
+        left = connected_components(damaged)[0]
+        seeds = [i for i in seeds if i in set(left.tolist())]
     out = _check_fill(clean, damaged, seeds)
     assert len(connected_components(out)) == 1
     assert ReferenceNormals(clean).along_rim(out.vertices, boundary_edges(out), 1e-3).all()

@@ -13,7 +13,7 @@ undone) is run through the detector too: where the detector flags it, no repair 
 paper's criterion, and the rate is also printed without those meshes.
 
     .venv/bin/python -m bench.repair_bench [--meshes 40] [--workers 1] [--repairers flip,liepa]
-                                           [--weights CKPT] [--sampling NAME=VALUE ...]
+                                           [--weights CKPT] [--sampling NAME=VALUE ...] [--region NAME=VALUE ...]
 """
 from __future__ import annotations
 
@@ -26,7 +26,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from bench.detection_bench import dev_meshes
-from configs import RoundsConfig, SamplingConfig
+from configs import RegionConfig, RoundsConfig, SamplingConfig
 from pipeline.batch import repair_batch
 from pipeline.cli import parse_settings
 from polymesh import PolyMesh, load, save
@@ -132,6 +132,8 @@ def main(argv=None):
     ap.add_argument("--weights", default=None, help="MeshFIM checkpoint (default: the shipped weights)")
     ap.add_argument("--sampling", action="append", default=[], metavar="NAME=VALUE",
                     help="a SamplingConfig field for MeshFIM (repeatable)")
+    ap.add_argument("--region", action="append", default=[], metavar="NAME=VALUE",
+                    help="a RegionConfig field for Alg. 2 (repeatable)")
     args = ap.parse_args(argv)
     sampling = SamplingConfig().override(**parse_settings(args.sampling))
     root = Path(args.out)
@@ -142,7 +144,8 @@ def main(argv=None):
     t0 = time.time()
     stats = repair_batch(root / "set" / "in", root / "set" / "refs", root / "out", workers=args.workers,
                          rounds=RoundsConfig(repairers=tuple(args.repairers.split(","))), progress=True,
-                         weights=args.weights, sampling=sampling)
+                         weights=args.weights, sampling=sampling,
+                         reg_cfg=RegionConfig().override(**parse_settings(args.region)))
     wall = time.time() - t0
     recs = {m["name"]: m for m in json.loads((root / "out" / "stats.json").read_text())["meshes"]}
     damaged = [n for n, t in truth.items() if t["kind"] != "clean"]

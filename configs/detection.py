@@ -81,7 +81,7 @@ class DetectConfig(Overridable):
 
 
 @dataclass(frozen=True)
-class RegionConfig:
+class RegionConfig(Overridable):
     w_B: int = 3     # target grown by this many BFS rings around the seed faces
     w_ctx: int = 1   # context: BFS rings around the target's boundary
     # Ours, off (0 = the paper): a hole cluster also seeds the faces whose open edge passes

@@ -72,6 +72,7 @@ def repair_one(job: dict, meshfim=None, warning: str | None = None) -> dict:
     try:
         cfg = RoundsConfig(**job["rounds"]).override(seed=job["seed"])
         det_cfg = DetectConfig(**job["detect"])
+        reg_cfg = RegionConfig(**job.get("region", {}))
         gate_cfg = GateConfig(**job["gate"])
         if job["ref"] is None:
             raise MeshError("no reference mesh found")
@@ -83,7 +84,7 @@ def repair_one(job: dict, meshfim=None, warning: str | None = None) -> dict:
             ref = load(job["ref"]).validate()
         except MeshError as exc:
             raise MeshError(f"reference {Path(job['ref']).name}: {exc}") from None
-        res = repair_mesh(mesh, ref, det_cfg, RegionConfig(), gate_cfg, cfg, meshfim=meshfim)
+        res = repair_mesh(mesh, ref, det_cfg, reg_cfg, gate_cfg, cfg, meshfim=meshfim)
         changed = res.faces_changed > 0 or res.faces_added > 0
         if changed and src.suffix.lower() in (".obj", ".ply"):
             save(res.mesh, dst)
@@ -175,6 +176,7 @@ def _ray_start(workers: int, address: str | None):
 def repair_batch(meshes: Path, ref_dir: Path | None, out: Path, workers: int = 0, address: str | None = None,
                  rounds: RoundsConfig = RoundsConfig(), det_cfg: DetectConfig = DetectConfig(),
                  gate_cfg: GateConfig = GateConfig(), weights: str | None = None, use_meshfim: bool = True,
+                 reg_cfg: RegionConfig = RegionConfig(),
                  progress: bool = True, ref: Path | None = None, sampling: SamplingConfig = SamplingConfig()) -> dict:
     meshes, out = Path(meshes), Path(out)
     if meshes.is_dir() and (out.resolve() == meshes.resolve() or meshes.resolve() in out.resolve().parents):
@@ -194,7 +196,7 @@ def repair_batch(meshes: Path, ref_dir: Path | None, out: Path, workers: int = 0
         refp = ref if ref is not None else (reference_for(Path(rel), ref_dir) if ref_dir else None)
         jobs.append({"mesh": str(p), "ref": str(refp) if refp else None, "rel": rel, "out": str(out),
                      "seed": mesh_seed(rounds.seed, rel), "rounds": asdict(rounds),
-                     "detect": asdict(det_cfg), "gate": asdict(gate_cfg)})
+                     "detect": asdict(det_cfg), "region": asdict(reg_cfg), "gate": asdict(gate_cfg)})
     use = use_meshfim and "meshfim" in rounds.repairers
     bar = Progress(len(paths), "repair", stream=sys.stderr) if progress else None
     done_before = len(records)

@@ -105,7 +105,7 @@ def cmd_export(args) -> int:
 def cmd_repair(args) -> int:
     import os
 
-    from configs import DetectConfig, GateConfig, RoundsConfig, SamplingConfig
+    from configs import DetectConfig, GateConfig, RegionConfig, RoundsConfig, SamplingConfig
     from .batch import repair_batch
 
     meshes = Path(args.meshes)
@@ -115,18 +115,20 @@ def cmd_repair(args) -> int:
     if args.ref_dir is None and args.ref is None:
         print("meshfim repair: give --ref-dir REFS (or --ref FILE for one mesh)", file=sys.stderr)
         return 2
-    groups = {"detect": {}, "gate": {}, "rounds": {}, "sampling": {}}
+    groups = {"detect": {}, "region": {}, "gate": {}, "rounds": {}, "sampling": {}}
     for item in args.set or []:
         key, _, val = item.partition("=")
         group, _, name = key.partition(".")
         if group not in groups or not name:
-            print(f"meshfim repair: --set expects detect.NAME=V, gate.NAME=V, rounds.NAME=V or sampling.NAME=V, "
+            print(f"meshfim repair: --set expects detect.NAME=V, region.NAME=V, gate.NAME=V, rounds.NAME=V or "
+                  f"sampling.NAME=V, "
                   f"got {item!r}",
                   file=sys.stderr)
             return 2
         groups[group].update(parse_settings([f"{name}={val}"]))
     try:
         det_cfg = DetectConfig().override(**groups["detect"])
+        reg_cfg = RegionConfig().override(**groups["region"])
         gate_cfg = GateConfig().override(**groups["gate"])
         sampling = SamplingConfig().override(**groups["sampling"])
         rounds = RoundsConfig().override(T=args.rounds, seed=args.seed, **groups["rounds"])
@@ -139,7 +141,7 @@ def cmd_repair(args) -> int:
     try:
         stats = repair_batch(meshes, Path(args.ref_dir) if args.ref_dir else None, Path(args.out),
                              workers=workers, address=args.address, rounds=rounds, det_cfg=det_cfg,
-                             gate_cfg=gate_cfg, weights=args.weights, sampling=sampling, progress=not args.quiet,
+                             reg_cfg=reg_cfg, gate_cfg=gate_cfg, weights=args.weights, sampling=sampling, progress=not args.quiet,
                              ref=Path(args.ref) if args.ref else None)
     except ValueError as exc:
         print(f"meshfim repair: {exc}", file=sys.stderr)
@@ -232,7 +234,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--repairers", help="comma-separated order, default meshfim,flip,liepa,refill,drop")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--set", action="append", metavar="GROUP.NAME=VALUE",
-                   help="override a setting: detect.*, gate.*, rounds.*, sampling.* (MeshFIM's decoding), "
+                   help="override a setting: detect.*, region.*, gate.*, rounds.*, sampling.* (MeshFIM's decoding), "
                         "e.g. --set sampling.face_retries=0")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_repair)

@@ -395,3 +395,22 @@ def test_repair_takes_meshfims_sampling_settings(tmp_path, capsys):
                "--workers", "0", "--quiet", "--set", "sampling.no_such_setting=1"])
     err = capsys.readouterr().err.strip().splitlines()
     assert rc == 2 and len(err) == 1 and "no_such_setting" in err[0] and not (tmp_path / "o").exists()
+
+
+def test_repair_takes_alg2_region_settings(tmp_path):
+    """`--set region.NAME=V` reaches Alg. 2 in every mesh's job: with no rings grown around
+    the seeds (w_B = 0) the flipped rock's first region is the flipped faces' seeds alone,
+    smaller than with the paper's 3 rings."""
+    from pipeline.cli import main
+
+    (tmp_path / "m").mkdir()
+    shutil.copy(SAMPLES / "meshes" / "rock_flipped.obj", tmp_path / "m")
+    sizes = {}
+    for w in (0, 3):
+        out = tmp_path / f"o{w}"
+        rc = main(["repair", str(tmp_path / "m"), "--ref-dir", str(SAMPLES / "refs"), "--out", str(out),
+                   "--workers", "0", "--quiet", "--repairers", "flip", "--set", f"region.w_B={w}"])
+        rec = json.loads((out / "records" / "rock_flipped.obj.json").read_text())
+        assert rc == 0 and rec["status"] == "repaired"
+        sizes[w] = rec["rounds"][0]["regions"][0]["target_faces"]
+    assert 0 < sizes[0] < sizes[3]

@@ -288,11 +288,79 @@ def fill_candidates(mesh: PolyMesh, target: np.ndarray, reference, gap: float = 
     if closed:
         loops = [it for it in loops if frozenset(it[1]) not in closed]
     out = []
-    for how in PROJECTIONS:
-        p = _fill(mesh, target, loops, reference, how, gap, max_off, facing_radius)
-        if p is not None:
-            out.append(p)
+    ringed = _with_islands(mesh, loops, reference, gap) if reference is not None else loops
+    for found in ([ringed, loops] if ringed is not loops else [loops]):
+        for how in PROJECTIONS:
+            p = _fill(mesh, target, found, reference, how, gap, max_off, facing_radius)
+            if p is not None:
+                out.append(p)
     return out
+
+
+def _with_islands(mesh: PolyMesh, loops: list, reference, gap: float) -> list:
+    """The loops with each hole that has loose faces inside it (ours: a face every edge of
+    which is open, none along the reference's rim, all its corners within the hole's
+    bounding ball) filled as a ring round them: the hole's loop and the island's outline
+    joined by a keyhole cut between their closest vertices, one polygon for Liepa's
+    programme; an island pinched to the hole at one corner is a detour of the loop there (a
+    hole grown round a face leaves the face floating in it, and a fill that ignores it
+    covers the surface there twice, or not at all).  The same list (`is` loops)
+    when no hole has an island."""
+    he, fo = open_half_edges(mesh)
+    if len(he) == 0:
+        return loops
+    sizes = mesh.face_sizes
+    loose = np.flatnonzero(np.bincount(fo, minlength=mesh.n_faces) == sizes)
+    if len(loose) == 0:
+        return loops
+    along = reference.along_rim(mesh.vertices, he, gap)
+    loose = [f for f in loose if not along[fo == f].any()]
+    V = mesh.vertices
+    normals = mesh.face_normals()
+    face_of_he = {(int(u), int(v)): int(f) for (u, v), f in zip(he.tolist(), fo.tolist())}
+    out, used, changed = [], set(), False
+    for t, lp, extra in loops:
+        if t is None:
+            out.append((t, lp, extra))
+            continue
+        Vx = np.concatenate([V, extra])                  # a bite's rim points after the mesh's
+        c = Vx[lp].mean(0)
+        r = np.linalg.norm(Vx[lp] - c, axis=1).max()
+        poly = list(lp)
+        for f in loose:
+            corners = mesh.faces[f][:sizes[f]]
+            shared = set(corners.tolist()) & set(poly)
+            if f in used or len(shared) > 1 or (np.linalg.norm(V[corners] - c, axis=1) > r).any():
+                continue
+            island = corners[::-1].tolist()              # its outline in fill orientation
+            if shared:                                   # pinched to the hole at a corner: the detour there
+                v = shared.pop()
+                k, j = poly.index(v), island.index(v)
+                poly = poly[:k + 1] + island[j + 1:] + island[:j] + poly[k:]
+            else:
+                d = np.linalg.norm(Vx[poly][:, None] - V[island][None], axis=2)
+                i, j = np.unravel_index(np.argmin(d), d.shape)
+                poly = poly[i:] + poly[:i + 1] + island[j:] + island[:j + 1]
+            used.add(f)
+        if len(poly) == len(lp):
+            out.append((t, lp, extra))
+            continue
+        changed = True
+        n = len(poly)
+        adj = np.array([normals[face_of_he[(b, a)]] if (b, a) in face_of_he else np.zeros(3)
+                        for a, b in zip(poly, poly[1:] + poly[:1])])
+        # the two copies of each cut end are never joined (a chord of length 0)
+        pos = {}
+        for k, v in enumerate(poly):
+            pos.setdefault(v, []).append(k)
+        twins = [(ks[0], k) for ks in pos.values() if len(ks) > 1 for k in ks[1:]]
+        taken = np.concatenate([mesh_chords(mesh, poly).reshape(-1, 2), np.array(twins).reshape(-1, 2)])
+        tri = np.asarray(poly)[triangulate_loop(Vx[poly], adj, taken, reference)]
+        if n > 3 and (tri[:, 0] == tri[:, 1]).any() | (tri[:, 1] == tri[:, 2]).any() | (tri[:, 0] == tri[:, 2]).any():
+            out.append((t, lp, extra))                   # no fill avoids a cut end's twin
+            continue
+        out.append((tri, poly, extra))
+    return out if changed else loops
 
 
 def _fit(V: np.ndarray, tris: np.ndarray, loop: np.ndarray, reference, projection: str, factor: float,

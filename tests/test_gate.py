@@ -301,6 +301,28 @@ def test_a_band_cut_across_a_sheet_is_bridged_along_the_reference_rim(band, side
     assert _covered(clean, cut, out) < 1e-3
 
 
+@pytest.mark.parametrize("kept_corner", [None, 36])
+def test_a_hole_round_a_loose_face_is_filled_as_a_ring_round_it(kept_corner):
+    """A hole grown round a face leaves it floating inside (every edge open), on its own or
+    pinched to the hole's rim at a corner.  The fill is a ring joining the hole's rim and the
+    face's outline: the merged sheet is open only along its outline, the face kept as it is,
+    the hole covered; a fill that ignored the face would lie over it."""
+    from conftest import grid_plane
+
+    clean = grid_plane(8)                      # face 8 i + j; the loose one is 27
+    ring = [f for f in (18, 19, 20, 26, 28, 34, 35, 36) if f != kept_corner]
+    damaged = remove_faces(clean, ring)
+    keep = np.setdiff1d(np.arange(clean.n_faces), ring)
+    island = int(np.flatnonzero(keep == 27)[0])
+    rim = np.unique(clean.faces[ring])
+    seeds = [i for i in range(damaged.n_faces) if i != island and np.isin(damaged.faces[i], rim).any()]
+    out = _check_fill(clean, damaged, seeds)
+    assert any((f == damaged.faces[island]).all() for f in out.faces)     # the loose face, as it was
+    key = lambda e: set(map(tuple, np.sort(e, 1).tolist()))
+    assert key(boundary_edges(out)) == key(boundary_edges(clean))
+    assert _covered(clean, ring, out) < 1e-3
+
+
 def _check_fill(clean, damaged, seeds):
     """Liepa's candidates for the region around `seeds`, gated; the merged mesh."""
     from bench.inject import subdivide_reference

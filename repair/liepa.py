@@ -300,7 +300,8 @@ def fill_candidates(mesh: PolyMesh, target: np.ndarray, reference, gap: float = 
 def _with_islands(mesh: PolyMesh, loops: list, reference, gap: float) -> list:
     """The loops with each hole that has loose faces inside it (ours: a face every edge of
     which is open, none along the reference's rim, all its corners within the hole's
-    bounding ball) filled as a ring round them: the hole's loop and the island's outline
+    bounding ball, and within gap of the hole's plain fill unless it is pinched to the rim
+    at a corner) filled as a ring round them: the hole's loop and the island's outline
     joined by a keyhole cut between their closest vertices, one polygon for Liepa's
     programme; an island pinched to the hole at one corner is a detour of the loop there (a
     hole grown round a face leaves the face floating in it, and a fill that ignores it
@@ -332,6 +333,8 @@ def _with_islands(mesh: PolyMesh, loops: list, reference, gap: float) -> list:
             shared = set(corners.tolist()) & set(poly)
             if f in used or len(shared) > 1 or (np.linalg.norm(V[corners] - c, axis=1) > r).any():
                 continue
+            if not shared and (distance_to_triangles(V[corners], Vx, np.asarray(t), max_dist=gap) > gap).any():
+                continue                                 # a free island must lie on the hole's plain fill
             island = corners[::-1].tolist()              # its outline in fill orientation
             if shared:                                   # pinched to the hole at a corner: the detour there
                 v = shared.pop()
@@ -539,6 +542,13 @@ def _target_loops(mesh: PolyMesh, target: np.ndarray, reference=None,
     tris, loops = fill_loops(mesh, he, fo, reference, on_target)
     normals, face_of_he, unclosed = None, None, []
     seen = set(done) | {frozenset(lp) for lp in loops}
+    # the rim edges those loops already fill: a run of the whole rim chained through a pinch
+    # can repeat one, and a second fill on it would make it non-manifold
+    claimed = {frozenset(e) for _, lp, _ in out for e in zip(lp, lp[1:] + lp[:1])}
+
+    def free(chain) -> bool:
+        return not any(frozenset(e) in claimed for e in zip(chain[:-1].tolist(), chain[1:].tolist()))
+
     for t, lp in zip(tris, loops):
         if not on_target.intersection(lp) or frozenset(lp) in done:
             continue
@@ -559,21 +569,21 @@ def _target_loops(mesh: PolyMesh, target: np.ndarray, reference=None,
             face_of_he = {(int(u), int(v)): int(f) for (u, v), f in zip(he.tolist(), fo.tolist())}
         for run in _runs(~rim):                    # edges run[0] .. run[-1]: vertices lp[run[0] .. run[-1] + 1]
             chain = lp[np.r_[run, (run[-1] + 1) % len(lp)]]
-            if not on_target.intersection(chain.tolist()):
+            if not on_target.intersection(chain.tolist()) or not free(chain):
                 continue
             # closed along the reference's rim from the chain's end back to its start, to
             # within half the gap the gate allows a new open edge to be off that rim
             path = _rim_path(mesh, reference, int(chain[0]), int(chain[-1]), gap, tol=gap / 2)
             if path is None:
                 unclosed.append(chain)
-            else:
-                out.append(_chain_fill(mesh, reference, [chain], [path], normals, face_of_he))
+            elif (fill := _chain_fill(mesh, reference, [chain], [path], normals, face_of_he)) is not None:
+                out.append(fill)
     # a chain the rim does not close back to itself may close through other chains: a band
     # cut across a sheet leaves a chain on each side, joined along the rim at both ends; the
     # others may lie off the target, or be what is left of a sheet: a loose face's outline
     if reference is None:
         return out
-    others = _loose_chains(mesh, he, on_rim, seen)
+    others = [c for c in _loose_chains(mesh, he, on_rim, seen) if free(c)]
     touching = [c for c in others if on_target.intersection(c.tolist())]
     mine = len(unclosed) + len(touching)
     if not mine:
@@ -584,12 +594,15 @@ def _target_loops(mesh: PolyMesh, target: np.ndarray, reference=None,
         face_of_he = {(int(u), int(v)): int(f) for (u, v), f in zip(he.tolist(), fo.tolist())}
     bridged = set()
     for cycle, paths in _bridges(mesh, reference, pool, gap):
-        if min(cycle) < mine:                  # a cycle through a chain of this target
-            out.append(_chain_fill(mesh, reference, [pool[c] for c in cycle], paths, normals, face_of_he))
+        if min(cycle) >= mine:                 # no chain of this target in it
+            continue
+        if (fill := _chain_fill(mesh, reference, [pool[c] for c in cycle], paths, normals, face_of_he)) is not None:
+            out.append(fill)
             bridged.update(cycle)
     for c, chain in enumerate(unclosed):       # else closed by the straight chord
-        if c not in bridged and len(chain) >= 3:
-            out.append(_chain_fill(mesh, reference, [chain], [np.zeros((0, 3))], normals, face_of_he))
+        if c not in bridged and (fill := _chain_fill(mesh, reference, [chain], [np.zeros((0, 3))], normals,
+                                                     face_of_he)) is not None:
+            out.append(fill)
     return out
 
 
@@ -613,7 +626,8 @@ def _chain_fill(mesh: PolyMesh, reference, chains: list, paths: list, normals, f
     """(triangles, polygon, rim points) of the polygon chain 0, path 0, chain 1, path 1, ...:
     chains of mesh vertices in fill orientation, each followed by the reference rim points
     (numbered after the mesh's vertices, in order) that lead to the next chain's start.  A
-    chain that ends where the next one starts (two rims pinched at a vertex) has it once."""
+    chain that ends where the next one starts (two rims pinched at a vertex) has it once
+    (None when fewer than 3 are left)."""
     n_v = mesh.n_vertices
     poly, adj, k = [], [], 0
     for chain, path in zip(chains, paths):
@@ -625,6 +639,8 @@ def _chain_fill(mesh: PolyMesh, reference, chains: list, paths: list, normals, f
     poly, adj = np.concatenate(poly), np.array(adj)       # adj[i]: the edge poly[i] -> poly[i + 1]
     keep = poly != np.roll(poly, -1)
     poly, adj = poly[keep], adj[keep]
+    if len(poly) < 3:
+        return None
     extra = np.concatenate(paths)
     P = np.concatenate([mesh.vertices, extra])[poly]
     tris = poly[triangulate_loop(P, adj, mesh_chords(mesh, poly), reference)]

@@ -381,6 +381,13 @@ def test_a_hole_touching_the_outline_at_a_vertex_is_filled():
     key = lambda e: set(map(tuple, np.sort(e, 1).tolist()))
     assert key(boundary_edges(out)) == key(boundary_edges(clean))    # the outline, exactly
     assert _covered(clean, [hole], out) < 1e-9
+    # each of the hole's rim edges is filled once, and nothing else is
+    from bench.inject import subdivide_reference
+    from repair.liepa import _target_loops
+
+    loops = _target_loops(damaged, grow(damaged, [hole - 1, hole + 1], 1), ReferenceNormals(subdivide_reference(clean)))
+    filled = [frozenset(e) for t, lp, _ in loops if t is not None for e in zip(lp, lp[1:] + lp[:1])]
+    assert len(filled) == len(set(filled)) == 3
 
 
 def test_a_slit_the_reference_has_too_is_never_closed():

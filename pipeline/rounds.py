@@ -86,8 +86,22 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
             rec["verdict"] = f"worse after round {r - 1} ({n_points} > {undo[2]} broken points): its patches undone"
             status = "broken"
             # the next round starts again from the mesh as it was, with those patches barred
-            # (ours): the repairers' next candidates get their turn
-            banned |= last_prints
+            # (ours): the repairers' next candidates get their turn.  Where the round merged
+            # several, each is tried alone on the mesh as it was, and only those that alone
+            # leave more broken points are barred (a good flip-back is not lost with a bad
+            # fill of the same round); if none does alone, all are
+            bad = set()
+            if len(undo[3]) > 1:
+                before_u = frame.apply_mesh(cur)
+                for t_, w_ in undo[3]:
+                    alone = _merge(cur, origin, before_u, frame, [(t_, w_)])[0]
+                    t0 = time.perf_counter()
+                    worse = sum(c.size for c in detect(alone, reference, det_cfg).clusters) > undo[2]
+                    secs["detect"] += time.perf_counter() - t0
+                    if worse:
+                        bad.add(_fingerprint(t_, w_))
+            banned |= bad or last_prints
+            rec["barred"] = len(bad or last_prints)
             undo = None
             continue
         if n_points == 0 or n_points <= cfg.tau_fp:
@@ -147,20 +161,25 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
             status = "broken"
             # nothing changed: the next detection would find the same; stop here
             break
-        undo = (cur, origin, n_points)
+        undo = (cur, origin, n_points, accepted)
         last_prints = {_fingerprint(t, w) for t, w in accepted}
-        merged_u = gate_mod.apply(cur_u, accepted)
-        # back to input coordinates: old vertices exactly, new ones mapped
-        new_v = frame.invert(merged_u.vertices[cur.n_vertices:])
-        keep = np.ones(cur.n_faces, bool)
-        for target, _ in accepted:
-            keep[target] = False
-        origin = np.concatenate([origin[keep], np.full(merged_u.n_faces - int(keep.sum()), -1)])
-        cur = PolyMesh(np.concatenate([cur.vertices, new_v]), merged_u.faces)
+        cur, origin = _merge(cur, origin, cur_u, frame, accepted)
     kept_input = int((origin >= 0).sum())
     secs["total"] = time.perf_counter() - t_all
     return RepairResult(cur, status, fixed, rounds, {k: round(v, 3) for k, v in secs.items()},
                         faces_changed=n_input - kept_input, faces_added=int((origin < 0).sum()))
+
+
+def _merge(cur: PolyMesh, origin: np.ndarray, cur_u: PolyMesh, frame, accepted) -> tuple[PolyMesh, np.ndarray]:
+    """The accepted patches merged (unit-sphere frame) and brought back to input coordinates:
+    old vertices exactly, new ones mapped; with each face's input index (-1 if new)."""
+    merged_u = gate_mod.apply(cur_u, accepted)
+    new_v = frame.invert(merged_u.vertices[cur.n_vertices:])
+    keep = np.ones(cur.n_faces, bool)
+    for target, _ in accepted:
+        keep[target] = False
+    origin = np.concatenate([origin[keep], np.full(merged_u.n_faces - int(keep.sum()), -1)])
+    return PolyMesh(np.concatenate([cur.vertices, new_v]), merged_u.faces), origin
 
 
 def _fingerprint(target, welded) -> str:

@@ -129,6 +129,38 @@ def test_a_round_that_leaves_the_mesh_worse_is_undone_and_its_patches_never_retu
     assert np.array_equal(res.mesh.faces, bad.faces) and np.array_equal(res.mesh.vertices, bad.vertices)
 
 
+class _InvertingOneRepairer(_InvertingRepairer):
+    """The same bad proposal, only for the region holding face `only` (none elsewhere)."""
+
+    def __init__(self, only):
+        self.only = only
+
+    def candidates(self, mesh, target, reference, **kw):
+        return super().candidates(mesh, target, reference, **kw) if self.only in target else []
+
+
+def test_an_undone_round_bars_only_the_patches_that_alone_leave_the_mesh_worse(sphere):
+    """Two flips far apart in one round: flip-back repairs the first, a bad proposal for the
+    second (its region wound the other way) makes the mesh worse, and the round is undone.
+    Tried alone, only the bad patch leaves more broken points, so only it is barred: the next
+    round merges the flip-back again, and flip-back then takes the second region too."""
+    from bench.inject import subdivide_reference
+    from configs import GateConfig
+
+    c = sphere.face_centroids()
+    far = int(np.argmin(c @ c[40]))
+    bad = flip_faces(sphere, [40, far])
+    res = repair_mesh(bad, subdivide_reference(sphere), gate_cfg=GateConfig(forbid_inverted=False),
+                      cfg=RoundsConfig(repairers=("meshfim", "flip"), seal=False), meshfim=_InvertingOneRepairer(far))
+    first, second, third = res.rounds[:3]
+    assert sorted(e["fixed_by"] or e["undone"] for e in first["regions"]) == ["flip", "meshfim"]
+    assert second["verdict"].startswith("worse after round 1") and second["barred"] == 1
+    assert sorted(e["fixed_by"] for e in third["regions"]) == ["flip", "flip"]
+    assert res.status == "repaired"
+    cycles = lambda m: {tuple(np.roll(f, -int(np.argmin(f))).tolist()) for f in m.faces}
+    assert cycles(res.mesh) == cycles(sphere)
+
+
 @pytest.mark.slow
 def test_batch_outputs_errors_and_clean_copies(tmp_path):
     meshes, refs = corpus(tmp_path)

@@ -141,7 +141,8 @@ def cmd_repair(args) -> int:
     try:
         stats = repair_batch(meshes, Path(args.ref_dir) if args.ref_dir else None, Path(args.out),
                              workers=workers, address=args.address, rounds=rounds, det_cfg=det_cfg,
-                             reg_cfg=reg_cfg, gate_cfg=gate_cfg, weights=args.weights, sampling=sampling, progress=not args.quiet,
+                             reg_cfg=reg_cfg, gate_cfg=gate_cfg, weights=args.weights, sampling=sampling,
+                             progress=not args.quiet,
                              ref=Path(args.ref) if args.ref else None)
     except ValueError as exc:
         print(f"meshfim repair: {exc}", file=sys.stderr)

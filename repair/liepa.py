@@ -297,6 +297,12 @@ def fill_candidates(mesh: PolyMesh, target: np.ndarray, reference, gap: float = 
     return out
 
 
+def _across(mesh: PolyMesh, he: np.ndarray, fo: np.ndarray) -> dict:
+    """Open half-edge (u, v) -> the normal of its face: the face across the fill edge v -> u."""
+    normals = mesh.face_normals()
+    return {(int(u), int(v)): normals[f] for (u, v), f in zip(he.tolist(), fo.tolist())}
+
+
 def _with_islands(mesh: PolyMesh, loops: list, reference, gap: float) -> list:
     """The loops with each hole that has loose faces inside it (ours: a face every edge of
     which is open, none along the reference's rim, all its corners within the hole's
@@ -315,10 +321,9 @@ def _with_islands(mesh: PolyMesh, loops: list, reference, gap: float) -> list:
     if len(loose) == 0:
         return loops
     along = reference.along_rim(mesh.vertices, he, gap)
-    loose = [f for f in loose if not along[fo == f].any()]
+    loose = loose[np.bincount(fo[along], minlength=mesh.n_faces)[loose] == 0]
     V = mesh.vertices
-    normals = mesh.face_normals()
-    face_of_he = {(int(u), int(v)): int(f) for (u, v), f in zip(he.tolist(), fo.tolist())}
+    across = _across(mesh, he, fo)
     out, used, changed = [], set(), False
     for t, lp, extra in loops:
         if t is None:
@@ -350,8 +355,7 @@ def _with_islands(mesh: PolyMesh, loops: list, reference, gap: float) -> list:
             continue
         changed = True
         n = len(poly)
-        adj = np.array([normals[face_of_he[(b, a)]] if (b, a) in face_of_he else np.zeros(3)
-                        for a, b in zip(poly, poly[1:] + poly[:1])])
+        adj = np.array([across.get((b, a), np.zeros(3)) for a, b in zip(poly, poly[1:] + poly[:1])])
         # the two copies of each cut end are never joined (a chord of length 0)
         pos = {}
         for k, v in enumerate(poly):
@@ -492,13 +496,18 @@ def _rim_path(mesh: PolyMesh, reference, a: int, b: int, gap: float, tol: float)
         inner = pts[1:-1]
         if len(inner) == 0:
             return np.zeros((0, 3))
-        free = (distance_to_triangles(inner, V, tris, max_dist=gap) > gap / 2).mean()
+        free = _uncovered(inner, V, tris, gap)
         if best is None or free > best[0]:
             best = (free, pts)
     if best[0] < 0.5:                            # both ways run along the mesh: not a bite
         return None
     pts = best[1]
     return pts[_simplify(pts, tol)][1:-1]
+
+
+def _uncovered(points: np.ndarray, V: np.ndarray, tris: np.ndarray, gap: float) -> float:
+    """The share of `points` (reference rim points) farther than gap / 2 from the mesh."""
+    return float((distance_to_triangles(points, V, tris, max_dist=gap) > gap / 2).mean()) if len(points) else 1.0
 
 
 def _runs(mask: np.ndarray) -> list[np.ndarray]:
@@ -540,7 +549,7 @@ def _target_loops(mesh: PolyMesh, target: np.ndarray, reference=None,
                 out.append((t, lp, np.zeros((0, 3))))
                 done.add(frozenset(lp))
     tris, loops = fill_loops(mesh, he, fo, reference, on_target)
-    normals, face_of_he, unclosed = None, None, []
+    across, unclosed = None, []
     seen = set(done) | {frozenset(lp) for lp in loops}
     # the rim edges those loops already fill: a run of the whole rim chained through a pinch
     # can repeat one, and a second fill on it would make it non-manifold
@@ -564,9 +573,7 @@ def _target_loops(mesh: PolyMesh, target: np.ndarray, reference=None,
         if not rim.any():
             out.append((t, lp.tolist(), np.zeros((0, 3))))
             continue
-        if normals is None:
-            normals = mesh.face_normals()
-            face_of_he = {(int(u), int(v)): int(f) for (u, v), f in zip(he.tolist(), fo.tolist())}
+        across = _across(mesh, he, fo) if across is None else across
         for run in _runs(~rim):                    # edges run[0] .. run[-1]: vertices lp[run[0] .. run[-1] + 1]
             chain = lp[np.r_[run, (run[-1] + 1) % len(lp)]]
             if not on_target.intersection(chain.tolist()) or not free(chain):
@@ -576,7 +583,7 @@ def _target_loops(mesh: PolyMesh, target: np.ndarray, reference=None,
             path = _rim_path(mesh, reference, int(chain[0]), int(chain[-1]), gap, tol=gap / 2)
             if path is None:
                 unclosed.append(chain)
-            elif (fill := _chain_fill(mesh, reference, [chain], [path], normals, face_of_he)) is not None:
+            elif (fill := _chain_fill(mesh, reference, [chain], [path], across)) is not None:
                 out.append(fill)
     # a chain the rim does not close back to itself may close through other chains: a band
     # cut across a sheet leaves a chain on each side, joined along the rim at both ends; the
@@ -589,19 +596,16 @@ def _target_loops(mesh: PolyMesh, target: np.ndarray, reference=None,
     if not mine:
         return out
     pool = unclosed + touching + [c for c in others if not on_target.intersection(c.tolist())]
-    if normals is None:
-        normals = mesh.face_normals()
-        face_of_he = {(int(u), int(v)): int(f) for (u, v), f in zip(he.tolist(), fo.tolist())}
+    across = _across(mesh, he, fo) if across is None else across
     bridged = set()
     for cycle, paths in _bridges(mesh, reference, pool, gap):
         if min(cycle) >= mine:                 # no chain of this target in it
             continue
-        if (fill := _chain_fill(mesh, reference, [pool[c] for c in cycle], paths, normals, face_of_he)) is not None:
+        if (fill := _chain_fill(mesh, reference, [pool[c] for c in cycle], paths, across)) is not None:
             out.append(fill)
             bridged.update(cycle)
     for c, chain in enumerate(unclosed):       # else closed by the straight chord
-        if c not in bridged and (fill := _chain_fill(mesh, reference, [chain], [np.zeros((0, 3))], normals,
-                                                     face_of_he)) is not None:
+        if c not in bridged and (fill := _chain_fill(mesh, reference, [chain], [np.zeros((0, 3))], across)) is not None:
             out.append(fill)
     return out
 
@@ -622,7 +626,7 @@ def _loose_chains(mesh: PolyMesh, he: np.ndarray, on_rim: dict, seen: set) -> li
     return chains
 
 
-def _chain_fill(mesh: PolyMesh, reference, chains: list, paths: list, normals, face_of_he) -> tuple:
+def _chain_fill(mesh: PolyMesh, reference, chains: list, paths: list, across: dict) -> tuple:
     """(triangles, polygon, rim points) of the polygon chain 0, path 0, chain 1, path 1, ...:
     chains of mesh vertices in fill orientation, each followed by the reference rim points
     (numbered after the mesh's vertices, in order) that lead to the next chain's start.  A
@@ -633,7 +637,7 @@ def _chain_fill(mesh: PolyMesh, reference, chains: list, paths: list, normals, f
     for chain, path in zip(chains, paths):
         poly += [np.asarray(chain), n_v + k + np.arange(len(path))]
         # the normal across each chain edge (fill a -> b is the mesh half-edge b -> a); the rim: none
-        adj += [normals[face_of_he[(int(b), int(a))]] for a, b in zip(chain[:-1], chain[1:])]
+        adj += [across[(int(b), int(a))] for a, b in zip(chain[:-1], chain[1:])]
         adj += [np.zeros(3)] * (len(path) + 1)
         k += len(path)
     poly, adj = np.concatenate(poly), np.array(adj)       # adj[i]: the edge poly[i] -> poly[i + 1]
@@ -677,8 +681,7 @@ def _bridges(mesh: PolyMesh, reference, chains: list, gap: float) -> list:
             if m == k:                             # back to its own start first: the bite, refused
                 continue
             pts = reference.mesh.vertices[loops[L][(j + step * np.arange(steps + 1)) % n]]
-            inner = pts[1:-1]
-            free = (distance_to_triangles(inner, V, tris, max_dist=gap) > gap / 2).mean() if len(inner) else 1.0
+            free = _uncovered(pts[1:-1], V, tris, gap)
             if free >= 0.5 and (best is None or free > best[0]):
                 best = (free, m, pts[_simplify(pts, gap / 2)][1:-1])
         if best is not None:

@@ -29,7 +29,8 @@ class GateConfig(Overridable):
     forbid_new_open: bool = True      # no open edge that the mesh did not have, except along
                                       # the reference's own open edges (within reference_gap)
     forbid_new_nonmanifold: bool = True
-    forbid_inverted: bool = True      # no patch face facing away from the reference near it
+    forbid_inverted: bool = True      # no patch face facing away from the reference near it (a target
+                                      # face the patch keeps as it was is not counted)
     facing_radius: float = 0.01       # facing test: ray from this far outside a patch point
     max_off_reference: float = 0.05   # at most this share of the patch farther than
     reference_gap: float = 0.01       # ... this from the reference (never close an intended opening)
@@ -43,6 +44,8 @@ class RoundsConfig(Overridable):
     K: int = 8                    # MeshFIM candidates per region, judged by the gate
     seal: bool = True             # ... then the same with their cracks closed by Liepa (ours, repair/seal.py)
     liepa: bool = True            # the classical fills (liepa, refill) as a last resort
+    holes_first: bool = True      # a region whose target borders a hole (an open edge the reference
+                                  # does not share) tries the hole fill before the flip-back (ours)
     seed: int = 0
 
 

@@ -26,7 +26,7 @@ from configs import DetectConfig, GateConfig, RegionConfig, RoundsConfig
 from detection.detect import detect
 from detection.regions import extract_regions, seen_inverted
 from polymesh import PolyMesh
-from polymesh.graph import nonmanifold_edges
+from polymesh.graph import nonmanifold_edges, open_half_edges
 from polymesh.transform import Similarity, used_vertices
 from repair import gate as gate_mod
 from repair.drop import drop_candidates
@@ -114,13 +114,14 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
         cur_u = frame.apply_mesh(cur)
         groups = extract_regions(cur_u, det.clusters, reg_cfg)
         seen = seen_inverted(cur_u, det.clusters, det_cfg.tau_bp)
+        holed = _hole_faces(cur_u, ref_normals, gate_cfg.reference_gap) if cfg.holes_first else None
         accepted = []
         for gi, grp in enumerate(groups):
             target, context = np.asarray(grp.target), np.asarray(grp.context)
             entry = {"target_faces": int(len(target)), "center": frame.invert(
                 cur_u.face_centroids()[target].mean(0)).tolist(), "tried": [], "fixed_by": None}
             closed = {lp for _, w in accepted for lp in w.info.get("loops", ())}   # holes closed this round
-            for name in cfg.repairers:
+            for name in _order(cfg.repairers, holed is not None and holed[target].any()):
                 if name in ("liepa", "refill") and not cfg.liepa:
                     continue
                 t = time.perf_counter()
@@ -168,6 +169,26 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
     secs["total"] = time.perf_counter() - t_all
     return RepairResult(cur, status, fixed, rounds, {k: round(v, 3) for k, v in secs.items()},
                         faces_changed=n_input - kept_input, faces_added=int((origin < 0).sum()))
+
+
+def _hole_faces(mesh_u: PolyMesh, ref_normals, gap: float) -> np.ndarray:
+    """Per face: does it border a hole (an open edge the reference does not share)?"""
+    he, fo = open_half_edges(mesh_u)
+    out = np.zeros(mesh_u.n_faces, bool)
+    if len(he):
+        out[fo[~ref_normals.along_rim(mesh_u.vertices, he, gap)]] = True
+    return out
+
+
+def _order(repairers: tuple, hole: bool) -> tuple:
+    """The repairers in their configured order; at a hole, the fill ("liepa") moves just
+    before the flip-back: a flip cannot close a hole, and one accepted there spends a round."""
+    if not hole or "liepa" not in repairers or "flip" not in repairers:
+        return repairers
+    rest = [r for r in repairers if r != "liepa"]
+    i = rest.index("flip")
+    return tuple(rest[:i] + ["liepa"] + rest[i:]) if repairers.index("liepa") > repairers.index("flip") \
+        else repairers
 
 
 def _merge(cur: PolyMesh, origin: np.ndarray, cur_u: PolyMesh, frame, accepted) -> tuple[PolyMesh, np.ndarray]:

@@ -227,7 +227,16 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
             res.ok, res.reason = False, f"{100 * off:.0f}% of the patch is off the reference"
             return res, patch
     if cfg.forbid_inverted and ref is not None:
-        res.inverted = int(inverted_faces(pm, ref, cfg.facing_radius).sum())
+        # a face of the target that the patch keeps as it is (a fill keeps the target and adds
+        # to it) is not the patch's doing: it was turned that way before (ours; the facing
+        # verdict is deterministic per face)
+        inv = inverted_faces(pm, ref, cfg.facing_radius)
+        if inv.any():
+            k = max(pm.faces.shape[1], mesh.faces.shape[1])
+            pad = lambda f: np.pad(f, ((0, 0), (0, k - f.shape[1])), constant_values=-1)
+            before = set(map(tuple, pad(mesh.faces[target]).tolist()))
+            inv &= ~np.array([tuple(f) in before for f in pad(pm.faces).tolist()])
+        res.inverted = int(inv.sum())
         if res.inverted:
             res.ok, res.reason = False, f"{res.inverted} patch faces turned away from the reference"
             return res, patch

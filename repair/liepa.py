@@ -16,10 +16,11 @@ from __future__ import annotations
 import itertools
 
 import numpy as np
+from scipy.sparse import csgraph
 
 from configs import GateConfig
 from polymesh import PolyMesh
-from polymesh.graph import edge_groups, open_half_edges, rim_cycles
+from polymesh.graph import edge_groups, face_adjacency, open_half_edges, rim_cycles
 from polymesh.facing import inverted_faces
 from polymesh.proximity import closest_on_triangles, distance_to_triangles
 from polymesh.sampling import sample_surface
@@ -50,21 +51,48 @@ def fill_loops(mesh: PolyMesh, halfedges: np.ndarray, faces_of: np.ndarray, refe
     opposite to its mesh face (v -> u).  Loops longer than MAX_LOOP are skipped, and so is
     the outline of a loose face (all its edges open): a fill would be its reversed twin; with
     `touching` (vertex ids), so is every loop with none of them."""
-    normals = mesh.face_normals()
     tris, loops = [], []
-    for verts, edges in rim_cycles(mesh, halfedges):
-        if len(verts) > MAX_LOOP or len(np.unique(np.asarray(faces_of)[edges])) == 1:
-            continue                    # (one face's own outline: a loose face, not a hole)
-        if touching is not None and touching.isdisjoint(verts.tolist()):
+    for verts, edges in _cycles(mesh, halfedges, faces_of, touching):
+        if len(verts) > MAX_LOOP or _loose_piece(mesh, np.asarray(faces_of)[edges], verts):
             continue
-        loop = verts[::-1]
-        # the fill edge loop[i] -> loop[i + 1] runs along the mesh edge edges[::-1][i + 1]:
-        # triangulate_loop wants the normal of the face across it
-        adj = np.roll(normals[np.asarray(faces_of)[edges[::-1]]], -1, axis=0)
-        t = triangulate_loop(mesh.vertices[loop], adj, mesh_chords(mesh, loop), reference)
-        tris.append(loop[t])
-        loops.append(loop.tolist())
+        t, loop = _fill_cycle(mesh, verts, edges, faces_of, reference)
+        tris.append(t)
+        loops.append(loop)
     return tris, loops
+
+
+def _cycles(mesh: PolyMesh, halfedges: np.ndarray, faces_of: np.ndarray, touching: set | None) -> list:
+    """`graph.rim_cycles` less loose faces' outlines and, with `touching`, the loops with none
+    of those vertices."""
+    faces_of = np.asarray(faces_of)
+    return [(v, e) for v, e in rim_cycles(mesh, halfedges) if len(np.unique(faces_of[e])) > 1
+            and (touching is None or not touching.isdisjoint(v.tolist()))]
+
+
+def _loose_piece(mesh: PolyMesh, faces: np.ndarray, loop: np.ndarray) -> bool:
+    """Do `faces` (those along a hole's loop) make one edge-connected part with no vertex off
+    the loop (two triangles of a split quad, loose)?  A fill would be their reversed twin."""
+    labels = _part_labels(mesh)
+    part = np.unique(labels[faces])
+    if len(part) != 1:
+        return False
+    f = mesh.faces[labels == part[0]]
+    return bool(np.isin(f[f >= 0], loop).all())
+
+
+def _part_labels(mesh: PolyMesh) -> np.ndarray:
+    """Each face's edge-connected part."""
+    return mesh.cached("face_parts", lambda: csgraph.connected_components(face_adjacency(mesh), directed=False)[1])
+
+
+def _fill_cycle(mesh: PolyMesh, verts: np.ndarray, edges: np.ndarray, faces_of: np.ndarray, reference) -> tuple:
+    """Liepa's triangles (mesh vertex ids) and the loop (fill orientation) of one rim cycle."""
+    loop = verts[::-1]
+    # the fill edge loop[i] -> loop[i + 1] runs along the mesh edge edges[::-1][i + 1]:
+    # triangulate_loop wants the normal of the face across it
+    adj = np.roll(mesh.face_normals()[np.asarray(faces_of)[edges[::-1]]], -1, axis=0)
+    t = triangulate_loop(mesh.vertices[loop], adj, mesh_chords(mesh, loop), reference)
+    return loop[t], loop.tolist()
 
 
 def mesh_chords(mesh: PolyMesh, loop) -> np.ndarray:
@@ -473,12 +501,14 @@ def _simplify(P: np.ndarray, tol: float) -> np.ndarray:
     return np.flatnonzero(keep)
 
 
-def _rim_path(mesh: PolyMesh, reference, a: int, b: int, gap: float, tol: float) -> np.ndarray | None:
+def _rim_path(mesh: PolyMesh, reference, a: int, b: int, gap: float, tol: float,
+              own_part: bool = False) -> np.ndarray | None:
     """Where a hole at a border reaches out beyond the chord b -> a (a leaf's tip bitten off),
     the reference's own rim says where the surface ended: the points of the reference's open
     rim from near b to near a, on the side the mesh does not cover, simplified to within
     `tol` (Douglas-Peucker), without the two ends.  (0, 3) when the chord itself is the rim;
-    None when the rim cannot be followed (no reference rim at both ends, or on two loops)."""
+    None when the rim cannot be followed (no reference rim at both ends, or on two loops).
+    `own_part`: where the mesh lies along both ways, the mesh is only the chain's own part."""
     loops, tree, which, at = reference.rim_loops()
     if tree is None:
         return None
@@ -489,20 +519,35 @@ def _rim_path(mesh: PolyMesh, reference, a: int, b: int, gap: float, tol: float)
     loop = loops[which[ia]]
     n, ja, jb = len(loop), at[ia], at[ib]
     tris, _ = triangulate(mesh)
-    best = None
+    ways = []
     for step in (1, -1):                         # the two ways round the loop from b to a
         idx = (jb + step * np.arange(((ja - jb) * step) % n + 1)) % n
         pts = reference.mesh.vertices[loop[idx]]
         inner = pts[1:-1]
         if len(inner) == 0:
             return np.zeros((0, 3))
-        free = _uncovered(inner, V, tris, gap)
-        if best is None or free > best[0]:
-            best = (free, pts)
-    if best[0] < 0.5:                            # both ways run along the mesh: not a bite
-        return None
-    pts = best[1]
+        ways.append((_uncovered(inner, V, tris, gap), pts))
+    free, pts = max(ways, key=lambda w: w[0])
+    if free < 0.5:
+        if not own_part:
+            return None                          # both ways run along the mesh: not a bite
+        # ... but another part may lie along the reference's rim (a knob on a plate's border,
+        # the far side of an unwelded seam): the bite is the one way the chain's own part
+        # leaves uncovered, if there is one
+        own = _own_part(mesh, tris, a, b)
+        off = [_uncovered(w[1][1:-1], V, own, gap) >= 0.5 for w in ways]
+        if sum(off) != 1:
+            return None                          # not a bite
+        pts = ways[off.index(True)][1]
     return pts[_simplify(pts, tol)][1:-1]
+
+
+def _own_part(mesh: PolyMesh, tris: np.ndarray, *verts: int) -> np.ndarray:
+    """The triangles (of `triangulate(mesh)`) of the edge-connected parts holding `verts`."""
+    labels = _part_labels(mesh)
+    _, face_of = triangulate(mesh)
+    mine = np.unique(labels[np.flatnonzero((mesh.faces[:, :, None] == np.array(verts)).any(axis=(1, 2)))])
+    return tris[np.isin(labels[face_of], mine)]
 
 
 def _uncovered(points: np.ndarray, V: np.ndarray, tris: np.ndarray, gap: float) -> float:
@@ -548,7 +593,11 @@ def _target_loops(mesh: PolyMesh, target: np.ndarray, reference=None,
             if on_target.intersection(lp):
                 out.append((t, lp, np.zeros((0, 3))))
                 done.add(frozenset(lp))
-    tris, loops = fill_loops(mesh, he, fo, reference, on_target)
+    # every loop on the target; only those the fill closes whole are triangulated as loops
+    # (a loop that runs mostly along the reference's rim may be long: only its hole chains
+    # are filled)
+    cycles = _cycles(mesh, he, fo, on_target)
+    loops = [v[::-1].tolist() for v, _ in cycles]
     across, unclosed = None, []
     seen = set(done) | {frozenset(lp) for lp in loops}
     # the rim edges those loops already fill: a run of the whole rim chained through a pinch
@@ -558,11 +607,13 @@ def _target_loops(mesh: PolyMesh, target: np.ndarray, reference=None,
     def free(chain) -> bool:
         return not any(frozenset(e) in claimed for e in zip(chain[:-1].tolist(), chain[1:].tolist()))
 
-    for t, lp in zip(tris, loops):
-        if not on_target.intersection(lp) or frozenset(lp) in done:
+    for (verts, edges), lp in zip(cycles, loops):
+        if frozenset(lp) in done:
             continue
+        whole = len(lp) <= MAX_LOOP
         if reference is None:
-            out.append((t, lp, np.zeros((0, 3))))
+            if whole:
+                out.append((_fill_cycle(mesh, verts, edges, fo, reference)[0], lp, np.zeros((0, 3))))
             continue
         lp = np.asarray(lp)
         # fill edge a -> b runs along the mesh half-edge b -> a
@@ -571,7 +622,8 @@ def _target_loops(mesh: PolyMesh, target: np.ndarray, reference=None,
             out.append((None, lp.tolist(), None))
             continue
         if not rim.any():
-            out.append((t, lp.tolist(), np.zeros((0, 3))))
+            if whole and not _loose_piece(mesh, fo[edges], verts):
+                out.append((_fill_cycle(mesh, verts, edges, fo, reference)[0], lp.tolist(), np.zeros((0, 3))))
             continue
         across = _across(mesh, he, fo) if across is None else across
         for run in _runs(~rim):                    # edges run[0] .. run[-1]: vertices lp[run[0] .. run[-1] + 1]
@@ -604,8 +656,12 @@ def _target_loops(mesh: PolyMesh, target: np.ndarray, reference=None,
         if (fill := _chain_fill(mesh, reference, [pool[c] for c in cycle], paths, across)) is not None:
             out.append(fill)
             bridged.update(cycle)
-    for c, chain in enumerate(unclosed):       # else closed by the straight chord
-        if c not in bridged and (fill := _chain_fill(mesh, reference, [chain], [np.zeros((0, 3))], across)) is not None:
+    for c, chain in enumerate(unclosed):       # else along the rim its own part leaves, else the chord
+        if c in bridged:
+            continue
+        path = _rim_path(mesh, reference, int(chain[0]), int(chain[-1]), gap, tol=gap / 2, own_part=True)
+        if (fill := _chain_fill(mesh, reference, [chain], [np.zeros((0, 3)) if path is None else path],
+                                across)) is not None:
             out.append(fill)
     return out
 

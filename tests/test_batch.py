@@ -446,3 +446,23 @@ def test_repair_takes_alg2_region_settings(tmp_path):
         assert rc == 0 and rec["status"] == "repaired"
         sizes[w] = rec["rounds"][0]["regions"][0]["target_faces"]
     assert 0 < sizes[0] < sizes[3]
+
+
+def test_at_a_hole_the_fill_is_tried_before_the_flip_back():
+    """`_hole_faces` marks the faces along a hole's rim and not those along the mesh's own
+    outline (which the reference shares); a region holding them tries Liepa before the
+    flip-back, and every other region keeps the configured order."""
+    from conftest import grid_plane, remove_faces
+    from pipeline.rounds import _hole_faces, _order
+    from repair.gate import ReferenceNormals
+
+    clean = grid_plane(8)
+    damaged = remove_faces(clean, [27])
+    holed = _hole_faces(damaged, ReferenceNormals(clean), 0.01)
+    rim = np.flatnonzero([np.isin(f, clean.faces[27]).sum() == 2 for f in damaged.faces])
+    assert set(np.flatnonzero(holed)) == set(rim) and len(rim) == 4
+    order = RoundsConfig().repairers
+    assert _order(order, True) == ("meshfim", "liepa", "flip", "refill", "drop")
+    assert _order(order, False) == order
+    assert _order(("liepa", "flip"), True) == ("liepa", "flip")
+    assert _order(("flip", "drop"), True) == ("flip", "drop")

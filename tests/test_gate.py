@@ -771,3 +771,56 @@ def test_an_overflow_near_the_threshold_does_not_hang_on_the_gates_seed(ref, sha
     assert len({r.ok for r in noisy}) == 2                             # the sample decides
     steady = [check(ref, t, c, patch, None, cfg, seed=s)[0] for s in range(20)]
     assert all(r.ok == ok for r in steady), [r.overflow for r in steady]
+
+
+def test_a_fill_that_keeps_a_target_face_turned_away_before_is_not_blamed_for_it(ref, normals):
+    """A hole next to a face already inside out: Liepa's patch is the target as it is plus
+    the fill, so it keeps that face.  The gate counts only the faces the patch turns: the
+    fill passes, while the same target with one more face reversed is still refused."""
+    hole = 21
+    near = grow(ref, [hole], 2)
+    bad = int(next(f for f in near if not np.isin(ref.faces[f], ref.faces[hole]).any()))
+    mesh = remove_faces(flip_faces(ref, [bad]), [hole])
+    bad -= bad > hole
+    t = grow(mesh, [f for f in range(mesh.n_faces) if np.isin(mesh.faces[f], ref.faces[hole]).any()], 1)
+    assert bad in t
+    c = np.concatenate(bfs_rings(mesh, t, 1)[1:])
+    cands = fill_candidates(mesh, t, normals)
+    assert cands
+    res, w = check(mesh, t, c, cands[-1], normals)                      # the plain fill
+    assert res.ok and res.inverted == 0, res.reason
+    assert any((f[:4] == mesh.faces[bad]).all() for f in w.faces)     # kept inside out
+    good = next(i for i in t if i != bad)
+    f = cands[-1].faces.copy()
+    row = next(r for r in range(len(f)) if (f[r, :4] == mesh.faces[good]).all())
+    f[row, :4] = f[row, :4][::-1]
+    res, _ = check(mesh, t, c, Patch(cands[-1].vertices, f), normals)
+    assert not res.ok and res.inverted == 1
+
+
+def test_a_bite_whose_rim_another_part_covers_is_rebuilt_along_the_rim():
+    """A sheet's corner bitten off where two walls (parts of their own) stand across its
+    outline: the reference's rim round the corner lies on the walls, so the mesh "covers"
+    it both ways round; the mesh's own open edges run along one way only, and the fill
+    follows the other round the corner (a straight chord would cut it off, a new open edge
+    off the reference's rim)."""
+    from conftest import grid_plane
+
+    floor = grid_plane(4)                        # face 4 i + j, corner faces i, j in {2, 3}
+    ys = np.linspace(-1.0, 1.0, 5)
+    zs = np.array([-0.45, 0.05, 0.55])           # no wall corner on the floor's plane
+    Y, Z = np.meshgrid(ys, zs, indexing="ij")
+    idx = np.arange(Y.size).reshape(Y.shape)
+    quads = np.stack([idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()], 1)
+    wall_a = np.stack([np.full(Y.size, 0.8), Y.ravel(), Z.ravel()], 1)  # x = 0.8, facing +x
+    wall_b = np.stack([Y.ravel(), np.full(Y.size, 0.8), Z.ravel()], 1)  # y = 0.8, facing +y
+    n0, n1 = floor.n_vertices, floor.n_vertices + len(wall_a)
+    faces = np.concatenate([floor.faces, n0 + quads, n1 + quads[:, ::-1]])
+    clean = PolyMesh(np.concatenate([floor.vertices, wall_a, wall_b]), faces)
+    bite = [10, 11, 14, 15]
+    damaged = remove_faces(clean, bite)
+    seeds = [f for f in range(12) if np.isin(damaged.faces[f], np.unique(clean.faces[bite])).any()]
+    out = _check_fill(clean, damaged, seeds)
+    from bench.inject import subdivide_reference
+    assert ReferenceNormals(subdivide_reference(clean)).along_rim(out.vertices, boundary_edges(out), 1e-3).all()
+    assert _covered(clean, bite, out) < 1e-3

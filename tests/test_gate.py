@@ -824,3 +824,51 @@ def test_a_bite_whose_rim_another_part_covers_is_rebuilt_along_the_rim():
     from bench.inject import subdivide_reference
     assert ReferenceNormals(subdivide_reference(clean)).along_rim(out.vertices, boundary_edges(out), 1e-3).all()
     assert _covered(clean, bite, out) < 1e-3
+
+
+def test_a_bite_out_of_an_outline_longer_than_a_whole_loop_fill_takes_is_filled():
+    """The hole joins a border loop of more than MAX_LOOP edges: only its chain is filled,
+    so the loop's length does not matter."""
+    from conftest import grid_plane
+    from repair.liepa import MAX_LOOP
+
+    clean = grid_plane(56)                     # face 56 i + j; j = 0 is the border y = -0.8
+    assert len(boundary_edges(clean)) > MAX_LOOP
+    bite = [56 * 27, 56 * 28]
+    damaged = remove_faces(clean, bite)
+    rim = np.unique(clean.faces[bite])
+    seeds = [i for i in range(damaged.n_faces) if np.isin(damaged.faces[i], rim).any()]
+    out = _check_fill(clean, damaged, seeds)
+    assert _covered(clean, bite, out) < 1e-9
+    assert ReferenceNormals(clean).along_rim(out.vertices, boundary_edges(out), 1e-3).all()
+
+
+def test_the_outline_of_a_loose_split_quad_is_not_filled_as_a_hole():
+    """Two loose triangles (a quad split in two) lie in the region beside a hole, with an
+    outline the reference does not have: filling it would lay their reversed twin on them
+    (non-manifold edges, and the hole's fill refused with it).  The hole is filled, the pair
+    kept as it is."""
+    from conftest import grid_plane
+
+    sheet = grid_plane(8)
+    n = sheet.n_vertices
+    quad = np.array([[0.22, 0.22, 0.003], [0.38, 0.22, 0.003], [0.38, 0.38, 0.003], [0.22, 0.38, 0.003]])
+    clean = PolyMesh(np.concatenate([sheet.vertices, quad]),
+                     np.concatenate([sheet.faces, [[n, n + 1, n + 2, -1], [n, n + 2, n + 3, -1]]]))
+    hole = [27]
+    damaged = remove_faces(clean, hole)
+    ref_n = ReferenceNormals(sheet)
+    pair = [damaged.n_faces - 2, damaged.n_faces - 1]
+    seeds = [i for i in range(damaged.n_faces) if np.isin(damaged.faces[i], sheet.faces[27]).any()]
+    t = np.union1d(grow(damaged, seeds, 1), pair)
+    c = np.concatenate(bfs_rings(damaged, t, 1)[1:])
+    cands = fill_candidates(damaged, t, ref_n)
+    assert cands
+    for p in cands:                                                      # none lays a twin on them
+        assert sum(set(g[g >= 0].tolist()) <= set(range(n, n + 4)) for g in p.faces) == 2
+    res, w = check(damaged, t, c, cands[0], ref_n)
+    assert res.ok, res.reason
+    out = apply(damaged, [(t, w)])
+    for f in pair:
+        assert sum((g == damaged.faces[f]).all() for g in out.faces) == 1
+    assert _covered(sheet, hole, out) < 1e-9

@@ -331,9 +331,40 @@ def _across(mesh: PolyMesh, he: np.ndarray, fo: np.ndarray) -> dict:
     return {(int(u), int(v)): normals[f] for (u, v), f in zip(he.tolist(), fo.tolist())}
 
 
+def _loose_pieces(mesh: PolyMesh, he: np.ndarray, fo: np.ndarray, along: np.ndarray, most: int = 8) -> list:
+    """The outlines (vertex ids, in the faces' own winding) of the loose pieces: edge-connected
+    parts of at most `most` faces with no vertex off their one open outline, none of it
+    along the reference's rim (a loose face, two triangles of a split quad)."""
+    labels = _part_labels(mesh)
+    n_part = labels.max() + 1
+    count = np.bincount(labels, minlength=n_part)
+    f = mesh.faces
+    on_open = np.zeros(mesh.n_vertices + 1, bool)
+    on_open[he.ravel()] = True
+    on_open[-1] = True                               # (a padding slot)
+    inner = ~on_open[np.where(f >= 0, f, mesh.n_vertices)].all(1)
+    ok = (count <= most) & (np.bincount(labels, inner, minlength=n_part) == 0)
+    ok &= np.bincount(labels[fo[along]], minlength=n_part) == 0
+    ok &= np.bincount(labels[fo], minlength=n_part) > 0
+    single = np.zeros(n_part, np.int64)
+    single[labels] = np.arange(mesh.n_faces)         # the face of a one-face part
+    sizes = mesh.face_sizes
+    out = [f[g][:sizes[g]] for g in single[np.flatnonzero(ok & (count == 1))]]
+    multi = np.flatnonzero(ok & (count > 1))
+    order = np.argsort(labels[fo], kind="stable")
+    starts = np.searchsorted(labels[fo][order], multi)
+    ends = np.searchsorted(labels[fo][order], multi, side="right")
+    for a, b in zip(starts, ends):
+        cyc = rim_cycles(mesh, he[order[a:b]])
+        if len(cyc) == 1:
+            out.append(cyc[0][0])
+    return out
+
+
 def _with_islands(mesh: PolyMesh, loops: list, reference, gap: float) -> list:
-    """The loops with each hole that has loose faces inside it (ours: a face every edge of
-    which is open, none along the reference's rim, all its corners within the hole's
+    """The loops with each hole that has loose pieces inside it (ours: a face every edge of
+    which is open, or a few with no vertex off their outline, none along the reference's
+    rim, all its corners within the hole's
     bounding ball, and within gap of the hole's plain fill unless it is pinched to the rim
     at a corner) filled as a ring round them: the hole's loop and the island's outline
     joined by a keyhole cut between their closest vertices, one polygon for Liepa's
@@ -344,12 +375,10 @@ def _with_islands(mesh: PolyMesh, loops: list, reference, gap: float) -> list:
     he, fo = open_half_edges(mesh)
     if len(he) == 0:
         return loops
-    sizes = mesh.face_sizes
-    loose = np.flatnonzero(np.bincount(fo, minlength=mesh.n_faces) == sizes)
-    if len(loose) == 0:
-        return loops
     along = reference.along_rim(mesh.vertices, he, gap)
-    loose = loose[np.bincount(fo[along], minlength=mesh.n_faces)[loose] == 0]
+    loose = _loose_pieces(mesh, he, fo, along)
+    if not loose:
+        return loops
     V = mesh.vertices
     across = _across(mesh, he, fo)
     out, used, changed = [], set(), False
@@ -361,8 +390,7 @@ def _with_islands(mesh: PolyMesh, loops: list, reference, gap: float) -> list:
         c = Vx[lp].mean(0)
         r = np.linalg.norm(Vx[lp] - c, axis=1).max()
         poly = list(lp)
-        for f in loose:
-            corners = mesh.faces[f][:sizes[f]]
+        for f, corners in enumerate(loose):
             shared = set(corners.tolist()) & set(poly)
             if f in used or len(shared) > 1 or (np.linalg.norm(V[corners] - c, axis=1) > r).any():
                 continue

@@ -872,3 +872,25 @@ def test_the_outline_of_a_loose_split_quad_is_not_filled_as_a_hole():
     for f in pair:
         assert sum((g == damaged.faces[f]).all() for g in out.faces) == 1
     assert _covered(sheet, hole, out) < 1e-9
+
+
+def test_a_hole_round_a_loose_split_quad_is_filled_as_a_ring_round_it():
+    """As for a loose face, when what floats in the hole is a quad split into two triangles:
+    the ring joins the hole's rim and the pair's outline, the pair kept as it is."""
+    from conftest import grid_plane
+
+    quads = grid_plane(8)
+    q = quads.faces[27]
+    clean = PolyMesh(quads.vertices, np.concatenate([np.delete(quads.faces, 27, 0)[:, :4],
+                                                     [[q[0], q[1], q[2], -1], [q[0], q[2], q[3], -1]]]))
+    ring = [f - (f > 27) for f in (18, 19, 20, 26, 28, 34, 35, 36)]
+    damaged = remove_faces(clean, ring)
+    pair = [damaged.n_faces - 2, damaged.n_faces - 1]
+    rim = np.unique(clean.faces[ring][clean.faces[ring] >= 0])
+    seeds = [i for i in range(damaged.n_faces) if i not in pair and np.isin(damaged.faces[i], rim).any()]
+    out = _check_fill(clean, damaged, seeds)
+    for f in pair:
+        assert sum((g == damaged.faces[f]).all() for g in out.faces) == 1
+    key = lambda e: set(map(tuple, np.sort(e, 1).tolist()))
+    assert key(boundary_edges(out)) == key(boundary_edges(clean))
+    assert _covered(clean, ring, out) < 1e-3

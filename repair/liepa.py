@@ -202,8 +202,8 @@ def triangulate_loop(P: np.ndarray, adj: np.ndarray | None = None,
             ang[i, k], area[i, k], dev[i, k], nturn[i, k] = c_ang[best], c_area[best], c_dev[best], c_turn[best]
             lam[i, k] = ms[best]
             top[i, k] = n_t[best]
-            if banned[i, k]:
-                ang[i, k] = area[i, k] = INF
+            if banned[i, k]:                    # (the distance first: it is the first key)
+                ang[i, k] = area[i, k] = dev[i, k] = INF
     if banned.any() and not np.isfinite(ang[0, n - 1]):
         return triangulate_loop(P, adj, reference=reference)
     out = []

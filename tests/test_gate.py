@@ -894,3 +894,16 @@ def test_a_hole_round_a_loose_split_quad_is_filled_as_a_ring_round_it():
     key = lambda e: set(map(tuple, np.sort(e, 1).tolist()))
     assert key(boundary_edges(out)) == key(boundary_edges(clean))
     assert _covered(clean, ring, out) < 1e-3
+
+
+def test_a_fill_on_a_reference_avoids_a_taken_chord_even_where_it_lies_on_the_reference():
+    """A quad folded along its diagonal 0-2 on the reference, but a mesh edge already joins
+    0 and 2 (a face sticking into the hole): the fill takes the other diagonal, off the
+    reference, rather than make that edge non-manifold."""
+    P = np.array([[0, 0, 0], [1, 0, 0], [1, 1, 0.8], [0, 1, 0.0]])
+    ref = ReferenceNormals(PolyMesh(P, np.array([[0, 1, 2], [0, 2, 3]])))
+    assert {tuple(sorted(e)) for tri in triangulate_loop(P, reference=ref).tolist()
+            for e in zip(tri, tri[1:] + tri[:1])} >= {(0, 2)}                 # free, it folds there
+    t = triangulate_loop(P, taken=np.array([[0, 2]]), reference=ref)
+    chords = {tuple(sorted(e)) for tri in t.tolist() for e in zip(tri, tri[1:] + tri[:1])}
+    assert len(t) == 2 and (0, 2) not in chords and (1, 3) in chords

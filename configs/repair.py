@@ -29,6 +29,8 @@ class GateConfig(Overridable):
     forbid_new_open: bool = True      # no open edge that the mesh did not have, except along
                                       # the reference's own open edges (within reference_gap)
     forbid_new_nonmanifold: bool = True
+    forbid_new_misoriented: bool = True   # no edge whose two faces' windings disagree that did not
+                                          # (a flip-back undoes such edges, a wrong flip makes them)
     forbid_inverted: bool = True      # no patch face facing away from the reference near it (a target
                                       # face the patch keeps as it was is not counted)
     facing_radius: float = 0.01       # facing test: ray from this far outside a patch point

@@ -264,6 +264,15 @@ def nonmanifold_edges(mesh: PolyMesh) -> np.ndarray:
     return uniq[counts > 2]
 
 
+def misoriented_edges(mesh: PolyMesh) -> np.ndarray:
+    """Edges (u < v) that two faces run the same way: their windings disagree across it."""
+    he, _ = directed_edges(mesh)
+    if len(he) == 0:
+        return np.zeros((0, 2), dtype=np.int64)
+    uniq, counts = np.unique(he, axis=0, return_counts=True)
+    return np.unique(np.sort(uniq[counts > 1], axis=1), axis=0)
+
+
 def boundary_loops(mesh: PolyMesh) -> list[np.ndarray]:
     """Boundary edges chained into vertex loops, following face winding.  Where a boundary
     vertex has several outgoing boundary edges (a pinch), loops are split there."""

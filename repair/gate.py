@@ -24,7 +24,7 @@ from scipy.spatial import cKDTree
 
 from configs import GateConfig
 from polymesh import PolyMesh
-from polymesh.graph import boundary_edges, edge_island, nonmanifold_edges, region_boundary_vertices
+from polymesh.graph import boundary_edges, edge_island, misoriented_edges, nonmanifold_edges, region_boundary_vertices
 from polymesh.facing import inverted_faces
 from polymesh.proximity import closest_on_triangles, distance_to_triangles, labels_within, within_distance
 from polymesh.sampling import sample_surface
@@ -52,6 +52,7 @@ class GateResult:
     unmatched: int = 0          # exposed boundary vertices the patch does not use
     new_open: int = 0
     new_nonmanifold: int = 0
+    new_misoriented: int = 0    # edges two faces run the same way (windings disagree) that were not
     inverted: int = 0           # patch faces turned away from the reference
     off_reference: float = 0.0  # share of patch points farther than reference_gap from it
 
@@ -206,7 +207,8 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
             return res, patch
     for on, edges, before, field_, what in (
             (cfg.forbid_new_open, boundary_edges, open_before, "new_open", "open"),
-            (cfg.forbid_new_nonmanifold, nonmanifold_edges, None, "new_nonmanifold", "non-manifold")):
+            (cfg.forbid_new_nonmanifold, nonmanifold_edges, None, "new_nonmanifold", "non-manifold"),
+            (cfg.forbid_new_misoriented, misoriented_edges, None, "new_misoriented", "misoriented")):
         if before is None and on:
             before = edges(mesh)
         new = _edge_set(edges(merged)) - _edge_set(before) if on else set()
@@ -216,6 +218,10 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
             e = np.array(sorted(new), dtype=np.int64)
             new = set(map(tuple, e[~ref.along_rim(merged.vertices, e, cfg.reference_gap)].tolist()))
         n_new = len(new)
+        if what == "misoriented" and n_new:
+            # counted, not matched: restoring a face an author wound against its neighbour
+            # brings back that edge, while it removes as many the damage made
+            n_new = max(0, len(_edge_set(edges(merged))) - len(_edge_set(before)))
         setattr(res, field_, n_new)
         if n_new:
             res.ok, res.reason = False, f"{n_new} new {what} edges"

@@ -70,8 +70,23 @@ def test_gate_rejects_an_inverted_face(ref, normals):
     t, c = region(ref)
     f = ref.faces[t].copy()
     f[3] = f[3][::-1]
-    res, _ = check(ref, t, c, Patch(np.zeros((0, 3)), f), normals)
+    res, _ = check(ref, t, c, Patch(np.zeros((0, 3)), f), normals, GateConfig(forbid_new_misoriented=False))
     assert not res.ok and res.inverted == 1 and "reference" in res.reason
+
+
+def test_gate_rejects_a_face_wound_against_its_neighbours_where_the_reference_cannot_tell(ref):
+    """A two-sided reference (both windings present) cannot say a reversed face is wrong;
+    its windings disagreeing with its untouched neighbours can.  Flipping back a face that
+    was reversed removes such edges and passes."""
+    two_sided = ReferenceNormals(PolyMesh(ref.vertices, np.concatenate([ref.faces, ref.faces[:, ::-1]])))
+    t, c = region(ref)
+    f = ref.faces[t].copy()
+    f[3] = f[3][::-1]
+    res, _ = check(ref, t, c, Patch(np.zeros((0, 3)), f), two_sided)
+    assert not res.ok and res.new_misoriented == 4 and res.inverted == 0, res.reason
+    bad = flip_faces(ref, [t[3]])
+    res, _ = check(bad, t, c, Patch(np.zeros((0, 3)), ref.faces[t]), two_sided)
+    assert res.ok, res.reason
 
 
 def test_gate_rejects_new_open_edges(ref, normals):
@@ -794,7 +809,7 @@ def test_a_fill_that_keeps_a_target_face_turned_away_before_is_not_blamed_for_it
     f = cands[-1].faces.copy()
     row = next(r for r in range(len(f)) if (f[r, :4] == mesh.faces[good]).all())
     f[row, :4] = f[row, :4][::-1]
-    res, _ = check(mesh, t, c, Patch(cands[-1].vertices, f), normals)
+    res, _ = check(mesh, t, c, Patch(cands[-1].vertices, f), normals, GateConfig(forbid_new_misoriented=False))
     assert not res.ok and res.inverted == 1
 
 

@@ -46,6 +46,8 @@ class RoundsConfig(Overridable):
     K: int = 8                    # MeshFIM candidates per region, judged by the gate
     seal: bool = True             # ... then the same with their cracks closed by Liepa (ours, repair/seal.py)
     liepa: bool = True            # the classical fills (liepa, refill) as a last resort
+    defer_rebuilds: bool = True   # in a round where a flip-back or a hole fill is accepted, the
+                                  # region rebuilds (refill, drop) wait for the next round (ours)
     holes_first: bool = True      # a region whose target borders a hole (an open edge the reference
                                   # does not share) tries the hole fill before the flip-back (ours)
     seed: int = 0

@@ -156,6 +156,8 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
                     entry["faces_out"] = int(len(accepted[-1][1].faces))
                     break
             rec["regions"].append(entry)
+        if cfg.defer_rebuilds:
+            accepted = _defer_rebuilds(accepted, rec["regions"])
         rec["accepted"] = len(accepted)
         if not accepted:
             rec["verdict"] = "no patch passed the gate"
@@ -171,6 +173,23 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
                         faces_changed=n_input - kept_input, faces_added=int((origin < 0).sum()))
 
 
+FIXES = ("flip", "liepa")        # repairers that undo a defect where it is ...
+REBUILDS = ("refill", "drop")    # ... and those that rebuild a region that only looks broken
+
+
+def _defer_rebuilds(accepted: list, regions: list) -> list:
+    """The round's accepted patches less the region rebuilds (refill, drop) where a fix
+    (flip-back, hole fill) is among them (ours): a rebuilt region may only have looked broken
+    because of a defect the round fixes (faces seen from behind through it), so it waits for
+    the next round's detection.  Their region records say `deferred` instead of `fixed_by`."""
+    if not any(w.repairer in FIXES for _, w in accepted):
+        return accepted
+    for e in regions:
+        if e["fixed_by"] in REBUILDS:
+            e["deferred"], e["fixed_by"] = e["fixed_by"], None
+    return [(t, w) for t, w in accepted if w.repairer not in REBUILDS]
+
+
 def _hole_faces(mesh_u: PolyMesh, ref_normals, gap: float) -> np.ndarray:
     """Per face: does it border a hole (an open edge the reference does not share)?"""
     he, fo = open_half_edges(mesh_u)
@@ -183,12 +202,11 @@ def _hole_faces(mesh_u: PolyMesh, ref_normals, gap: float) -> np.ndarray:
 def _order(repairers: tuple, hole: bool) -> tuple:
     """The repairers in their configured order; at a hole, the fill ("liepa") moves just
     before the flip-back: a flip cannot close a hole, and one accepted there spends a round."""
-    if not hole or "liepa" not in repairers or "flip" not in repairers:
-        return repairers
-    rest = [r for r in repairers if r != "liepa"]
-    i = rest.index("flip")
-    return tuple(rest[:i] + ["liepa"] + rest[i:]) if repairers.index("liepa") > repairers.index("flip") \
-        else repairers
+    names = list(repairers)
+    if hole and "liepa" in names and "flip" in names and names.index("liepa") > names.index("flip"):
+        names.remove("liepa")
+        names.insert(names.index("flip"), "liepa")
+    return tuple(names)
 
 
 def _merge(cur: PolyMesh, origin: np.ndarray, cur_u: PolyMesh, frame, accepted) -> tuple[PolyMesh, np.ndarray]:

@@ -466,3 +466,45 @@ def test_at_a_hole_the_fill_is_tried_before_the_flip_back():
     assert _order(order, False) == order
     assert _order(("liepa", "flip"), True) == ("liepa", "flip")
     assert _order(("flip", "drop"), True) == ("flip", "drop")
+
+
+def test_a_round_with_a_fix_defers_its_region_rebuilds():
+    """Where a flip-back or a hole fill is accepted, the round's refills and drops wait (a
+    region may only look broken through the defect being fixed); a round of rebuilds alone
+    keeps them all."""
+    from pipeline.rounds import _defer_rebuilds
+    from repair.gate import Patch
+
+    def patch(name):
+        return Patch(np.zeros((0, 3)), np.zeros((0, 3), np.int64), name)
+
+    regions = [{"fixed_by": n} for n in ("flip", "refill", "liepa", "drop")]
+    acc = [(np.array([i]), patch(e["fixed_by"])) for i, e in enumerate(regions)]
+    kept = _defer_rebuilds(acc, regions)
+    assert [w.repairer for _, w in kept] == ["flip", "liepa"]
+    assert [e["fixed_by"] for e in regions] == ["flip", None, "liepa", None]
+    assert [e.get("deferred") for e in regions] == [None, "refill", None, "drop"]
+    alone = [{"fixed_by": "refill"}]
+    assert len(_defer_rebuilds([(np.array([0]), patch("refill"))], alone)) == 1 and alone[0]["fixed_by"] == "refill"
+
+
+def test_flip_back_reverses_faces_wound_against_their_neighbours_where_the_reference_cannot_tell(sphere):
+    """On a two-sided reference the facing test cannot say which faces are inside out; the
+    windings can: the flipped patch disagrees with its neighbours across its outline, and
+    the flip-back reverses exactly it (and the gate accepts it)."""
+    from polymesh import PolyMesh
+    from polymesh.graph import bfs_rings, grow
+    from repair.flip import flip_candidates
+    from repair.gate import ReferenceNormals, check
+
+    two_sided = ReferenceNormals(PolyMesh(sphere.vertices, np.concatenate([sphere.faces, sphere.faces[:, ::-1]])))
+    bad = grow(sphere, [20], 1)
+    mesh = flip_faces(sphere, bad)
+    t = grow(mesh, bad, 2)
+    c = np.concatenate(bfs_rings(mesh, t, 1)[1:])
+    cands = flip_candidates(mesh, t, two_sided, 0.01)
+    assert cands
+    changed = t[(cands[0].faces != mesh.faces[t]).any(1)]
+    assert set(changed.tolist()) == set(bad.tolist())
+    res, _ = check(mesh, t, c, cands[0], two_sided)
+    assert res.ok, res.reason

@@ -269,8 +269,11 @@ def misoriented_edges(mesh: PolyMesh) -> np.ndarray:
     he, _ = directed_edges(mesh)
     if len(he) == 0:
         return np.zeros((0, 2), dtype=np.int64)
-    uniq, counts = np.unique(he, axis=0, return_counts=True)
-    return np.unique(np.sort(uniq[counts > 1], axis=1), axis=0)
+    n = np.int64(max(mesh.n_vertices, int(he.max()) + 1))
+    key = np.sort(he[:, 0] * n + he[:, 1])               # one int per half-edge: fast to sort
+    dup = np.unique(key[1:][key[1:] == key[:-1]])
+    e = np.sort(np.stack([dup // n, dup % n], axis=1), axis=1)
+    return np.unique(e, axis=0)
 
 
 def boundary_loops(mesh: PolyMesh) -> list[np.ndarray]:

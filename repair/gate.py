@@ -208,7 +208,9 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
     for on, edges, before, field_, what in (
             (cfg.forbid_new_open, boundary_edges, open_before, "new_open", "open"),
             (cfg.forbid_new_nonmanifold, nonmanifold_edges, None, "new_nonmanifold", "non-manifold"),
-            (cfg.forbid_new_misoriented, misoriented_edges, None, "new_misoriented", "misoriented")):
+            (cfg.forbid_new_misoriented, misoriented_edges,
+             mesh.cached("misoriented_edges", lambda: misoriented_edges(mesh)) if cfg.forbid_new_misoriented
+             else None, "new_misoriented", "misoriented")):
         if before is None and on:
             before = edges(mesh)
         new = _edge_set(edges(merged)) - _edge_set(before) if on else set()

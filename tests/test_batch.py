@@ -84,6 +84,7 @@ def test_a_flip_on_a_two_sided_reference_is_flipped_back_on_the_detectors_eviden
     test finds a layer facing each way and cannot tell, but the detector saw the face from
     behind against the outer layer; flip-back reverses the faces its points lie on."""
     from polymesh import PolyMesh
+    from polymesh.facing import inverted_faces
     from repair.flip import flip_back
     from repair.gate import ReferenceNormals
 
@@ -91,7 +92,10 @@ def test_a_flip_on_a_two_sided_reference_is_flipped_back_on_the_detectors_eviden
     ref = PolyMesh(np.concatenate([sphere.vertices, inner.vertices]),
                    np.concatenate([sphere.faces, inner.faces + sphere.n_vertices]))
     bad = flip_faces(sphere, [100, 101])
-    assert flip_back(bad, np.arange(bad.n_faces), ReferenceNormals(ref), 0.01) is None   # cannot tell
+    assert not inverted_faces(bad, ReferenceNormals(ref), 0.01).any()                    # cannot tell
+    # (the windings can: the flip-back's last candidate; the detector's comes first)
+    p = flip_back(bad, np.arange(bad.n_faces), ReferenceNormals(ref), 0.01, also=np.array([100, 101]))
+    assert p.info["flipped"] == 2 and np.array_equal(p.faces, sphere.faces)
     res = repair_mesh(bad, ref, cfg=RoundsConfig(repairers=("flip",)))
     cycles = lambda m: {tuple(np.roll(f, -int(np.argmin(f))).tolist()) for f in m.faces}
     assert res.status == "repaired" and res.fixed_round == 1
@@ -100,7 +104,7 @@ def test_a_flip_on_a_two_sided_reference_is_flipped_back_on_the_detectors_eviden
 
 class _InvertingRepairer:
     """A patch source that returns the target wound the other way round: what a bad model
-    could propose, and what the gate passes once its facing test is switched off."""
+    could propose, and what the gate passes once its facing and winding tests are switched off."""
 
     def candidates(self, mesh, target, reference, k=8, seed=0, gate_cfg=None, context=None):
         from types import SimpleNamespace
@@ -115,7 +119,7 @@ def test_a_round_that_leaves_the_mesh_worse_is_undone_and_its_patches_never_retu
     from configs import GateConfig
 
     bad = flip_faces(sphere, 40)
-    res = repair_mesh(bad, subdivide_reference(sphere), gate_cfg=GateConfig(forbid_inverted=False),
+    res = repair_mesh(bad, subdivide_reference(sphere), gate_cfg=GateConfig(forbid_inverted=False, forbid_new_misoriented=False),
                       cfg=RoundsConfig(repairers=("meshfim",), seal=False), meshfim=_InvertingRepairer())
     first, second = res.rounds[0], res.rounds[1]
     assert first["accepted"] >= 1 and second["broken_points"] > first["broken_points"]   # it was worse ...
@@ -150,7 +154,7 @@ def test_an_undone_round_bars_only_the_patches_that_alone_leave_the_mesh_worse(s
     c = sphere.face_centroids()
     far = int(np.argmin(c @ c[40]))
     bad = flip_faces(sphere, [40, far])
-    res = repair_mesh(bad, subdivide_reference(sphere), gate_cfg=GateConfig(forbid_inverted=False),
+    res = repair_mesh(bad, subdivide_reference(sphere), gate_cfg=GateConfig(forbid_inverted=False, forbid_new_misoriented=False),
                       cfg=RoundsConfig(repairers=("meshfim", "flip"), seal=False), meshfim=_InvertingOneRepairer(far))
     first, second, third = res.rounds[:3]
     assert sorted(e["fixed_by"] or e["undone"] for e in first["regions"]) == ["flip", "meshfim"]

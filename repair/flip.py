@@ -30,6 +30,9 @@ def wound_against(mesh: PolyMesh, target: np.ndarray) -> np.ndarray:
     neighbours' windings disagree with more than agree?  The target's faces are joined
     across the edges where two of them agree; each such patch is counted against every face
     outside it across a shared two-face edge: run the same way (disagree) or opposite."""
+    n = len(target)
+    if n == 0:
+        return np.zeros(0, bool)
     he, fo = directed_edges(mesh)
     _, inv, counts = edge_groups(mesh)
     order = np.argsort(inv, kind="stable")
@@ -40,11 +43,8 @@ def wound_against(mesh: PolyMesh, target: np.ndarray) -> np.ndarray:
     pos[target] = np.arange(len(target))
     ia, ib = pos[fa], pos[fb]
     inner = (ia >= 0) & (ib >= 0) & ~same
-    n = len(target)
     adj = coo_matrix((np.ones(int(inner.sum())), (ia[inner], ib[inner])), shape=(n, n))
     _, lab = connected_components(adj, directed=False)
-    if n == 0:
-        return np.zeros(0, bool)
     la = np.where(ia >= 0, lab[np.maximum(ia, 0)], -1)
     lb = np.where(ib >= 0, lab[np.maximum(ib, 0)], -1)
     border = (la != lb) & ((la >= 0) | (lb >= 0))

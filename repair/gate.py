@@ -213,7 +213,8 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
              else None, "new_misoriented", "misoriented")):
         if before is None and on:
             before = edges(mesh)
-        new = _edge_set(edges(merged)) - _edge_set(before) if on else set()
+        after = edges(merged) if on else None
+        new = _edge_set(after) - _edge_set(before) if on else set()
         if new and what == "open" and ref is not None:
             # an open edge along the reference's own rim is where the surface ends (a hole
             # at a sheet's border is closed up to the border, which stays open)
@@ -223,7 +224,7 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
         if what == "misoriented" and n_new:
             # counted, not matched: restoring a face an author wound against its neighbour
             # brings back that edge, while it removes as many the damage made
-            n_new = max(0, len(_edge_set(edges(merged))) - len(_edge_set(before)))
+            n_new = max(0, len(_edge_set(after)) - len(_edge_set(before)))
         setattr(res, field_, n_new)
         if n_new:
             res.ok, res.reason = False, f"{n_new} new {what} edges"
@@ -242,8 +243,8 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
         if inv.any():
             k = max(pm.faces.shape[1], mesh.faces.shape[1])
             pad = lambda f: np.pad(f, ((0, 0), (0, k - f.shape[1])), constant_values=-1)
-            before = set(map(tuple, pad(mesh.faces[target]).tolist()))
-            inv &= ~np.array([tuple(f) in before for f in pad(pm.faces).tolist()])
+            kept = set(map(tuple, pad(mesh.faces[target]).tolist()))
+            inv &= ~np.array([tuple(f) in kept for f in pad(pm.faces).tolist()])
         res.inverted = int(inv.sum())
         if res.inverted:
             res.ok, res.reason = False, f"{res.inverted} patch faces turned away from the reference"

@@ -42,14 +42,14 @@ class GateConfig(Overridable):
 class RoundsConfig(Overridable):
     T: int = 4                    # max rounds (paper)
     tau_fp: int = 2               # at most this many broken points: a likely false positive (paper)
-    repairers: tuple = ("meshfim", "flip", "liepa", "refill", "drop")   # tried in this order (ours)
+    repairers: tuple = ("meshfim", "flip", "graft", "liepa", "refill", "regraft", "drop")   # tried in this order (ours)
     K: int = 8                    # MeshFIM candidates per region, judged by the gate
     seal: bool = True             # ... then the same with their cracks closed by Liepa (ours, repair/seal.py)
     liepa: bool = True            # the classical fills (liepa, refill) as a last resort
     defer_rebuilds: bool = True   # in a round where a flip-back or a hole fill is accepted, the
-                                  # region rebuilds (refill, drop) wait for the next round (ours)
+                                  # region rebuilds (refill, regraft, drop) wait for the next round (ours)
     holes_first: bool = True      # a region whose target borders a hole (an open edge the reference
-                                  # does not share) tries the hole fill before the flip-back (ours)
+                                  # does not share) tries the hole fills (graft, liepa) before the flip-back (ours)
     seed: int = 0
 
 

@@ -2,9 +2,10 @@
 
 Each round detects (Alg. 1), stops when no broken point is found or at most tau_fp (a likely
 false positive), extracts regions (Alg. 2), and for each region tries the repairers in order
-(MeshFIM with K candidates, then the same with their cracks sealed; flip-back; the Liepa
-fill of the holes along the region; the region rebuilt by the same fill; a loose fragment
-over surface the mesh already has dropped) until one patch passes the gate (Alg. 3).  All accepted patches of a round are merged at
+(MeshFIM with K candidates, then the same with their cracks sealed; flip-back; the
+reference's own surface grafted over the holes along the region; the Liepa fill of those
+holes; the region rebuilt by the same fill, then by a graft; a loose fragment over surface
+the mesh already has dropped) until one patch passes the gate (Alg. 3).  All accepted patches of a round are merged at
 once (targets are disjoint), so face ids of a round all refer to the mesh that round started
 from.  A region nothing repairs stays as it was, and a round after which the detector finds
 more broken points than before it is undone (ours: every patch passed the gate, but the mesh
@@ -31,6 +32,7 @@ from polymesh.transform import Similarity, used_vertices
 from repair import gate as gate_mod
 from repair.drop import drop_candidates
 from repair.flip import flip_candidates
+from repair.graft import graft_candidates
 from repair.liepa import fill_candidates, refill_candidates
 from repair.seal import seal
 
@@ -173,8 +175,8 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
                         faces_changed=n_input - kept_input, faces_added=int((origin < 0).sum()))
 
 
-FIXES = ("flip", "liepa")        # repairers that undo a defect where it is ...
-REBUILDS = ("refill", "drop")    # ... and those that rebuild a region that only looks broken
+FIXES = ("flip", "graft", "liepa")          # repairers that undo a defect where it is ...
+REBUILDS = ("refill", "regraft", "drop")    # ... and those that rebuild a region that only looks broken
 
 
 def _defer_rebuilds(accepted: list, regions: list) -> list:
@@ -199,14 +201,21 @@ def _hole_faces(mesh_u: PolyMesh, ref_normals, gap: float) -> np.ndarray:
     return out
 
 
+HOLE_FILLS = ("graft", "liepa")   # repairers that close a hole
+
+
 def _order(repairers: tuple, hole: bool) -> tuple:
-    """The repairers in their configured order; at a hole, the fill ("liepa") moves just
-    before the flip-back: a flip cannot close a hole, and one accepted there spends a round."""
+    """The repairers in their configured order; at a hole, the hole fills (graft, liepa) move
+    just before the flip-back, in their own order: a flip cannot close a hole, and one
+    accepted there spends a round."""
     names = list(repairers)
-    if hole and "liepa" in names and "flip" in names and names.index("liepa") > names.index("flip"):
-        names.remove("liepa")
-        names.insert(names.index("flip"), "liepa")
-    return tuple(names)
+    if not hole or "flip" not in names:
+        return tuple(names)
+    late = [n for n in names if n in HOLE_FILLS and names.index(n) > names.index("flip")]
+    for n in late:
+        names.remove(n)
+    at = names.index("flip")
+    return tuple(names[:at] + late + names[at:])
 
 
 def _merge(cur: PolyMesh, origin: np.ndarray, cur_u: PolyMesh, frame, accepted) -> tuple[PolyMesh, np.ndarray]:
@@ -257,6 +266,9 @@ def _propose(name, mesh_u, target, context, ref_u, ref_normals, gate_cfg, cfg, m
     if name == "refill":
         return refill_candidates(mesh_u, target, ref_normals, gate_cfg.reference_gap,
                                  gate_cfg.max_off_reference, gate_cfg.facing_radius) or None
+    if name in ("graft", "regraft"):
+        return graft_candidates(mesh_u, target, ref_normals, gate_cfg.reference_gap, rebuild=name == "regraft",
+                                closed=closed) or None
     if name == "drop":
         return drop_candidates(mesh_u, target) or None
-    raise KeyError(f"unknown repairer {name!r} (meshfim, flip, liepa, refill, drop)")
+    raise KeyError(f"unknown repairer {name!r} (meshfim, flip, graft, liepa, refill, regraft, drop)")

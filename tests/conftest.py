@@ -47,6 +47,39 @@ def cube_sphere(n: int = 6, radius: float = 1.0) -> PolyMesh:
     return PolyMesh(v, np.array(faces))
 
 
+def box_grid(size=(1.0, 1.0, 1.0), divisions=(1, 1, 1)) -> PolyMesh:
+    """A closed, outward-oriented all-quad box centred on the origin, `size` its edge
+    lengths and `divisions` the quads along each axis."""
+    verts, faces, index = [], [], {}
+
+    def vid(p):
+        key = tuple(np.round(p, 9))
+        if key not in index:
+            index[key] = len(verts)
+            verts.append(p)
+        return index[key]
+
+    half = np.asarray(size, dtype=np.float64) / 2
+    ticks = [np.linspace(-h, h, d + 1) for h, d in zip(half, divisions)]
+    for axis in range(3):
+        u_ax, v_ax = [a for a in range(3) if a != axis]
+        for sign in (-1, 1):
+            for i in range(divisions[u_ax]):
+                for j in range(divisions[v_ax]):
+                    quad = []
+                    for di, dj in ((0, 0), (1, 0), (1, 1), (0, 1)):
+                        p = np.zeros(3)
+                        p[axis] = sign * half[axis]
+                        p[u_ax] = ticks[u_ax][i + di]
+                        p[v_ax] = ticks[v_ax][j + dj]
+                        quad.append(vid(p))
+                    a, b, c = (np.array(verts[k]) for k in quad[:3])
+                    if np.cross(b - a, c - a)[axis] * sign < 0:
+                        quad = quad[::-1]
+                    faces.append(quad)
+    return PolyMesh(np.array(verts, dtype=np.float64), np.array(faces))
+
+
 def grid_plane(n: int = 8) -> PolyMesh:
     """An open n x n quad sheet in the z = 0 plane, facing +z."""
     xs = np.linspace(-0.8, 0.8, n + 1)

@@ -454,8 +454,9 @@ def test_repair_takes_alg2_region_settings(tmp_path):
 
 def test_at_a_hole_the_fill_is_tried_before_the_flip_back():
     """`_hole_faces` marks the faces along a hole's rim and not those along the mesh's own
-    outline (which the reference shares); a region holding them tries Liepa before the
-    flip-back, and every other region keeps the configured order."""
+    outline (which the reference shares); a region holding them tries the hole fills (graft,
+    Liepa, in their own order) before the flip-back, and every other region keeps the
+    configured order."""
     from conftest import grid_plane, remove_faces
     from pipeline.rounds import _hole_faces, _order
     from repair.gate import ReferenceNormals
@@ -466,28 +467,29 @@ def test_at_a_hole_the_fill_is_tried_before_the_flip_back():
     rim = np.flatnonzero([np.isin(f, clean.faces[27]).sum() == 2 for f in damaged.faces])
     assert set(np.flatnonzero(holed)) == set(rim) and len(rim) == 4
     order = RoundsConfig().repairers
-    assert _order(order, True) == ("meshfim", "liepa", "flip", "refill", "drop")
+    assert _order(order, True) == ("meshfim", "graft", "liepa", "flip", "refill", "regraft", "drop")
     assert _order(order, False) == order
+    assert _order(("flip", "liepa", "graft"), True) == ("liepa", "graft", "flip")
     assert _order(("liepa", "flip"), True) == ("liepa", "flip")
     assert _order(("flip", "drop"), True) == ("flip", "drop")
 
 
 def test_a_round_with_a_fix_defers_its_region_rebuilds():
-    """Where a flip-back or a hole fill is accepted, the round's refills and drops wait (a
-    region may only look broken through the defect being fixed); a round of rebuilds alone
-    keeps them all."""
+    """Where a flip-back or a hole fill (graft, Liepa) is accepted, the round's refills,
+    regrafts and drops wait (a region may only look broken through the defect being fixed);
+    a round of rebuilds alone keeps them all."""
     from pipeline.rounds import _defer_rebuilds
     from repair.gate import Patch
 
     def patch(name):
         return Patch(np.zeros((0, 3)), np.zeros((0, 3), np.int64), name)
 
-    regions = [{"fixed_by": n} for n in ("flip", "refill", "liepa", "drop")]
+    regions = [{"fixed_by": n} for n in ("flip", "refill", "graft", "regraft", "liepa", "drop")]
     acc = [(np.array([i]), patch(e["fixed_by"])) for i, e in enumerate(regions)]
     kept = _defer_rebuilds(acc, regions)
-    assert [w.repairer for _, w in kept] == ["flip", "liepa"]
-    assert [e["fixed_by"] for e in regions] == ["flip", None, "liepa", None]
-    assert [e.get("deferred") for e in regions] == [None, "refill", None, "drop"]
+    assert [w.repairer for _, w in kept] == ["flip", "graft", "liepa"]
+    assert [e["fixed_by"] for e in regions] == ["flip", None, "graft", None, "liepa", None]
+    assert [e.get("deferred") for e in regions] == [None, "refill", None, "regraft", None, "drop"]
     alone = [{"fixed_by": "refill"}]
     assert len(_defer_rebuilds([(np.array([0]), patch("refill"))], alone)) == 1 and alone[0]["fixed_by"] == "refill"
 

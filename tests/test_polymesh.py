@@ -213,6 +213,16 @@ def test_within_distance_is_the_exact_distance_test():
         assert 0 < exact.sum() < len(p)
         np.testing.assert_array_equal(within_distance(p, v, t, eps), exact)
         np.testing.assert_array_equal(within_distance(p, v, t, eps, chunk=20000), exact)
+    # facing: only the triangles facing the point's way count (the brute force's own rule)
+    from polymesh.proximity import closest_on_triangles
+
+    pn = np.where(rng.random((len(p), 1)) < 0.5, 1.0, -1.0) * p / np.linalg.norm(p, axis=1, keepdims=True)
+    tn = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    df = closest_on_triangles(p, v, t, facing=(pn, tn))[0]
+    for eps in (1 / 256, 0.02, 0.1):
+        exact = df <= eps
+        assert 0 < exact.sum() < (d <= eps).sum()
+        np.testing.assert_array_equal(within_distance(p, v, t, eps, facing=(pn, tn)), exact)
 
 
 # --- coherent winding -------------------------------------------------------------------------

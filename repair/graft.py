@@ -1,0 +1,376 @@
+"""The graft (ours, a classical repairer beside the Liepa fill): the reference's own surface
+over a hole, cut out, stitched to the hole's rim and simplified.
+
+Liepa's fill spans a hole with as little area as it can and then moves its vertices onto the
+reference; where the hole wraps round a corner (a beam's end lost) that cuts the corner, and
+the detector sees the chamfer.  The reference has the corner.  For every hole loop of the
+target (`liepa._target_loops`: closed loops and loops at a border, closed along the
+reference's rim):
+
+1. the reference triangles the mesh does not cover (a centre and three inner points each
+   farther than a fraction of the gap from the mesh) near the loop, in connected pieces
+   (reference vertices welded by position), and the pieces that reach the loop kept;
+2. pieces of covered reference enclosed by them (a small part of the mesh lying over the
+   hole's surface) added, so that what is cut out has one outline per hole loop;
+3. each outline stitched to its loop by a zipper strip (the two polylines walked together,
+   the shorter diagonal first), wound as the loop's fill; an outline that does not lie along
+   one of the loops (within `match` of it) means the piece is not that hole's surface, and
+   the graft gives no candidate;
+4. simplified: interior vertices collapsed into a neighbour wherever no face around them
+   turns by more than `flat_deg` (flat regions and along creases), the loop never moved.
+
+`rebuild`: the target removed first and the loops it leaves grafted (a region that a fill
+rebuilt badly, seen through as a chamfer).  The gate decides either way.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from configs import GateConfig
+from polymesh import PolyMesh
+from polymesh.facing import inverted_faces
+from polymesh.proximity import within_distance
+from polymesh.triangulate import triangle_normals, triangulate
+
+from .gate import Patch
+from .liepa import FIT_TOLERANCE, _target_loops, fill_new_openings
+
+FLAT_DEG = 2.0     # a collapse may turn no face by more than this (degrees)
+
+
+def _segment_distance(P: np.ndarray, A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """(n,) distance of each point P to the nearest of the segments A[i] -> B[i]."""
+    best = np.full(len(P), np.inf)
+    d = B - A
+    dd = np.maximum((d * d).sum(1), 1e-30)
+    for s in range(0, len(A), 256):                # chunks of segments: (n, 256) at most
+        t = np.clip(np.einsum("nmk,mk->nm", P[:, None] - A[None, s:s + 256], d[s:s + 256]) / dd[s:s + 256], 0, 1)
+        q = A[None, s:s + 256] + t[..., None] * d[None, s:s + 256]
+        best = np.minimum(best, np.linalg.norm(P[:, None] - q, axis=2).min(1))
+    return best
+
+
+def _edge_pieces(T: np.ndarray) -> np.ndarray:
+    """Labels of the pieces of triangles T (m, 3) joined across shared edges."""
+    e = np.sort(np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]]), 1)
+    idx = np.tile(np.arange(len(T)), 3)
+    _, inv = np.unique(e, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    o = np.argsort(inv, kind="stable")
+    same = inv[o][1:] == inv[o][:-1]
+    a, b = idx[o][1:][same], idx[o][:-1][same]
+    return connected_components(coo_matrix((np.ones(len(a)), (a, b)), shape=(len(T), len(T))), directed=False)[1]
+
+
+def outlines(F: np.ndarray) -> list[np.ndarray] | None:
+    """The boundary cycles of triangles F (vertex ids, in face winding: the triangles on the
+    left), or None where the boundary pinches (a vertex on two of its runs)."""
+    he = np.stack([F, np.roll(F, -1, 1)], 2).reshape(-1, 2)
+    key = he[:, 0] * (int(F.max()) + 1) + he[:, 1]
+    rev = he[:, 1] * (int(F.max()) + 1) + he[:, 0]
+    bd = he[~np.isin(key, rev)]
+    if not len(bd):
+        return []
+    if len(np.unique(bd[:, 0])) != len(bd):
+        return None
+    nxt = dict(zip(bd[:, 0].tolist(), bd[:, 1].tolist()))
+    cycles, seen = [], set()
+    for a in nxt:
+        if a in seen:
+            continue
+        cyc, x = [a], nxt[a]
+        seen.add(a)
+        while x != a:
+            if x in seen or x not in nxt:
+                return None
+            cyc.append(x)
+            seen.add(x)
+            x = nxt[x]
+        cycles.append(np.array(cyc))
+    return cycles
+
+
+def _pinches(F: np.ndarray) -> np.ndarray:
+    """Vertices that start more than one boundary half-edge of triangles F."""
+    he = np.stack([F, np.roll(F, -1, 1)], 2).reshape(-1, 2)
+    m = int(F.max()) + 1
+    bd = he[~np.isin(he[:, 0] * m + he[:, 1], he[:, 1] * m + he[:, 0])]
+    u, c = np.unique(bd[:, 0], return_counts=True)
+    return u[c > 1]
+
+
+def zipper(A: np.ndarray, PA: np.ndarray, B: np.ndarray, PB: np.ndarray, reference=None) -> np.ndarray:
+    """The strip of triangles between loop A (ids, wound as its fill: (a_i, a_i+1) in a
+    triangle) and outline B (ids, wound as the triangles inside it), both closed, from a_0
+    and B's vertex nearest it: the cheapest walk (dynamic programming over how far along
+    each), a triangle costing its area (in squared mean edges), and with a `reference` also
+    its centre's distance from it (in steps of liepa.FIT_TOLERANCE) and 100 if it is turned
+    away from it (the gate's facing test)."""
+    n, m = len(A), len(B)
+    k = int(np.argmin(np.linalg.norm(PB - PA[0], axis=1)))
+    B, PB = np.roll(B, -k), np.roll(PB, -k, axis=0)
+    ii, jj = np.meshgrid(np.arange(n), np.arange(m + 1), indexing="ij")
+    # step along A at (i, j): (a_i, a_i+1, b_j); along B: (a_i, b_j+1, b_j)
+    ta = np.stack([PA[ii], PA[(ii + 1) % n], PB[jj % m]], 2).reshape(-1, 3, 3)
+    ii2, jj2 = np.meshgrid(np.arange(n + 1), np.arange(m), indexing="ij")
+    tb = np.stack([PA[ii2 % n], PB[(jj2 + 1) % m], PB[jj2]], 2).reshape(-1, 3, 3)
+    tri = np.concatenate([ta, tb])
+    scale = np.mean(np.linalg.norm(PA - np.roll(PA, -1, 0), axis=1)) ** 2 + 1e-30
+    cost = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1) / scale
+    # only triangles spanning no more than the loops' own gap and edges (times 1.5) are
+    # judged (a long loop has n x m of them); where those leave no walk, all are
+    tb0 = len(ta)
+    span = np.maximum(np.linalg.norm(tri[:, 0] - tri[:, 2], axis=1), np.linalg.norm(tri[:, 1] - tri[:, 2], axis=1))
+    span[tb0:] = np.maximum(np.linalg.norm(tri[tb0:, 0] - tri[tb0:, 1], axis=1),
+                            np.linalg.norm(tri[tb0:, 0] - tri[tb0:, 2], axis=1))
+    longest = max(np.linalg.norm(PA - np.roll(PA, -1, 0), axis=1).max(), np.linalg.norm(PB - np.roll(PB, -1, 0), axis=1).max())
+    apart = max(np.linalg.norm(PA[:, None] - PB[None], axis=2).min(1).max(),
+                np.linalg.norm(PB[:, None] - PA[None], axis=2).min(1).max())
+    judged = np.zeros(len(tri), bool)
+    for todo in (span <= 1.5 * (apart + longest), np.ones(len(tri), bool)):
+        new = todo & ~judged
+        if reference is not None and new.any():
+            d = reference.distance(tri[new].mean(1), 0.05)
+            flat = PolyMesh(tri[new].reshape(-1, 3), np.arange(3 * int(new.sum())).reshape(-1, 3))
+            cost[new] += np.floor(np.minimum(d, 0.05) / FIT_TOLERANCE) + \
+                100.0 * inverted_faces(flat, reference, GateConfig.facing_radius)
+        judged |= todo
+        step = _walk(np.where(judged, cost, np.inf), n, m, tb0)
+        if step is not None:
+            break
+    tris = []
+    i, j = n, m
+    while i > 0 or j > 0:
+        if step[i, j] == 1:
+            i -= 1
+            tris.append((A[i], A[(i + 1) % n], B[j % m]))
+        else:
+            j -= 1
+            tris.append((A[i % n], B[(j + 1) % m], B[j]))
+    return np.array(tris[::-1], dtype=np.int64)
+
+
+def _walk(cost: np.ndarray, n: int, m: int, tb0: int) -> np.ndarray | None:
+    """zipper's programme: per cell (i, j) (i edges of A and j of B walked) the last step
+    of the cheapest walk there (1: along A, 2: along B); None when (n, m) is out of reach."""
+    ca = cost[:tb0].reshape(n, m + 1)
+    cb = cost[tb0:].reshape(n + 1, m)
+    best = np.full((n + 1, m + 1), np.inf)
+    step = np.zeros((n + 1, m + 1), np.int8)
+    best[0, 0] = 0.0
+    for i in range(n + 1):
+        for j in range(m + 1):
+            if i > 0 and best[i - 1, j] + ca[i - 1, j] < best[i, j]:
+                best[i, j], step[i, j] = best[i - 1, j] + ca[i - 1, j], 1
+            if j > 0 and best[i, j - 1] + cb[i, j - 1] < best[i, j]:
+                best[i, j], step[i, j] = best[i, j - 1] + cb[i, j - 1], 2
+    return step if np.isfinite(best[n, m]) else None
+
+
+def simplify(V: np.ndarray, tris: np.ndarray, fixed: np.ndarray, flat_deg: float = FLAT_DEG):
+    """Half-edge collapses of the vertices not `fixed` (bool per vertex of V) into a
+    neighbour, shortest edges first, wherever every face around the vertex keeps its normal
+    within `flat_deg` of the face's first one and the link condition holds (the surface stays
+    a manifold).  Returns the triangles left."""
+    tris = [list(t) for t in np.asarray(tris).tolist()]
+    alive = [True] * len(tris)
+    cos = np.cos(np.radians(flat_deg))
+
+    def normal(t):
+        n = np.cross(V[t[1]] - V[t[0]], V[t[2]] - V[t[0]])
+        ln = np.linalg.norm(n)
+        return n / ln if ln > 0 else None
+
+    first = [normal(t) for t in tris]
+    around = {}
+    for f, t in enumerate(tris):
+        for v in t:
+            around.setdefault(v, set()).add(f)
+    changed = True
+    while changed:
+        changed = False
+        for u in sorted((v for v in around if not fixed[v]), key=lambda v: len(around[v])):
+            fu = [f for f in around[u] if alive[f]]
+            ring = {v for f in fu for v in tris[f]} - {u}
+            for v in sorted(ring, key=lambda w: np.linalg.norm(V[w] - V[u])):
+                shared = [f for f in fu if v in tris[f]]
+                rest = [f for f in fu if v not in tris[f]]
+                # link condition: the vertices next to both u and v are the shared faces' third ones
+                nv = {w for f in around[v] if alive[f] for w in tris[f]} - {v}
+                third = {w for f in shared for w in tris[f]} - {u, v}
+                if len(shared) != 2 or (ring & nv) != third:
+                    continue
+                # a face that was degenerate (a strip triangle along a loop edge the outline
+                # runs on) is judged against the mean of the others round u
+                known = [first[f] for f in fu if first[f] is not None]
+                mean = np.sum(known, 0) if known else None
+                ok = True
+                for f in rest:
+                    t = [v if w == u else w for w in tris[f]]
+                    n = normal(t)
+                    if n is None and first[f] is None:
+                        continue                     # degenerate before and after: no worse
+                    ref_n = first[f] if first[f] is not None else mean
+                    if n is None or ref_n is None or n @ ref_n < cos * np.linalg.norm(ref_n):
+                        ok = False
+                        break
+                if not ok:
+                    continue
+                for f in shared:
+                    alive[f] = False
+                for f in rest:
+                    tris[f] = [v if w == u else w for w in tris[f]]
+                    around[v].add(f)
+                around[u] = set()
+                changed = True
+                break
+        around = {v: {f for f in fs if alive[f]} for v, fs in around.items() if any(alive[f] for f in fs)}
+    out = np.array([t for t, a in zip(tris, alive) if a], dtype=np.int64).reshape(-1, 3)
+    return out
+
+
+def graft_candidates(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfig.reference_gap,
+                     rebuild: bool = False, closed: set | None = None, flat_deg: float = FLAT_DEG) -> list[Patch]:
+    """[the graft] over the target's hole loops (`rebuild`: over the loops the target's
+    removal leaves; the target is then not in the patch), or [] when no loop gets one.
+    `closed`: loops another patch of the round already closes (hole mode)."""
+    p = graft(mesh, target, reference, gap, rebuild, closed, flat_deg)
+    return [p] if isinstance(p, Patch) else []
+
+
+def graft(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfig.reference_gap,
+          rebuild: bool = False, closed: set | None = None, flat_deg: float = FLAT_DEG) -> Patch | str:
+    """graft_candidates' patch, or one line saying why there is none."""
+    target = np.unique(np.asarray(target, dtype=np.int64))
+    if rebuild:
+        keep = np.ones(mesh.n_faces, bool)
+        keep[target] = False
+        rest = PolyMesh(mesh.vertices, mesh.faces[keep])
+        _, lps = fill_new_openings(mesh, rest, reference)
+        loops = [(lp, np.zeros((0, 3))) for lp in lps]
+        cover = rest
+    else:
+        loops = [(lp, extra) for t, lp, extra in _target_loops(mesh, target, reference, gap)
+                 if t is not None and not (closed and frozenset(lp) in closed)]
+        cover = mesh
+    if not loops or not len(cover.faces):
+        return "no hole loop"
+    # the reference, welded by position
+    RV = reference.mesh.vertices
+    W, pos = np.unique(RV, axis=0, return_inverse=True)
+    T = pos.reshape(-1)[reference.tris]
+    cen = W[T].mean(1)
+    ctris, _ = triangulate(cover)
+    n_v = mesh.n_vertices
+    extras = [e for _, e in loops]
+    Vx = np.concatenate([mesh.vertices] + extras)           # the loops' rim points after the mesh's vertices
+    offs = np.cumsum([0] + [len(e) for e in extras])
+    lps = []
+    for k, (lp, e) in enumerate(loops):
+        lp = np.asarray(lp, dtype=np.int64)
+        lps.append(np.where(lp >= n_v, lp + offs[k], lp))   # each loop's own rim points
+    P = [Vx[lp] for lp in lps]
+    A_all = np.concatenate([p for p in P])
+    B_all = np.concatenate([np.roll(p, -1, 0) for p in P])
+    edge = float(np.mean(np.linalg.norm(A_all - B_all, axis=1)))
+    c = A_all.mean(0)
+    reach = float(np.linalg.norm(A_all - c, axis=1).max()) * 4 + 5 * gap
+    near = np.flatnonzero(np.linalg.norm(cen - c, axis=1) < reach)
+    if not len(near):
+        return "no reference near the loops"
+    inner = (W[T[near]] * 0.8 + cen[near, None] * 0.2).reshape(-1, 3)
+    # covered by mesh surface facing the same way only: a thin part's other side is no cover
+    rn = reference.normals[near]
+    cn = triangle_normals(cover)
+    on_c = within_distance(cen[near], cover.vertices, ctris, gap / 2, facing=(rn, cn))
+    on_i = within_distance(inner, cover.vertices, ctris, gap / 4, facing=(np.repeat(rn, 3, 0), cn))
+    bare = ~on_c & ~on_i.reshape(-1, 3).any(1)
+    if not bare.any():
+        return "the mesh covers the reference near the loops"
+    unc = np.flatnonzero(bare)
+    ulab = _edge_pieces(T[near[unc]])                        # pieces of the bare triangles
+    d_loop = _segment_distance(cen[near[unc]], A_all, B_all)
+    seeds = np.unique(ulab[d_loop < max(2 * edge, 2 * gap)])
+    if not len(seeds):
+        return "no uncovered reference along the loops"
+    chosen = np.zeros(len(near), bool)
+    chosen[unc[np.isin(ulab, seeds)]] = True
+    # covered pieces enclosed by the chosen ones (every outline edge of theirs shared with them)
+    cov = np.flatnonzero(~chosen)
+    if len(cov):
+        clab = _edge_pieces(T[near[cov]])
+        sel_edges = np.sort(np.concatenate([T[near[chosen]][:, [0, 1]], T[near[chosen]][:, [1, 2]],
+                                            T[near[chosen]][:, [2, 0]]]), 1)
+        sel_keys = set(map(tuple, sel_edges.tolist()))
+        for p in np.unique(clab):
+            F = T[near[cov[clab == p]]]
+            cyc = outlines(F)
+            if not cyc or len(F) > chosen.sum():
+                continue
+            ring = np.concatenate([np.stack([cy, np.roll(cy, -1)], 1) for cy in cyc])
+            if all(tuple(sorted(e)) in sel_keys for e in ring.tolist()):
+                chosen[cov[clab == p]] = True
+    # a vertex where two runs of the outline meet (two bare pieces touching at a corner):
+    # the near triangles round it join them (up to 3 times)
+    for _ in range(3):
+        F = T[near[chosen]]
+        pinch = _pinches(F)
+        if not len(pinch):
+            break
+        chosen |= np.isin(T[near], pinch).any(1)
+    F = T[near[chosen]]
+    cyc = outlines(F)
+    if not cyc:
+        return "the uncovered reference's outline pinches"
+    # each outline along one loop: within 2 gaps and one reference edge of that loop's
+    # polyline everywhere (the bare triangles stop short of the rim by up to one of theirs)
+    long = float(np.linalg.norm(W[F] - W[np.roll(F, -1, 1)], axis=2).max())
+    match = 2 * gap + long
+    pairs = {}
+    for cy in cyc:
+        d = [np.max(_segment_distance(W[cy], p, np.roll(p, -1, 0))) for p in P]
+        k = int(np.argmin(d))
+        if d[k] > match or k in pairs:
+            return (f"an outline of the uncovered reference ({len(cy)} vertices) lies {d[k]:.3f} off the "
+                    f"nearest loop" if d[k] > match else "two outlines along one loop")
+        pairs[k] = cy
+    vids, F2 = np.unique(F, return_inverse=True)
+    F2 = F2.reshape(-1, 3)
+    base = len(Vx)
+    newid = np.full(len(W), -1, np.int64)
+    newid[vids] = base + np.arange(len(vids))
+    strips = [zipper(lps[k], P[k], newid[cy], W[cy], reference) for k, cy in pairs.items()]
+    allv = np.concatenate([Vx, W[vids]])
+    fill = np.concatenate([F2 + base] + strips)
+    fixed = np.zeros(len(allv), bool)
+    fixed[:base] = True
+    fill = simplify(allv, fill, fixed, flat_deg)
+    # a grafted vertex where a loop vertex is (the reference's corner under the mesh's) is that
+    # vertex, and the strip triangles that then repeat a corner go
+    ring = np.unique(np.concatenate(lps))
+    d, j = cKDTree(Vx[ring]).query(allv[base:], distance_upper_bound=GateConfig.tau_weld)
+    same = np.arange(len(allv))
+    hit = np.isfinite(d)
+    same[base + np.flatnonzero(hit)] = ring[j[hit]]
+    fill = same[fill]
+    fill = fill[(fill[:, 0] != fill[:, 1]) & (fill[:, 1] != fill[:, 2]) & (fill[:, 2] != fill[:, 0])]
+    # renumber: the mesh's vertices, then the used rim points and grafted vertices
+    used = np.unique(fill[fill >= n_v])
+    remap = np.full(len(allv), -1, np.int64)
+    remap[:n_v] = np.arange(n_v)
+    remap[used] = n_v + np.arange(len(used))
+    fill = remap[fill]
+    new_v = allv[used]
+    k = max(mesh.faces.shape[1], 3)
+    rows = np.pad(fill, ((0, 0), (0, k - 3)), constant_values=-1)
+    if not rebuild:
+        rows = np.concatenate([np.pad(mesh.faces[target], ((0, 0), (0, k - mesh.faces.shape[1])),
+                                      constant_values=-1), rows])
+    grafted = [frozenset(loops[k][0]) for k in pairs]
+    return Patch(new_v, rows, "regraft" if rebuild else "graft",
+                 {"grafted_loops": len(pairs), "loops": grafted if not rebuild else [],
+                  "reference_triangles": int(len(F)), "fill_faces": int(len(fill)),
+                  "new_vertices": int(len(new_v))})

@@ -36,7 +36,7 @@ from polymesh.proximity import within_distance
 from polymesh.triangulate import triangle_normals, triangulate
 
 from .gate import Patch
-from .liepa import FIT_TOLERANCE, _target_loops, fill_new_openings
+from .liepa import FIT_TOLERANCE, _target_loops, fill_new_openings, triangulate_loop
 
 FLAT_DEG = 2.0     # a collapse may turn no face by more than this (degrees)
 
@@ -234,16 +234,25 @@ def simplify(V: np.ndarray, tris: np.ndarray, fixed: np.ndarray, flat_deg: float
 
 def graft_candidates(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfig.reference_gap,
                      rebuild: bool = False, closed: set | None = None, flat_deg: float = FLAT_DEG) -> list[Patch]:
-    """[the graft] over the target's hole loops (`rebuild`: over the loops the target's
-    removal leaves; the target is then not in the patch), or [] when no loop gets one.
-    `closed`: loops another patch of the round already closes (hole mode)."""
-    p = graft(mesh, target, reference, gap, rebuild, closed, flat_deg)
-    return [p] if isinstance(p, Patch) else []
+    """The grafts over the target's hole loops (`rebuild`: over the loops the target's
+    removal leaves; the target is then not in the patch), best first: the cut-out piece less
+    its ring along the loop (the strip then spans one reference triangle, not a sliver the
+    jitter turns), then the piece as cut; [] when no loop gets one.  `closed`: loops another
+    patch of the round already closes (hole mode)."""
+    out = grafts(mesh, target, reference, gap, rebuild, closed, flat_deg)
+    return [] if isinstance(out, str) else out
 
 
 def graft(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfig.reference_gap,
           rebuild: bool = False, closed: set | None = None, flat_deg: float = FLAT_DEG) -> Patch | str:
-    """graft_candidates' patch, or one line saying why there is none."""
+    """The first of graft_candidates, or one line saying why there is none."""
+    out = grafts(mesh, target, reference, gap, rebuild, closed, flat_deg)
+    return out if isinstance(out, str) else out[0]
+
+
+def grafts(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfig.reference_gap,
+           rebuild: bool = False, closed: set | None = None, flat_deg: float = FLAT_DEG) -> list[Patch] | str:
+    """graft_candidates' patches, or one line saying why there is none (the last variant's)."""
     target = np.unique(np.asarray(target, dtype=np.int64))
     if rebuild:
         keep = np.ones(mesh.n_faces, bool)
@@ -321,7 +330,26 @@ def graft(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfig
         if not len(pinch):
             break
         chosen |= np.isin(T[near], pinch).any(1)
-    F = T[near[chosen]]
+    # the ring of the piece along the loops: triangles with a corner within half the gap of one
+    corner = np.zeros(len(W), bool)
+    used = np.unique(T[near[chosen]])
+    corner[used] = _segment_distance(W[used], A_all, B_all) <= gap / 2
+    inside = chosen & ~corner[T[near]].any(1)
+    out, why = [], None
+    for piece in ([inside, chosen] if inside.any() and inside.sum() < chosen.sum() else [chosen]):
+        p = _stitch(mesh, target, reference, T[near[piece]], W, Vx, lps, P, loops, rebuild, flat_deg, gap)
+        if isinstance(p, str):
+            why = p
+        else:
+            out.append(p)
+    return out or why
+
+
+def _stitch(mesh: PolyMesh, target: np.ndarray, reference, F: np.ndarray, W: np.ndarray, Vx: np.ndarray,
+            lps: list, P: list, loops: list, rebuild: bool, flat_deg: float, gap: float):
+    """The patch of the reference triangles F (ids into W, welded) stitched to the loops
+    (`lps` into Vx, positions P), simplified; or why not."""
+    n_v = mesh.n_vertices
     cyc = outlines(F)
     if not cyc:
         return "the uncovered reference's outline pinches"
@@ -329,20 +357,33 @@ def graft(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfig
     # polyline everywhere (the bare triangles stop short of the rim by up to one of theirs)
     long = float(np.linalg.norm(W[F] - W[np.roll(F, -1, 1)], axis=2).max())
     match = 2 * gap + long
-    pairs = {}
+    along = {}
     for cy in cyc:
         d = [np.max(_segment_distance(W[cy], p, np.roll(p, -1, 0))) for p in P]
         k = int(np.argmin(d))
-        if d[k] > match or k in pairs:
+        if d[k] > match:
             return (f"an outline of the uncovered reference ({len(cy)} vertices) lies {d[k]:.3f} off the "
-                    f"nearest loop" if d[k] > match else "two outlines along one loop")
-        pairs[k] = cy
+                    f"nearest loop")
+        along.setdefault(k, []).append(cy)
+    # where more than one outline runs along a loop, the longest is stitched to it and the
+    # others must be small holes in the cut-out piece (a reference triangle the loop's own
+    # faces cover): at most a quarter of its length, each closed by Liepa's programme
+    pairs, holes = {}, []
+    for k, cys in along.items():
+        length = [np.linalg.norm(W[cy] - W[np.roll(cy, -1)], axis=1).sum() for cy in cys]
+        o = np.argsort(length)[::-1]
+        pairs[k] = cys[o[0]]
+        for i in o[1:]:
+            if length[i] > length[o[0]] / 4:
+                return "two outlines along one loop"
+            holes.append(cys[i][::-1])
     vids, F2 = np.unique(F, return_inverse=True)
     F2 = F2.reshape(-1, 3)
     base = len(Vx)
     newid = np.full(len(W), -1, np.int64)
     newid[vids] = base + np.arange(len(vids))
     strips = [zipper(lps[k], P[k], newid[cy], W[cy], reference) for k, cy in pairs.items()]
+    strips += [newid[cy][triangulate_loop(W[cy], reference=reference)] for cy in holes]
     allv = np.concatenate([Vx, W[vids]])
     fill = np.concatenate([F2 + base] + strips)
     fixed = np.zeros(len(allv), bool)

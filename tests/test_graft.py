@@ -55,7 +55,9 @@ def test_a_lost_beam_end_is_grafted_back_exactly_where_the_liepa_fill_cuts_the_c
     target = np.flatnonzero(damaged.face_centroids()[:, 0] > 0.4)      # the ring round the hole
     context = _context(damaged, target)
     cands = graft_candidates(damaged, target, rn)
-    assert len(cands) == 1 and cands[0].repairer == "graft"
+    # the piece less its ring along the loop, then the piece as cut (160 reference triangles)
+    assert [p.info["reference_triangles"] for p in cands] == [128, 160]
+    assert all(p.repairer == "graft" for p in cands)
     res, welded = check(damaged, target, context, cands[0], rn)
     assert res.ok, res.reason
     out = apply(damaged, [(target, welded)])
@@ -63,8 +65,8 @@ def test_a_lost_beam_end_is_grafted_back_exactly_where_the_liepa_fill_cuts_the_c
     keep = np.setdiff1d(np.arange(damaged.n_faces), target)
     assert np.array_equal(out.faces[:len(keep)], damaged.faces[keep])      # untouched, in order
     _exact(out, ref)                                                        # the corners are back
-    # simplified: the 5 lost quads' surface (160 reference triangles) in 10 triangles, two a quad
-    assert cands[0].info["reference_triangles"] == 160 and cands[0].info["fill_faces"] == 10
+    # simplified: the 5 lost quads' surface in 10 triangles, two a quad, either way
+    assert [p.info["fill_faces"] for p in cands] == [10, 10]
     # every Liepa fill, moved onto the reference as it is, cuts the end's corners
     cands = fill_candidates(damaged, target, rn)
     assert cands
@@ -106,7 +108,7 @@ def test_a_badly_rebuilt_end_is_regrafted(beam):
     target = _end_faces(squeezed, 0.55)
     assert graft(squeezed, target, rn) == "no hole loop"
     cands = graft_candidates(squeezed, target, rn, rebuild=True)
-    assert len(cands) == 1 and cands[0].repairer == "regraft"
+    assert cands and all(p.repairer == "regraft" for p in cands)
     res, welded = check(squeezed, target, _context(squeezed, target), cands[0], rn)
     assert res.ok, res.reason
     out = apply(squeezed, [(target, welded)])

@@ -127,7 +127,7 @@ def main(argv=None):
     ap.add_argument("--data", default="../shared/data")
     ap.add_argument("--meshes", type=int, default=40)
     ap.add_argument("--workers", type=int, default=1)
-    ap.add_argument("--repairers", default="meshfim,flip,graft,liepa,refill,regraft,drop")
+    ap.add_argument("--repairers", default="meshfim,flip,graft,liepa,regraft,refill,drop")
     ap.add_argument("--out", default="bench_out/repair")
     ap.add_argument("--weights", default=None, help="MeshFIM checkpoint (default: the shipped weights)")
     ap.add_argument("--sampling", action="append", default=[], metavar="NAME=VALUE",

@@ -42,7 +42,7 @@ class GateConfig(Overridable):
 class RoundsConfig(Overridable):
     T: int = 4                    # max rounds (paper)
     tau_fp: int = 2               # at most this many broken points: a likely false positive (paper)
-    repairers: tuple = ("meshfim", "flip", "graft", "liepa", "refill", "regraft", "drop")   # tried in this order (ours)
+    repairers: tuple = ("meshfim", "flip", "graft", "liepa", "regraft", "refill", "drop")   # tried in this order (ours)
     K: int = 8                    # MeshFIM candidates per region, judged by the gate
     seal: bool = True             # ... then the same with their cracks closed by Liepa (ours, repair/seal.py)
     liepa: bool = True            # the classical fills (liepa, refill) as a last resort

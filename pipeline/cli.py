@@ -232,7 +232,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--workers", type=int, help="Ray workers (default: all cores); 0 = in-process")
     r.add_argument("--address", help="join an existing Ray cluster at this address")
     r.add_argument("--weights", help="MeshFIM checkpoint (default: the shipped one)")
-    r.add_argument("--repairers", help="comma-separated order, default meshfim,flip,graft,liepa,refill,regraft,drop")
+    r.add_argument("--repairers", help="comma-separated order, default meshfim,flip,graft,liepa,regraft,refill,drop")
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--set", action="append", metavar="GROUP.NAME=VALUE",
                    help="override a setting: detect.*, region.*, gate.*, rounds.*, sampling.* (MeshFIM's decoding), "

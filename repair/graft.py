@@ -36,7 +36,7 @@ from polymesh.proximity import within_distance
 from polymesh.triangulate import triangle_normals, triangulate
 
 from .gate import Patch
-from .liepa import FIT_TOLERANCE, _target_loops, fill_new_openings, triangulate_loop
+from .liepa import FIT_TOLERANCE, _target_loops, fill_new_openings, project_onto, refine, triangulate_loop
 
 FLAT_DEG = 2.0     # a collapse may turn no face by more than this (degrees)
 
@@ -107,8 +107,8 @@ def zipper(A: np.ndarray, PA: np.ndarray, B: np.ndarray, PB: np.ndarray, referen
     triangle) and outline B (ids, wound as the triangles inside it), both closed, from a_0
     and B's vertex nearest it: the cheapest walk (dynamic programming over how far along
     each), a triangle costing its area (in squared mean edges), and with a `reference` also
-    its centre's distance from it (in steps of liepa.FIT_TOLERANCE) and 100 if it is turned
-    away from it (the gate's facing test)."""
+    the largest distance from it of its centre and edge midpoints (in steps of
+    liepa.FIT_TOLERANCE) and 100 if it is turned away from it (the gate's facing test)."""
     n, m = len(A), len(B)
     k = int(np.argmin(np.linalg.norm(PB - PA[0], axis=1)))
     B, PB = np.roll(B, -k), np.roll(PB, -k, axis=0)
@@ -133,7 +133,10 @@ def zipper(A: np.ndarray, PA: np.ndarray, B: np.ndarray, PB: np.ndarray, referen
     for todo in (span <= 1.5 * (apart + longest), np.ones(len(tri), bool)):
         new = todo & ~judged
         if reference is not None and new.any():
-            d = reference.distance(tri[new].mean(1), 0.05)
+            t3 = tri[new]
+            probe = np.stack([t3.mean(1), (t3[:, 0] + t3[:, 1]) / 2, (t3[:, 1] + t3[:, 2]) / 2,
+                              (t3[:, 2] + t3[:, 0]) / 2], 1)
+            d = reference.distance(probe.reshape(-1, 3), 0.05).reshape(-1, 4).max(1)
             flat = PolyMesh(tri[new].reshape(-1, 3), np.arange(3 * int(new.sum())).reshape(-1, 3))
             cost[new] += np.floor(np.minimum(d, 0.05) / FIT_TOLERANCE) + \
                 100.0 * inverted_faces(flat, reference, GateConfig.facing_radius)
@@ -168,6 +171,27 @@ def _walk(cost: np.ndarray, n: int, m: int, tb0: int) -> np.ndarray | None:
             if j > 0 and best[i, j - 1] + cb[i, j - 1] < best[i, j]:
                 best[i, j], step[i, j] = best[i, j - 1] + cb[i, j - 1], 2
     return step if np.isfinite(best[n, m]) else None
+
+
+def _fit_strips(V: np.ndarray, tris: np.ndarray, reference, reach: float = 0.05):
+    """Every interior edge whose midpoint lies more than liepa.FIT_TOLERANCE off the
+    reference split (red-green, `liepa.refine`: the loop is never split) and the midpoint
+    moved onto the reference facing the fill's way there, up to 3 times: a strip across a
+    hole wider than the reference's triangles spans it as Liepa's fill would, on the surface."""
+    for _ in range(3):
+        extra, tris2 = refine(V, tris, 0.0, levels=1,
+                              split_if=lambda P, e: ~reference.within(P[e].mean(1), FIT_TOLERANCE))
+        if not len(extra):
+            break
+        allv = np.concatenate([V, extra])
+        fn = np.cross(allv[tris2[:, 1]] - allv[tris2[:, 0]], allv[tris2[:, 2]] - allv[tris2[:, 0]])
+        vn = np.zeros((len(allv), 3))
+        for j in range(3):
+            np.add.at(vn, tris2[:, j], fn)
+        vn = vn[len(V):]
+        vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-30)
+        V, tris = np.concatenate([V, project_onto(reference, extra, vn, reach)]), tris2
+    return V, tris
 
 
 def simplify(V: np.ndarray, tris: np.ndarray, fixed: np.ndarray, flat_deg: float = FLAT_DEG):
@@ -386,6 +410,7 @@ def _stitch(mesh: PolyMesh, target: np.ndarray, reference, F: np.ndarray, W: np.
     strips += [newid[cy][triangulate_loop(W[cy], reference=reference)] for cy in holes]
     allv = np.concatenate([Vx, W[vids]])
     fill = np.concatenate([F2 + base] + strips)
+    allv, fill = _fit_strips(allv, fill, reference)
     fixed = np.zeros(len(allv), bool)
     fixed[:base] = True
     fill = simplify(allv, fill, fixed, flat_deg)

@@ -204,3 +204,31 @@ def test_the_batch_grafts_a_lost_beam_end(beam):
     assert [e["fixed_by"] for e in res.rounds[0]["regions"]] == ["graft"]
     assert len(boundary_edges(res.mesh)) == 0
     _exact(res.mesh, ref, 1e-6)
+
+
+def test_fit_strips_brings_a_chord_across_a_curved_reference_onto_it():
+    """Two triangles across a patch of a sphere (their diagonal sagging 0.02 below it): after
+    the fit every edge between new vertices has its midpoint within liepa.FIT_TOLERANCE of the
+    sphere, the outline is never split, and the triangles still make one manifold sheet with
+    that outline."""
+    from conftest import cube_sphere
+    from repair.graft import _fit_strips
+    from repair.liepa import FIT_TOLERANCE
+
+    ref = ReferenceNormals(cube_sphere(16))
+    corners = np.array([[0.15, 0.15], [-0.15, 0.15], [-0.15, -0.15], [0.15, -0.15]])
+    V = np.c_[corners, np.sqrt(1 - (corners ** 2).sum(1))]
+    V = V / np.linalg.norm(V, axis=1, keepdims=True) * 0.999      # on the polygonal sphere's side
+    tris = np.array([[0, 1, 2], [0, 2, 3]])
+    assert not ref.within(V[[0, 2]].mean(0)[None], 0.01)[0]           # the diagonal sags
+    V2, t2 = _fit_strips(V, tris, ref)
+    assert np.array_equal(V2[:4], V) and len(t2) > 2
+    m = PolyMesh(V2, t2)
+    rim = set(map(tuple, np.sort(boundary_edges(m), 1).tolist()))
+    assert len(nonmanifold_edges(m)) == 0
+    # the outline's four edges, each still whole (never split)
+    assert rim == {(0, 1), (1, 2), (2, 3), (0, 3)}
+    e = np.sort(np.concatenate([t2[:, [0, 1]], t2[:, [1, 2]], t2[:, [2, 0]]]), 1)
+    inner = np.array([x for x in set(map(tuple, e.tolist())) if x not in rim])
+    inner = inner[(inner >= 4).all(1)]          # between new vertices (the outline's own chords sag)
+    assert len(inner) and ref.within(V2[inner].mean(1), FIT_TOLERANCE).all()

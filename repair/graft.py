@@ -32,13 +32,14 @@ from scipy.spatial import cKDTree
 from configs import GateConfig
 from polymesh import PolyMesh
 from polymesh.facing import inverted_faces
-from polymesh.proximity import within_distance
+from polymesh.proximity import distance_to_triangles, within_distance
 from polymesh.triangulate import triangle_normals, triangulate
 
 from .gate import Patch
 from .liepa import FIT_TOLERANCE, _target_loops, fill_new_openings, project_onto, refine, triangulate_loop
 
 FLAT_DEG = 2.0     # a collapse may turn no face by more than this (degrees)
+SMALL_HOLE = 8     # a second outline along a loop is closed only up to this many vertices
 
 
 def _segment_distance(P: np.ndarray, A: np.ndarray, B: np.ndarray) -> np.ndarray:
@@ -102,7 +103,8 @@ def _pinches(F: np.ndarray) -> np.ndarray:
     return u[c > 1]
 
 
-def zipper(A: np.ndarray, PA: np.ndarray, B: np.ndarray, PB: np.ndarray, reference=None) -> np.ndarray:
+def zipper(A: np.ndarray, PA: np.ndarray, B: np.ndarray, PB: np.ndarray, reference=None,
+           distance=None) -> np.ndarray:
     """The strip of triangles between loop A (ids, wound as its fill: (a_i, a_i+1) in a
     triangle) and outline B (ids, wound as the triangles inside it), both closed, from a_0
     and B's vertex nearest it: the cheapest walk (dynamic programming over how far along
@@ -136,7 +138,7 @@ def zipper(A: np.ndarray, PA: np.ndarray, B: np.ndarray, PB: np.ndarray, referen
             t3 = tri[new]
             probe = np.stack([t3.mean(1), (t3[:, 0] + t3[:, 1]) / 2, (t3[:, 1] + t3[:, 2]) / 2,
                               (t3[:, 2] + t3[:, 0]) / 2], 1)
-            d = reference.distance(probe.reshape(-1, 3), 0.05).reshape(-1, 4).max(1)
+            d = (distance or (lambda q: reference.distance(q, 0.05)))(probe.reshape(-1, 3)).reshape(-1, 4).max(1)
             flat = PolyMesh(tri[new].reshape(-1, 3), np.arange(3 * int(new.sum())).reshape(-1, 3))
             cost[new] += np.floor(np.minimum(d, 0.05) / FIT_TOLERANCE) + \
                 100.0 * inverted_faces(flat, reference, GateConfig.facing_radius)
@@ -359,9 +361,13 @@ def grafts(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfi
     used = np.unique(T[near[chosen]])
     corner[used] = _segment_distance(W[used], A_all, B_all) <= gap / 2
     inside = chosen & ~corner[T[near]].any(1)
+    # the strips' distance from the reference, over its triangles near the loops only
+    near_tris = reference.tris[near]
+    distance = lambda q: distance_to_triangles(q, reference.mesh.vertices, near_tris, max_dist=0.05)  # noqa: E731
     out, why = [], None
     for piece in ([inside, chosen] if inside.any() and inside.sum() < chosen.sum() else [chosen]):
-        p = _stitch(mesh, target, reference, T[near[piece]], W, Vx, lps, P, loops, rebuild, flat_deg, gap)
+        p = _stitch(mesh, target, reference, T[near[piece]], W, Vx, lps, P, loops, rebuild, flat_deg, gap,
+                    distance)
         if isinstance(p, str):
             why = p
         else:
@@ -370,7 +376,7 @@ def grafts(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfi
 
 
 def _stitch(mesh: PolyMesh, target: np.ndarray, reference, F: np.ndarray, W: np.ndarray, Vx: np.ndarray,
-            lps: list, P: list, loops: list, rebuild: bool, flat_deg: float, gap: float):
+            lps: list, P: list, loops: list, rebuild: bool, flat_deg: float, gap: float, distance=None):
     """The patch of the reference triangles F (ids into W, welded) stitched to the loops
     (`lps` into Vx, positions P), simplified; or why not."""
     n_v = mesh.n_vertices
@@ -391,14 +397,15 @@ def _stitch(mesh: PolyMesh, target: np.ndarray, reference, F: np.ndarray, W: np.
         along.setdefault(k, []).append(cy)
     # where more than one outline runs along a loop, the longest is stitched to it and the
     # others must be small holes in the cut-out piece (a reference triangle the loop's own
-    # faces cover): at most a quarter of its length, each closed by Liepa's programme
+    # faces cover): at most a quarter of its length and SMALL_HOLE vertices, each closed by
+    # Liepa's programme
     pairs, holes = {}, []
     for k, cys in along.items():
         length = [np.linalg.norm(W[cy] - W[np.roll(cy, -1)], axis=1).sum() for cy in cys]
         o = np.argsort(length)[::-1]
         pairs[k] = cys[o[0]]
         for i in o[1:]:
-            if length[i] > length[o[0]] / 4:
+            if length[i] > length[o[0]] / 4 or len(cys[i]) > SMALL_HOLE:
                 return "two outlines along one loop"
             holes.append(cys[i][::-1])
     vids, F2 = np.unique(F, return_inverse=True)
@@ -406,7 +413,7 @@ def _stitch(mesh: PolyMesh, target: np.ndarray, reference, F: np.ndarray, W: np.
     base = len(Vx)
     newid = np.full(len(W), -1, np.int64)
     newid[vids] = base + np.arange(len(vids))
-    strips = [zipper(lps[k], P[k], newid[cy], W[cy], reference) for k, cy in pairs.items()]
+    strips = [zipper(lps[k], P[k], newid[cy], W[cy], reference, distance) for k, cy in pairs.items()]
     strips += [newid[cy][triangulate_loop(W[cy], reference=reference)] for cy in holes]
     allv = np.concatenate([Vx, W[vids]])
     fill = np.concatenate([F2 + base] + strips)

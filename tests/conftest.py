@@ -13,9 +13,8 @@ SAMPLES = ROOT / "samples"
 SHARED_DATA = ROOT.parent / "shared" / "data"
 
 
-def cube_sphere(n: int = 6, radius: float = 1.0) -> PolyMesh:
-    """A closed, outward-oriented all-quad sphere: a cube with n x n quads per side, projected."""
-    verts, faces = [], []
+def _indexer(verts: list):
+    """vid(p): the index of point p in `verts` (appended the first time; 1e-9 rounding)."""
     index = {}
 
     def vid(p):
@@ -25,6 +24,28 @@ def cube_sphere(n: int = 6, radius: float = 1.0) -> PolyMesh:
             verts.append(p)
         return index[key]
 
+    return vid
+
+
+def merged_watertight(mesh: PolyMesh, target, context, patch, reference) -> PolyMesh:
+    """The patch gated (it must pass) and merged: no open or non-manifold edge, and every face
+    outside the target untouched and in its order."""
+    from polymesh.graph import boundary_edges, nonmanifold_edges
+    from repair.gate import apply, check
+
+    res, welded = check(mesh, target, context, patch, reference)
+    assert res.ok, res.reason
+    out = apply(mesh, [(target, welded)])
+    assert len(boundary_edges(out)) == 0 and len(nonmanifold_edges(out)) == 0
+    keep = np.setdiff1d(np.arange(mesh.n_faces), target)
+    assert np.array_equal(out.faces[:len(keep)], mesh.faces[keep])
+    return out
+
+
+def cube_sphere(n: int = 6, radius: float = 1.0) -> PolyMesh:
+    """A closed, outward-oriented all-quad sphere: a cube with n x n quads per side, projected."""
+    verts, faces = [], []
+    vid = _indexer(verts)
     t = np.linspace(-1, 1, n + 1)
     for axis in range(3):
         for sign in (-1, 1):
@@ -50,15 +71,8 @@ def cube_sphere(n: int = 6, radius: float = 1.0) -> PolyMesh:
 def box_grid(size=(1.0, 1.0, 1.0), divisions=(1, 1, 1)) -> PolyMesh:
     """A closed, outward-oriented all-quad box centred on the origin, `size` its edge
     lengths and `divisions` the quads along each axis."""
-    verts, faces, index = [], [], {}
-
-    def vid(p):
-        key = tuple(np.round(p, 9))
-        if key not in index:
-            index[key] = len(verts)
-            verts.append(p)
-        return index[key]
-
+    verts, faces = [], []
+    vid = _indexer(verts)
     half = np.asarray(size, dtype=np.float64) / 2
     ticks = [np.linspace(-h, h, d + 1) for h, d in zip(half, divisions)]
     for axis in range(3):

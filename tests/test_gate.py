@@ -11,7 +11,7 @@ from repair.flip import flip_back
 from repair.gate import Patch, ReferenceNormals, apply, check
 from repair.liepa import fill_candidates, fill_holes, fill_region, triangulate_loop
 
-from conftest import cube_sphere, flip_faces, remove_faces
+from conftest import cube_sphere, flip_faces, merged_watertight, remove_faces
 
 
 @pytest.fixture(scope="module")
@@ -474,7 +474,6 @@ def test_refill_rebuilds_a_crumpled_region_on_the_reference(ref, normals):
     """A region whose interior vertices were pushed in and out (a crumpled earlier fill):
     nothing to fill, nothing to flip; the refill removes it and rebuilds it on the reference,
     watertight, with every other face untouched."""
-    from polymesh.graph import nonmanifold_edges
     from repair.liepa import refill_candidates
 
     t, c = region(ref, seed=20, rings=2)
@@ -485,12 +484,8 @@ def test_refill_rebuilds_a_crumpled_region_on_the_reference(ref, normals):
     crumpled = PolyMesh(v, ref.faces)
     cands = refill_candidates(crumpled, t, normals)
     assert cands and all(p.repairer == "refill" for p in cands)
-    res, w = check(crumpled, t, c, cands[0], normals)
-    assert res.ok, res.reason
-    out = apply(crumpled, [(t, w)])
-    assert len(boundary_edges(out)) == 0 and len(nonmanifold_edges(out)) == 0
+    out = merged_watertight(crumpled, t, c, cands[0], normals)
     keep = np.setdiff1d(np.arange(ref.n_faces), t)
-    assert np.array_equal(out.faces[:len(keep)], crumpled.faces[keep])           # untouched, in order
     new = PolyMesh(out.vertices, out.faces[len(keep):])
     from polymesh.sampling import sample_surface
 

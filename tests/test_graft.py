@@ -12,7 +12,7 @@ from repair.gate import ReferenceNormals, apply, check
 from repair.graft import graft, graft_candidates, outlines, simplify, zipper
 from repair.liepa import fill_candidates
 
-from conftest import box_grid, remove_faces
+from conftest import box_grid, merged_watertight, remove_faces
 
 
 def _end_faces(mesh: PolyMesh, x: float) -> np.ndarray:
@@ -58,12 +58,7 @@ def test_a_lost_beam_end_is_grafted_back_exactly_where_the_liepa_fill_cuts_the_c
     # the piece less its ring along the loop, then the piece as cut (160 reference triangles)
     assert [p.info["reference_triangles"] for p in cands] == [128, 160]
     assert all(p.repairer == "graft" for p in cands)
-    res, welded = check(damaged, target, context, cands[0], rn)
-    assert res.ok, res.reason
-    out = apply(damaged, [(target, welded)])
-    assert len(boundary_edges(out)) == 0 and len(nonmanifold_edges(out)) == 0
-    keep = np.setdiff1d(np.arange(damaged.n_faces), target)
-    assert np.array_equal(out.faces[:len(keep)], damaged.faces[keep])      # untouched, in order
+    out = merged_watertight(damaged, target, context, cands[0], rn)
     _exact(out, ref)                                                        # the corners are back
     # simplified: the 5 lost quads' surface in 10 triangles, two a quad, either way
     assert [p.info["fill_faces"] for p in cands] == [10, 10]
@@ -90,11 +85,7 @@ def test_the_other_side_of_a_thin_plate_does_not_cover_the_hole():
     target = np.flatnonzero((damaged.face_centroids()[:, 2] > 0) & (np.abs(damaged.face_centroids()[:, :2]) < 0.6).all(1))
     p = graft(damaged, target, rn)
     assert not isinstance(p, str), p
-    res, welded = check(damaged, target, _context(damaged, target), p, rn)
-    assert res.ok, res.reason
-    out = apply(damaged, [(target, welded)])
-    assert len(boundary_edges(out)) == 0 and len(nonmanifold_edges(out)) == 0
-    _exact(out, ref)
+    _exact(merged_watertight(damaged, target, _context(damaged, target), p, rn), ref)
 
 
 def test_a_badly_rebuilt_end_is_regrafted(beam):
@@ -109,11 +100,7 @@ def test_a_badly_rebuilt_end_is_regrafted(beam):
     assert graft(squeezed, target, rn) == "no hole loop"
     cands = graft_candidates(squeezed, target, rn, rebuild=True)
     assert cands and all(p.repairer == "regraft" for p in cands)
-    res, welded = check(squeezed, target, _context(squeezed, target), cands[0], rn)
-    assert res.ok, res.reason
-    out = apply(squeezed, [(target, welded)])
-    assert len(boundary_edges(out)) == 0 and len(nonmanifold_edges(out)) == 0
-    _exact(out, ref)
+    _exact(merged_watertight(squeezed, target, _context(squeezed, target), cands[0], rn), ref)
 
 
 def test_a_graft_whose_uncovered_reference_reaches_past_the_hole_is_refused(beam):

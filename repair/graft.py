@@ -1,5 +1,5 @@
 """The graft (ours, a classical repairer beside the Liepa fill): the reference's own surface
-over a hole, cut out, stitched to the hole's rim and simplified.
+over a hole, cut out, stitched to the hole's rim, fitted and simplified.
 
 Liepa's fill spans a hole with as little area as it can and then moves its vertices onto the
 reference; where the hole wraps round a corner (a beam's end lost) that cuts the corner, and
@@ -8,30 +8,32 @@ target (`liepa._target_loops`: closed loops and loops at a border, closed along 
 reference's rim):
 
 1. the reference triangles the mesh does not cover (a centre and three inner points each
-   farther than a fraction of the gap from the mesh) near the loop, in connected pieces
-   (reference vertices welded by position), and the pieces that reach the loop kept;
+   farther than a fraction of the gap from mesh surface facing the same way) near the loop,
+   in connected pieces (reference vertices welded by position), and the pieces that reach
+   the loop kept;
 2. pieces of covered reference enclosed by them (a small part of the mesh lying over the
    hole's surface) added, so that what is cut out has one outline per hole loop;
-3. each outline stitched to its loop by a zipper strip (the two polylines walked together,
-   the shorter diagonal first), wound as the loop's fill; an outline that does not lie along
-   one of the loops (within `match` of it) means the piece is not that hole's surface, and
-   the graft gives no candidate;
-4. simplified: interior vertices collapsed into a neighbour wherever no face around them
+3. each outline stitched to its loop by a zipper strip (the cheapest walk along both, by
+   dynamic programming), wound as the loop's fill; an outline that does not lie along one of
+   the loops means the piece is not that hole's surface, and the graft gives no candidate;
+4. the strip's edges that run off the reference split onto it, as Liepa's fills are;
+5. simplified: interior vertices collapsed into a neighbour wherever no face around them
    turns by more than `flat_deg` (flat regions and along creases), the loop never moved.
 
-`rebuild`: the target removed first and the loops it leaves grafted (a region that a fill
-rebuilt badly, seen through as a chamfer).  The gate decides either way.
+Two candidates: the piece less its ring along the loop, then the piece as cut.  `rebuild`:
+the target removed first and the loops it leaves grafted (a region that a fill rebuilt
+badly, seen through as a chamfer).  The gate decides either way.
 """
 from __future__ import annotations
 
 import numpy as np
-from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from configs import GateConfig
 from polymesh import PolyMesh
 from polymesh.facing import inverted_faces
+from polymesh.graph import face_adjacency
 from polymesh.proximity import distance_to_triangles, within_distance
 from polymesh.triangulate import triangle_normals, triangulate
 
@@ -54,25 +56,22 @@ def _segment_distance(P: np.ndarray, A: np.ndarray, B: np.ndarray) -> np.ndarray
     return best
 
 
-def _edge_pieces(T: np.ndarray) -> np.ndarray:
-    """Labels of the pieces of triangles T (m, 3) joined across shared edges."""
-    e = np.sort(np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]]), 1)
-    idx = np.tile(np.arange(len(T)), 3)
-    _, inv = np.unique(e, axis=0, return_inverse=True)
-    inv = inv.reshape(-1)
-    o = np.argsort(inv, kind="stable")
-    same = inv[o][1:] == inv[o][:-1]
-    a, b = idx[o][1:][same], idx[o][:-1][same]
-    return connected_components(coo_matrix((np.ones(len(a)), (a, b)), shape=(len(T), len(T))), directed=False)[1]
+def _pieces(adj, sub: np.ndarray) -> np.ndarray:
+    """Labels of the pieces of the triangles `sub` (ids into the face adjacency `adj`)."""
+    return connected_components(adj[sub][:, sub], directed=False)[1]
+
+
+def _boundary(F: np.ndarray) -> np.ndarray:
+    """The half-edges (k, 2) of triangles F that no triangle of F runs the other way."""
+    he = np.stack([F, np.roll(F, -1, 1)], 2).reshape(-1, 2)
+    m = int(F.max()) + 1
+    return he[~np.isin(he[:, 0] * m + he[:, 1], he[:, 1] * m + he[:, 0])]
 
 
 def outlines(F: np.ndarray) -> list[np.ndarray] | None:
     """The boundary cycles of triangles F (vertex ids, in face winding: the triangles on the
     left), or None where the boundary pinches (a vertex on two of its runs)."""
-    he = np.stack([F, np.roll(F, -1, 1)], 2).reshape(-1, 2)
-    key = he[:, 0] * (int(F.max()) + 1) + he[:, 1]
-    rev = he[:, 1] * (int(F.max()) + 1) + he[:, 0]
-    bd = he[~np.isin(key, rev)]
+    bd = _boundary(F)
     if not len(bd):
         return []
     if len(np.unique(bd[:, 0])) != len(bd):
@@ -96,10 +95,7 @@ def outlines(F: np.ndarray) -> list[np.ndarray] | None:
 
 def _pinches(F: np.ndarray) -> np.ndarray:
     """Vertices that start more than one boundary half-edge of triangles F."""
-    he = np.stack([F, np.roll(F, -1, 1)], 2).reshape(-1, 2)
-    m = int(F.max()) + 1
-    bd = he[~np.isin(he[:, 0] * m + he[:, 1], he[:, 1] * m + he[:, 0])]
-    u, c = np.unique(bd[:, 0], return_counts=True)
+    u, c = np.unique(_boundary(F)[:, 0], return_counts=True)
     return u[c > 1]
 
 
@@ -293,10 +289,12 @@ def grafts(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfi
         cover = mesh
     if not loops or not len(cover.faces):
         return "no hole loop"
-    # the reference, welded by position
-    RV = reference.mesh.vertices
-    W, pos = np.unique(RV, axis=0, return_inverse=True)
-    T = pos.reshape(-1)[reference.tris]
+    # the reference, welded by position (once per reference)
+    def welded():
+        W, pos = np.unique(reference.mesh.vertices, axis=0, return_inverse=True)
+        return W, pos.reshape(-1)[reference.tris]
+
+    W, T = reference.mesh.cached("graft_welded", welded)
     cen = W[T].mean(1)
     ctris, _ = triangulate(cover)
     n_v = mesh.n_vertices
@@ -325,8 +323,9 @@ def grafts(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfi
     bare = ~on_c & ~on_i.reshape(-1, 3).any(1)
     if not bare.any():
         return "the mesh covers the reference near the loops"
+    adj = face_adjacency(PolyMesh(W, T[near]))              # the near triangles across shared edges
     unc = np.flatnonzero(bare)
-    ulab = _edge_pieces(T[near[unc]])                        # pieces of the bare triangles
+    ulab = _pieces(adj, unc)                                 # pieces of the bare triangles
     d_loop = _segment_distance(cen[near[unc]], A_all, B_all)
     seeds = np.unique(ulab[d_loop < max(2 * edge, 2 * gap)])
     if not len(seeds):
@@ -336,7 +335,7 @@ def grafts(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfi
     # covered pieces enclosed by the chosen ones (every outline edge of theirs shared with them)
     cov = np.flatnonzero(~chosen)
     if len(cov):
-        clab = _edge_pieces(T[near[cov]])
+        clab = _pieces(adj, cov)
         sel_edges = np.sort(np.concatenate([T[near[chosen]][:, [0, 1]], T[near[chosen]][:, [1, 2]],
                                             T[near[chosen]][:, [2, 0]]]), 1)
         sel_keys = set(map(tuple, sel_edges.tolist()))

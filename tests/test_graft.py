@@ -25,9 +25,10 @@ def _distance(points: np.ndarray, mesh: PolyMesh) -> np.ndarray:
 
 
 def _context(mesh: PolyMesh, target: np.ndarray) -> np.ndarray:
-    from polymesh.graph import bfs_rings
+    """Alg. 2's one ring of context round the target."""
+    from polymesh.graph import grow
 
-    return np.concatenate(bfs_rings(mesh, target, 1)[1:] or [np.zeros(0, np.int64)])
+    return np.setdiff1d(grow(mesh, target, 1), target)
 
 
 def _exact(out: PolyMesh, ref: PolyMesh, tol: float = 1e-9) -> None:

@@ -32,6 +32,13 @@ class DetectConfig(Overridable):
     # Rim margin (ours): broken points closer than this to an open edge of the reference
     # are dropped (a jittered or approximate mesh ends a little short of the reference's rims).
     rim_gap: float = 0.01
+    # Near-miss guard (ours; 0 disables): a confirmed point whose ray meets the mesh well
+    # behind it (or not at all), but that the mesh passes within near_miss_gap of with a
+    # surface facing the reference's way, is where the mesh is, only offset: a ray that
+    # grazes past a jittered silhouette edge by a fraction of a pixel and meets a back face
+    # behind it.  A missing surface is farther than that from the mesh except in a band along
+    # its rim; a flip shows its surface at the point's depth, and is not guarded.
+    near_miss_gap: float = 0.003
     # Agreement margin (ours): drop candidates within `agree_radius` pixels of a pixel where
     # mesh and reference both show a front face less than `agree_gap` apart in depth.
     agree_radius: int = 0

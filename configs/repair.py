@@ -28,6 +28,8 @@ class GateConfig(Overridable):
     require_boundary: bool = True     # every exposed boundary vertex is used by the patch
     forbid_new_open: bool = True      # no open edge that the mesh did not have, except along
                                       # the reference's own open edges (within reference_gap)
+    seam_open: bool = True            # ... or along an open edge of the mesh outside the target and
+                                      # context (within reference_gap / 2): a seam between two parts
     forbid_new_nonmanifold: bool = True
     forbid_new_misoriented: bool = True   # no edge whose two faces' windings disagree that did not
                                           # (a flip-back undoes such edges, a wrong flip makes them)

@@ -36,7 +36,8 @@ from configs import DetectConfig
 from polymesh import PolyMesh, Similarity, graph
 from polymesh.facing import SAMPLES_PER_TRIANGLE, inverted_faces
 from polymesh.transform import used_vertices
-from polymesh.triangulate import face_widths, triangle_normals
+from polymesh.proximity import within_distance
+from polymesh.triangulate import face_widths, triangle_normals, triangulate
 
 from .cluster import Cluster, cluster_points
 from .confirm import ReferenceSurface
@@ -308,6 +309,16 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
             seen = np.flatnonzero(np.isfinite(md[idx]))
             seen_pt = orig_a[idx[seen]] + dirs_a[idx[seen]] * md[idx[seen], None]
             near[seen] |= ref_surface.rim_distance(seen_pt, cfg.rim_gap / 4) < cfg.rim_gap
+            ok[idx[near]] = False
+        if cfg.near_miss_gap > 0 and ok.any():
+            # Near-miss guard (ours): the mesh surface seen lies well behind the broken point
+            # (or there is none), yet the mesh has a surface facing the reference's way right
+            # at it; the ray only missed it (see DetectConfig.near_miss_gap).  Where the mesh
+            # shows a surface at the point's depth (a flip), the guard does not apply.
+            missed = md > np.linalg.norm(loc - orig_a, axis=1) + cfg.agree_gap
+            idx = np.flatnonzero(ok & missed)
+            near = within_distance(loc[idx], mesh_u.vertices, triangulate(mesh_u)[0], cfg.near_miss_gap,
+                                   facing=(ref_surface.normals[tri[idx]], mesh_normals))
             ok[idx[near]] = False
         points, source, view, ref_tri = loc[ok], src_a[ok], view_a[ok], tri[ok]
         normal = ref_surface.normals[ref_tri]

@@ -80,6 +80,27 @@ def closest_on_triangles(points: np.ndarray, vertices: np.ndarray, tris: np.ndar
     return dist, near
 
 
+def segment_distance(P: np.ndarray, A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """(n,) distance of each point P to the nearest of the segments A[i] -> B[i]."""
+    best = np.full(len(P), np.inf)
+    d = B - A
+    dd = np.maximum((d * d).sum(1), 1e-30)
+    for s in range(0, len(A), 256):                # chunks of segments: (n, 256) at most
+        t = np.clip(np.einsum("nmk,mk->nm", P[:, None] - A[None, s:s + 256], d[s:s + 256]) / dd[s:s + 256], 0, 1)
+        q = A[None, s:s + 256] + t[..., None] * d[None, s:s + 256]
+        best = np.minimum(best, np.linalg.norm(P[:, None] - q, axis=2).min(1))
+    return best
+
+
+def segments_along(P: np.ndarray, Q: np.ndarray, A: np.ndarray, B: np.ndarray, tol: float) -> np.ndarray:
+    """(n,) bool: does each segment P[i] -> Q[i] lie along the segments A[j] -> B[j] (its
+    ends and midpoint each within `tol` of one of them)?"""
+    if len(P) == 0 or len(A) == 0:
+        return np.zeros(len(P), bool)
+    d = segment_distance(np.concatenate([P, Q, (P + Q) / 2]), A, B).reshape(3, -1)
+    return (d <= tol).all(0)
+
+
 def distance_to_triangles(points: np.ndarray, vertices: np.ndarray, tris: np.ndarray,
                           max_dist: float = np.inf, chunk: int = 2_000_000) -> np.ndarray:
     """Distance from each point to the nearest of the triangles (exact); see
@@ -117,18 +138,20 @@ def _pairs_within(points: np.ndarray, tv: np.ndarray, eps: float, chunk: int, sk
 
 
 def within_distance(points: np.ndarray, vertices: np.ndarray, tris: np.ndarray, eps: float,
-                    chunk: int = 2_000_000, facing: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+                    chunk: int = 2_000_000, facing: tuple[np.ndarray, np.ndarray] | None = None,
+                    min_dot: float = 0.0) -> np.ndarray:
     """Whether each point lies within eps of one of the triangles (exact, as
     `distance_to_triangles(...) <= eps`), measuring only the pairs that can be that close.
     With `facing` = (point normals (n, 3), triangle normals (T, 3)), only triangles facing the
-    point's way (positive dot product) count, as in `closest_on_triangles`."""
+    point's way (dot product of the normals above `min_dot`) count, as in
+    `closest_on_triangles`."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     out = np.zeros(len(points), bool)
     if len(points) == 0 or len(tris) == 0:
         return out
     for pi, ti in _pairs_within(points, vertices[tris], eps, chunk, skip=out):
         if facing is not None:
-            pi = pi[np.einsum("ij,ij->i", facing[0][pi], facing[1][ti]) > 0]
+            pi = pi[np.einsum("ij,ij->i", facing[0][pi], facing[1][ti]) > min_dot]
         out[pi] = True              # points already found need no more pairs
     return out
 

@@ -24,9 +24,11 @@ from scipy.spatial import cKDTree
 
 from configs import GateConfig
 from polymesh import PolyMesh
-from polymesh.graph import boundary_edges, edge_island, misoriented_edges, nonmanifold_edges, region_boundary_vertices
+from polymesh.graph import (boundary_edges, edge_island, misoriented_edges, nonmanifold_edges, open_half_edges,
+                            region_boundary_vertices)
 from polymesh.facing import inverted_faces
-from polymesh.proximity import closest_on_triangles, distance_to_triangles, labels_within, within_distance
+from polymesh.proximity import (closest_on_triangles, distance_to_triangles, labels_within, segments_along,
+                                within_distance)
 from polymesh.sampling import sample_surface
 from polymesh.rays import RayScene
 from polymesh.triangulate import triangle_normals, triangulate
@@ -220,6 +222,19 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
             # at a sheet's border is closed up to the border, which stays open)
             e = np.array(sorted(new), dtype=np.int64)
             new = set(map(tuple, e[~ref.along_rim(merged.vertices, e, cfg.reference_gap)].tolist()))
+        if new and what == "open" and cfg.seam_open:
+            # an open edge along an open edge of the mesh away from the region (outside the
+            # target and its context) is a seam between two parts, as the mesh has them
+            e = np.array(sorted(new), dtype=np.int64)
+            he, fo = open_half_edges(mesh)
+            away = np.ones(mesh.n_faces, bool)
+            away[target] = False
+            away[np.asarray(context, dtype=np.int64)] = False
+            he = he[away[fo]]
+            v = merged.vertices
+            seam_ = segments_along(v[e[:, 0]], v[e[:, 1]], mesh.vertices[he[:, 0]], mesh.vertices[he[:, 1]],
+                                   cfg.reference_gap / 2)
+            new = set(map(tuple, e[~seam_].tolist()))
         n_new = len(new)
         if what == "misoriented" and n_new:
             # counted, not matched: restoring a face an author wound against its neighbour

@@ -33,27 +33,16 @@ from scipy.spatial import cKDTree
 from configs import GateConfig
 from polymesh import PolyMesh
 from polymesh.facing import inverted_faces
-from polymesh.graph import face_adjacency
-from polymesh.proximity import distance_to_triangles, within_distance
+from polymesh.graph import face_adjacency, open_half_edges, rim_cycles
+from polymesh.proximity import distance_to_triangles, segment_distance, segments_along, within_distance
 from polymesh.triangulate import triangle_normals, triangulate
 
 from .gate import Patch
-from .liepa import FIT_TOLERANCE, _target_loops, fill_new_openings, project_onto, refine, triangulate_loop
+from .liepa import FIT_TOLERANCE, _loose_piece, _runs, _target_loops, fill_new_openings, project_onto, refine, triangulate_loop
 
 FLAT_DEG = 2.0     # a collapse may turn no face by more than this (degrees)
+COVER_DOT = 0.5    # mesh surface covers a reference triangle facing within 60 degrees of it
 SMALL_HOLE = 8     # a second outline along a loop is closed only up to this many vertices
-
-
-def _segment_distance(P: np.ndarray, A: np.ndarray, B: np.ndarray) -> np.ndarray:
-    """(n,) distance of each point P to the nearest of the segments A[i] -> B[i]."""
-    best = np.full(len(P), np.inf)
-    d = B - A
-    dd = np.maximum((d * d).sum(1), 1e-30)
-    for s in range(0, len(A), 256):                # chunks of segments: (n, 256) at most
-        t = np.clip(np.einsum("nmk,mk->nm", P[:, None] - A[None, s:s + 256], d[s:s + 256]) / dd[s:s + 256], 0, 1)
-        q = A[None, s:s + 256] + t[..., None] * d[None, s:s + 256]
-        best = np.minimum(best, np.linalg.norm(P[:, None] - q, axis=2).min(1))
-    return best
 
 
 def _pieces(adj, sub: np.ndarray) -> np.ndarray:
@@ -100,23 +89,27 @@ def _pinches(F: np.ndarray) -> np.ndarray:
 
 
 def zipper(A: np.ndarray, PA: np.ndarray, B: np.ndarray, PB: np.ndarray, reference=None,
-           distance=None) -> np.ndarray:
+           distance=None, closed: bool = True) -> np.ndarray:
     """The strip of triangles between loop A (ids, wound as its fill: (a_i, a_i+1) in a
     triangle) and outline B (ids, wound as the triangles inside it), both closed, from a_0
-    and B's vertex nearest it: the cheapest walk (dynamic programming over how far along
-    each), a triangle costing its area (in squared mean edges), and with a `reference` also
-    the largest distance from it of its centre and edge midpoints (in steps of
+    and B's vertex nearest it (`closed=False`: two open chains, a_0 beside b_0 and the last
+    beside the last): the cheapest walk (dynamic programming over how far along each), a
+    triangle costing its area (in squared mean edges), and with a `reference` also the
+    largest distance from it of its centre and edge midpoints (in steps of
     liepa.FIT_TOLERANCE) and 100 if it is turned away from it (the gate's facing test)."""
-    n, m = len(A), len(B)
-    k = int(np.argmin(np.linalg.norm(PB - PA[0], axis=1)))
-    B, PB = np.roll(B, -k), np.roll(PB, -k, axis=0)
+    if closed:
+        k = int(np.argmin(np.linalg.norm(PB - PA[0], axis=1)))
+        B, PB = np.roll(B, -k), np.roll(PB, -k, axis=0)
+        A, PA, B, PB = np.r_[A, A[:1]], np.r_[PA, PA[:1]], np.r_[B, B[:1]], np.r_[PB, PB[:1]]
+    n, m = len(A) - 1, len(B) - 1                 # edges along each
     ii, jj = np.meshgrid(np.arange(n), np.arange(m + 1), indexing="ij")
     # step along A at (i, j): (a_i, a_i+1, b_j); along B: (a_i, b_j+1, b_j)
-    ta = np.stack([PA[ii], PA[(ii + 1) % n], PB[jj % m]], 2).reshape(-1, 3, 3)
+    ta = np.stack([PA[ii], PA[ii + 1], PB[jj]], 2).reshape(-1, 3, 3)
     ii2, jj2 = np.meshgrid(np.arange(n + 1), np.arange(m), indexing="ij")
-    tb = np.stack([PA[ii2 % n], PB[(jj2 + 1) % m], PB[jj2]], 2).reshape(-1, 3, 3)
+    tb = np.stack([PA[ii2], PB[jj2 + 1], PB[jj2]], 2).reshape(-1, 3, 3)
     tri = np.concatenate([ta, tb])
-    scale = np.mean(np.linalg.norm(PA - np.roll(PA, -1, 0), axis=1)) ** 2 + 1e-30
+    ea, eb = np.linalg.norm(np.diff(PA, axis=0), axis=1), np.linalg.norm(np.diff(PB, axis=0), axis=1)
+    scale = np.mean(ea) ** 2 + 1e-30
     cost = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1) / scale
     # only triangles spanning no more than the loops' own gap and edges (times 1.5) are
     # judged (a long loop has n x m of them); where those leave no walk, all are
@@ -124,7 +117,7 @@ def zipper(A: np.ndarray, PA: np.ndarray, B: np.ndarray, PB: np.ndarray, referen
     span = np.maximum(np.linalg.norm(tri[:, 0] - tri[:, 2], axis=1), np.linalg.norm(tri[:, 1] - tri[:, 2], axis=1))
     span[tb0:] = np.maximum(np.linalg.norm(tri[tb0:, 0] - tri[tb0:, 1], axis=1),
                             np.linalg.norm(tri[tb0:, 0] - tri[tb0:, 2], axis=1))
-    longest = max(np.linalg.norm(PA - np.roll(PA, -1, 0), axis=1).max(), np.linalg.norm(PB - np.roll(PB, -1, 0), axis=1).max())
+    longest = max(ea.max(initial=0.0), eb.max(initial=0.0))
     apart = max(np.linalg.norm(PA[:, None] - PB[None], axis=2).min(1).max(),
                 np.linalg.norm(PB[:, None] - PA[None], axis=2).min(1).max())
     judged = np.zeros(len(tri), bool)
@@ -147,11 +140,11 @@ def zipper(A: np.ndarray, PA: np.ndarray, B: np.ndarray, PB: np.ndarray, referen
     while i > 0 or j > 0:
         if step[i, j] == 1:
             i -= 1
-            tris.append((A[i], A[(i + 1) % n], B[j % m]))
+            tris.append((A[i], A[i + 1], B[j]))
         else:
             j -= 1
-            tris.append((A[i % n], B[(j + 1) % m], B[j]))
-    return np.array(tris[::-1], dtype=np.int64)
+            tris.append((A[i], B[j + 1], B[j]))
+    return np.array(tris[::-1], dtype=np.int64).reshape(-1, 3)
 
 
 def _walk(cost: np.ndarray, n: int, m: int, tb0: int) -> np.ndarray | None:
@@ -274,7 +267,13 @@ def graft(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfig
 
 def grafts(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfig.reference_gap,
            rebuild: bool = False, closed: set | None = None, flat_deg: float = FLAT_DEG) -> list[Patch] | str:
-    """graft_candidates' patches, or one line saying why there is none (the last variant's)."""
+    """graft_candidates' patches, or one line saying why there is none (the last variant's).
+
+    The target's hole loops first (closed loops, and loops at a border closed along the
+    reference's rim); where they give none and a hole runs into the reference's rim (a sheet or
+    an open part that lost most of its faces), its chains: the runs of the open cycles along
+    the target that are not the reference's rim, each outline of the piece then stitched to
+    them where it is not the reference's rim itself."""
     target = np.unique(np.asarray(target, dtype=np.int64))
     if rebuild:
         keep = np.ones(mesh.n_faces, bool)
@@ -286,52 +285,181 @@ def grafts(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfi
     else:
         loops = [(lp, extra) for t, lp, extra in _target_loops(mesh, target, reference, gap)
                  if t is not None and not (closed and frozenset(lp) in closed)]
+        loops += [(lp, np.zeros((0, 3))) for lp in _loose_loops(mesh, target, reference, gap)
+                  if not (closed and frozenset(lp) in closed)]
         cover = mesh
-    if not loops or not len(cover.faces):
+    if not len(cover.faces):
         return "no hole loop"
+
     # the reference, welded by position (once per reference)
     def welded():
         W, pos = np.unique(reference.mesh.vertices, axis=0, return_inverse=True)
-        return W, pos.reshape(-1)[reference.tris]
+        T = pos.reshape(-1)[reference.tris]
+        e = np.sort(np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]]), 1)
+        key, count = np.unique(e[:, 0] * len(W) + e[:, 1], return_counts=True)
+        return W, T, key[count == 1]              # and the keys of its open edges
 
-    W, T = reference.mesh.cached("graft_welded", welded)
+    welded_ref = reference.mesh.cached("graft_welded", welded)
+    why = "no hole loop"
+    if loops:
+        n_v = mesh.n_vertices
+        extras = [e for _, e in loops]
+        Vx = np.concatenate([mesh.vertices] + extras)       # the loops' rim points after the mesh's vertices
+        offs = np.cumsum([0] + [len(e) for e in extras])
+        chains = []
+        for k, (lp, e) in enumerate(loops):
+            lp = np.asarray(lp, dtype=np.int64)
+            chains.append((np.where(lp >= n_v, lp + offs[k], lp), True))   # each loop's own rim points
+        out = _graft(mesh, target, reference, cover, welded_ref, Vx, chains, [frozenset(lp) for lp, _ in loops],
+                     rebuild, flat_deg, gap)
+        if not isinstance(out, str):
+            return out
+        why = out
+    chains, keys = _hole_chains(cover, mesh.faces[target], reference, gap, closed)
+    if not any(not c for _, c in chains):
+        return why
+    # the open edges of the mesh off the target and off the chains: a seam with another part
+    # the piece may leave open beside them, as the mesh has it
+    he, fo = open_half_edges(cover)
+    off = np.ones(cover.n_faces, bool)
+    if not rebuild:
+        off[target] = False
+    all_chains = _hole_chains(cover, None, reference, gap, closed)[0]
+    on_chain = {frozenset(e) for ids, c in all_chains for e in zip(ids.tolist(), np.roll(ids, -1).tolist()
+                                                                  if c else ids[1:].tolist())}
+    keep = off[fo] & np.array([frozenset(e) not in on_chain for e in he.tolist()], bool)
+    seams = (cover.vertices[he[keep, 0]], cover.vertices[he[keep, 1]])
+    # the hole's other chains, off the target (what is left of a sheet in other regions): an
+    # outline may run along them too
+    own = {k for k in keys}
+    more = [(ch, k) for ch, k in zip(*_hole_chains(cover, None, reference, gap, closed)) if k not in own]
+    out = _graft(mesh, target, reference, cover, welded_ref, mesh.vertices, chains, keys, rebuild, flat_deg, gap,
+                 seams, more)
+    return out if not isinstance(out, str) else f"{why}; at the border: {out}"
+
+
+def _hole_chains(cover: PolyMesh, faces: np.ndarray, reference, gap: float, closed: set | None):
+    """The hole chains along `faces` (vertex ids, fill orientation: the edge c[i] -> c[i+1]
+    runs along an open mesh edge the other way): per open cycle of `cover` through one of
+    their vertices (None: every open cycle), its runs of edges that are not along the reference's rim (the whole cycle,
+    closed, where none is).  Returns ([(ids, closed)], [the cycle's vertex set per chain])."""
+    he, fo = open_half_edges(cover)
+    if not len(he):
+        return [], []
+    touch = set(np.unique(faces[faces >= 0]).tolist()) if faces is not None else None
+    hole = ~reference.along_rim(cover.vertices, he, gap)
+    chains, keys = [], []
+    for v, e in rim_cycles(cover, he):
+        if (touch is not None and touch.isdisjoint(v.tolist())) or not hole[e].any():
+            continue
+        key = frozenset(v.tolist())
+        if closed and key in closed:
+            continue
+        lp = v[::-1]
+        h = hole[e][::-1]                 # fill edge lp[i] -> lp[i+1] runs along mesh edge e[::-1][i]
+        h = np.roll(h, -1)
+        if h.all():
+            chains.append((lp, True))
+            keys.append(key)
+            continue
+        for run in _runs(h):
+            chains.append((lp[np.r_[run, (run[-1] + 1) % len(lp)]], False))
+            keys.append(key)
+    return chains, keys
+
+
+def _joined(chains: list, keys: list):
+    """Chains that meet (what is left of a sheet: faces touching at a corner) joined into one,
+    their keys united: an open chain ending where another starts, followed by it; a closed
+    chain through a vertex of another chain spliced into it there (the outline of the piece
+    runs round both through that vertex)."""
+    chains, keys = list(chains), list(keys)
+
+    def join(i, j):
+        (a, ca), (b, cb) = chains[i], chains[j]
+        if not ca and not cb and b[0] == a[-1]:
+            new = np.r_[a, b[1:]]
+            return (new[:-1], True) if new[-1] == new[0] else (new, False)
+        if cb:
+            at = np.flatnonzero(np.isin(a, b))
+            if len(at):
+                x = int(a[at[0]])
+                k = int(np.flatnonzero(b == x)[0])
+                loop = np.roll(b, -k)                       # x, ..., back to before x
+                return np.r_[a[:at[0] + 1], loop[1:], a[at[0]:]], ca
+        return None
+
+    joined = True
+    while joined:
+        joined = False
+        for i in range(len(chains)):
+            for j in range(len(chains)):
+                if i == j or (new := join(i, j)) is None:
+                    continue
+                chains[i], keys[i] = new, keys[i] | keys[j]
+                del chains[j], keys[j]
+                joined = True
+                break
+            if joined:
+                break
+    return chains, keys
+
+
+def _segments(P: np.ndarray, closed: bool):
+    """A chain's segments (starts, ends)."""
+    return (P, np.roll(P, -1, 0)) if closed else (P[:-1], P[1:])
+
+
+def _graft(mesh, target, reference, cover, welded_ref, Vx, chains, keys, rebuild, flat_deg, gap, seams=None,
+           more=()):
+    """Cut the piece along the chains (ids into Vx, closed or not), then stitch it (both
+    candidates); patches or why not.  `seams`: at a border, the segments (starts, ends) of the
+    mesh's open edges a piece's outline may be left open along; `more`: (chain, key) of other
+    chains it may be stitched to, those within reach of the chains."""
+    W, T, rim_keys = welded_ref
     cen = W[T].mean(1)
     ctris, _ = triangulate(cover)
-    n_v = mesh.n_vertices
-    extras = [e for _, e in loops]
-    Vx = np.concatenate([mesh.vertices] + extras)           # the loops' rim points after the mesh's vertices
-    offs = np.cumsum([0] + [len(e) for e in extras])
-    lps = []
-    for k, (lp, e) in enumerate(loops):
-        lp = np.asarray(lp, dtype=np.int64)
-        lps.append(np.where(lp >= n_v, lp + offs[k], lp))   # each loop's own rim points
-    P = [Vx[lp] for lp in lps]
-    A_all = np.concatenate([p for p in P])
-    B_all = np.concatenate([np.roll(p, -1, 0) for p in P])
+    segs = [_segments(Vx[ids], c) for ids, c in chains]
+    A_all = np.concatenate([a for a, _ in segs])
+    B_all = np.concatenate([b for _, b in segs])
     edge = float(np.mean(np.linalg.norm(A_all - B_all, axis=1)))
     c = A_all.mean(0)
     reach = float(np.linalg.norm(A_all - c, axis=1).max()) * 4 + 5 * gap
-    near = np.flatnonzero(np.linalg.norm(cen - c, axis=1) < reach)
-    if not len(near):
-        return "no reference near the loops"
-    inner = (W[T[near]] * 0.8 + cen[near, None] * 0.2).reshape(-1, 3)
-    # covered by mesh surface facing the same way only: a thin part's other side is no cover
-    rn = reference.normals[near]
     cn = triangle_normals(cover)
-    on_c = within_distance(cen[near], cover.vertices, ctris, gap / 2, facing=(rn, cn))
-    on_i = within_distance(inner, cover.vertices, ctris, gap / 4, facing=(np.repeat(rn, 3, 0), cn))
-    bare = ~on_c & ~on_i.reshape(-1, 3).any(1)
-    if not bare.any():
-        return "the mesh covers the reference near the loops"
-    adj = face_adjacency(PolyMesh(W, T[near]))              # the near triangles across shared edges
-    unc = np.flatnonzero(bare)
-    ulab = _pieces(adj, unc)                                 # pieces of the bare triangles
-    d_loop = _segment_distance(cen[near[unc]], A_all, B_all)
-    seeds = np.unique(ulab[d_loop < max(2 * edge, 2 * gap)])
-    if not len(seeds):
-        return "no uncovered reference along the loops"
-    chosen = np.zeros(len(near), bool)
-    chosen[unc[np.isin(ulab, seeds)]] = True
+    # the piece is cut from the reference triangles within `reach` of the chains; at a border,
+    # where it runs on to that ball's edge (a sheet or an open part lost all but a face or
+    # two), the ball is doubled, up to the whole unit sphere
+    while True:
+        near = np.flatnonzero(np.linalg.norm(cen - c, axis=1) < reach)
+        if not len(near):
+            return "no reference near the loops"
+        inner = (W[T[near]] * 0.8 + cen[near, None] * 0.2).reshape(-1, 3)
+        # covered by mesh surface facing the same way only (within 60 degrees): a thin part's
+        # other side is no cover, nor is a face at right angles along the rim
+        rn = reference.normals[near]
+        on_c = within_distance(cen[near], cover.vertices, ctris, gap / 2, facing=(rn, cn), min_dot=COVER_DOT)
+        on_i = within_distance(inner, cover.vertices, ctris, gap / 4, facing=(np.repeat(rn, 3, 0), cn),
+                               min_dot=COVER_DOT)
+        bare = ~on_c & ~on_i.reshape(-1, 3).any(1)
+        if not bare.any():
+            return "the mesh covers the reference near the loops"
+        adj = face_adjacency(PolyMesh(W, T[near]))          # the near triangles across shared edges
+        unc = np.flatnonzero(bare)
+        ulab = _pieces(adj, unc)                             # pieces of the bare triangles
+        d_loop = segment_distance(cen[near[unc]], A_all, B_all)
+        seeds = np.unique(ulab[d_loop < max(2 * edge, 2 * gap)])
+        if not len(seeds):
+            return "no uncovered reference along the loops"
+        chosen = np.zeros(len(near), bool)
+        chosen[unc[np.isin(ulab, seeds)]] = True
+        if seams is None or reach > 2.5 or np.linalg.norm(cen[near[chosen]] - c, axis=1).max() < 0.75 * reach:
+            break
+        reach *= 2
+    for ch, k in more:
+        if (np.linalg.norm(Vx[ch[0]] - c, axis=1) < reach).any():
+            chains, keys = chains + [ch], keys + [k]
+    if seams is not None:
+        chains, keys = _joined(chains, keys)
     # covered pieces enclosed by the chosen ones (every outline edge of theirs shared with them)
     cov = np.flatnonzero(~chosen)
     if len(cov):
@@ -344,6 +472,8 @@ def grafts(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfi
             cyc = outlines(F)
             if not cyc or len(F) > chosen.sum():
                 continue
+            if (segment_distance(W[np.concatenate(cyc)], A_all, B_all) <= gap / 2).any():
+                continue                    # along the hole's rim: the mesh's own faces there
             ring = np.concatenate([np.stack([cy, np.roll(cy, -1)], 1) for cy in cyc])
             if all(tuple(sorted(e)) in sel_keys for e in ring.tolist()):
                 chosen[cov[clab == p]] = True
@@ -358,15 +488,15 @@ def grafts(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfi
     # the ring of the piece along the loops: triangles with a corner within half the gap of one
     corner = np.zeros(len(W), bool)
     used = np.unique(T[near[chosen]])
-    corner[used] = _segment_distance(W[used], A_all, B_all) <= gap / 2
+    corner[used] = segment_distance(W[used], A_all, B_all) <= gap / 2
     inside = chosen & ~corner[T[near]].any(1)
     # the strips' distance from the reference, over its triangles near the loops only
     near_tris = reference.tris[near]
     distance = lambda q: distance_to_triangles(q, reference.mesh.vertices, near_tris, max_dist=0.05)  # noqa: E731
     out, why = [], None
     for piece in ([inside, chosen] if inside.any() and inside.sum() < chosen.sum() else [chosen]):
-        p = _stitch(mesh, target, reference, T[near[piece]], W, Vx, lps, P, loops, rebuild, flat_deg, gap,
-                    distance)
+        p = _stitch(mesh, target, reference, T[near[piece]], W, Vx, chains, keys, rebuild, flat_deg, gap,
+                    distance, rim_keys, seams)
         if isinstance(p, str):
             why = p
         else:
@@ -374,55 +504,142 @@ def grafts(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfi
     return out or why
 
 
+def _loose_loops(mesh: PolyMesh, target: np.ndarray, reference, gap: float) -> list[list]:
+    """The outlines (fill orientation) of the loose pieces on the target, all of whose
+    vertices lie on their outline: what is left of a part whose other faces are lost.  Liepa
+    leaves them (its fill would be their reversed twin); the graft puts the rest of the part
+    back where the reference has it.  Only outlines with no edge along the reference's rim."""
+    he, fo = open_half_edges(mesh)
+    inside = np.zeros(mesh.n_faces, bool)
+    inside[target] = True
+    on_target = set(he[inside[fo]].ravel().tolist())
+    out = []
+    for v, e in rim_cycles(mesh, he):
+        if on_target.isdisjoint(v.tolist()):
+            continue
+        if len(np.unique(fo[e])) > 1 and not _loose_piece(mesh, fo[e], v):
+            continue
+        if not reference.along_rim(mesh.vertices, he[e], gap).any():
+            out.append(v[::-1].tolist())
+    return out
+
+
 def _stitch(mesh: PolyMesh, target: np.ndarray, reference, F: np.ndarray, W: np.ndarray, Vx: np.ndarray,
-            lps: list, P: list, loops: list, rebuild: bool, flat_deg: float, gap: float, distance=None):
-    """The patch of the reference triangles F (ids into W, welded) stitched to the loops
-    (`lps` into Vx, positions P), simplified; or why not."""
+            chains: list, keys: list, rebuild: bool, flat_deg: float, gap: float, distance=None,
+            rim_keys=None, seams=None):
+    """The patch of the reference triangles F (ids into W, welded) stitched to the chains
+    (ids into Vx, closed or not), simplified; or why not.  An outline made of the reference's
+    own open edges (`rim_keys`, a*len(W)+b for a < b) is where the surface ends: it stays
+    open.  At a border (`seams`, segments of the mesh's open edges off the chains): so does
+    every run of such edges in an outline, and of edges along the seams, and the runs between
+    them are stitched each to the part of a chain it lies along."""
+    at_border = seams is not None
     n_v = mesh.n_vertices
     cyc = outlines(F)
-    if not cyc:
+    if cyc is None:
         return "the uncovered reference's outline pinches"
-    # each outline along one loop: within 2 gaps and one reference edge of that loop's
-    # polyline everywhere (the bare triangles stop short of the rim by up to one of theirs)
+    if not cyc:
+        return "the uncovered reference is closed"
+    runs, open_rim = [], []              # (vertex ids, closed); the vertices left open on the rim
+    for cy in cyc:
+        a, b = cy, np.roll(cy, -1)
+        on = (np.isin(np.minimum(a, b) * len(W) + np.maximum(a, b), rim_keys) if rim_keys is not None
+              else np.zeros(len(cy), bool))
+        if at_border:
+            on |= segments_along(W[a], W[b], seams[0], seams[1], gap / 2)
+        if on.all():
+            open_rim.append(cy)
+        elif not at_border or not on.any():
+            runs.append((cy, True))
+        else:
+            open_rim.append(cy[np.flatnonzero(on | np.roll(on, 1))])
+            runs += [(cy[np.r_[r, (r[-1] + 1) % len(cy)]], False) for r in _runs(~on)]
+    if not runs:
+        return "the uncovered reference's outline is the reference's own rim"
+    # each run along one chain: within 2 gaps and one reference edge of that chain's polyline
+    # everywhere (the bare triangles stop short of the rim by up to one of theirs)
     long = float(np.linalg.norm(W[F] - W[np.roll(F, -1, 1)], axis=2).max())
     match = 2 * gap + long
+    P = [Vx[ids] for ids, _ in chains]
+    segs = [_segments(p, c) for p, (_, c) in zip(P, chains)]
     along = {}
-    for cy in cyc:
-        d = [np.max(_segment_distance(W[cy], p, np.roll(p, -1, 0))) for p in P]
+    for cy, closed_run in runs:
+        d = [np.max(segment_distance(W[cy], a, b)) for a, b in segs]
         k = int(np.argmin(d))
         if d[k] > match:
             return (f"an outline of the uncovered reference ({len(cy)} vertices) lies {d[k]:.3f} off the "
                     f"nearest loop")
-        along.setdefault(k, []).append(cy)
-    # where more than one outline runs along a loop, the longest is stitched to it and the
-    # others must be small holes in the cut-out piece (a reference triangle the loop's own
-    # faces cover): at most a quarter of its length and SMALL_HOLE vertices, each closed by
-    # Liepa's programme
-    pairs, holes = {}, []
-    for k, cys in along.items():
-        length = [np.linalg.norm(W[cy] - W[np.roll(cy, -1)], axis=1).sum() for cy in cys]
-        o = np.argsort(length)[::-1]
-        pairs[k] = cys[o[0]]
-        for i in o[1:]:
-            if length[i] > length[o[0]] / 4 or len(cys[i]) > SMALL_HOLE:
-                return "two outlines along one loop"
-            holes.append(cys[i][::-1])
+        along.setdefault(k, []).append((cy, closed_run))
     vids, F2 = np.unique(F, return_inverse=True)
     F2 = F2.reshape(-1, 3)
     base = len(Vx)
     newid = np.full(len(W), -1, np.int64)
     newid[vids] = base + np.arange(len(vids))
-    strips = [zipper(lps[k], P[k], newid[cy], W[cy], reference, distance) for k, cy in pairs.items()]
+    strips, holes, stitched, grafted = [], [], [], []
+    for k, rs in along.items():
+        ids, chain_closed = chains[k]
+        cys = [cy for cy, c in rs if c]
+        if cys and (not chain_closed or len(cys) < len(rs)):
+            return "an outline closes where the hole's edges do not"
+        if cys:
+            # where more than one outline runs along a loop, the longest is stitched to it and
+            # the others must be small holes in the cut-out piece (a reference triangle the
+            # loop's own faces cover): at most a quarter of its length and SMALL_HOLE vertices,
+            # each closed by Liepa's programme
+            length = [np.linalg.norm(W[cy] - W[np.roll(cy, -1)], axis=1).sum() for cy in cys]
+            o = np.argsort(length)[::-1]
+            for i in o[1:]:
+                if length[i] > length[o[0]] / 4 or len(cys[i]) > SMALL_HOLE:
+                    return "two outlines along one loop"
+                holes.append(cys[i][::-1])
+            cy = cys[o[0]]
+            strips.append(zipper(ids, P[k], newid[cy], W[cy], reference, distance))
+            stitched.append(cy)
+            grafted.append(keys[k])
+            continue
+        # runs between stretches of the reference's rim: each along the part of the chain
+        # between the chain's vertices nearest its ends, in the chain's direction, no two
+        # on one edge of it
+        taken = np.zeros(len(ids), bool)
+        for cy, _ in rs:
+            i0 = int(np.argmin(np.linalg.norm(P[k] - W[cy[0]], axis=1)))
+            i1 = int(np.argmin(np.linalg.norm(P[k] - W[cy[-1]], axis=1)))
+            if chain_closed and i0 != i1:
+                idx = (i0 + np.arange((i1 - i0) % len(ids) + 1)) % len(ids)
+            elif not chain_closed and i0 < i1:
+                idx = np.arange(i0, i1 + 1)
+            else:
+                return "an outline runs against the hole's edges"
+            if taken[idx[:-1]].any():
+                return "two outlines along one stretch of the hole's edges"
+            taken[idx[:-1]] = True
+            strips.append(zipper(ids[idx], P[k][idx], newid[cy], W[cy], reference, distance, closed=False))
+            stitched.append(cy)
+        grafted.append(keys[k])
     strips += [newid[cy][triangulate_loop(W[cy], reference=reference)] for cy in holes]
     allv = np.concatenate([Vx, W[vids]])
     fill = np.concatenate([F2 + base] + strips)
+    # an outline vertex and a loop vertex nearest each other within half the gap are one
+    # vertex (the reference's corner under the mesh's, offset by noise): the strip between
+    # them would be slivers whose facing is noise; the triangles that then repeat a corner go
+    ring = np.unique(np.concatenate([ids for ids, _ in chains]))
+    rim = np.unique(np.concatenate([newid[cy] for cy in stitched]))
+    d, j = cKDTree(allv[ring]).query(allv[rim], distance_upper_bound=gap / 2)
+    hit = np.flatnonzero(np.isfinite(d))
+    back = cKDTree(allv[rim]).query(allv[ring[j[hit]]])[1]
+    mutual = hit[back == hit]
+    same = np.arange(len(allv))
+    same[rim[mutual]] = ring[j[mutual]]
+    fill = same[fill]
+    fill = fill[(fill[:, 0] != fill[:, 1]) & (fill[:, 1] != fill[:, 2]) & (fill[:, 2] != fill[:, 0])]
     allv, fill = _fit_strips(allv, fill, reference)
     fixed = np.zeros(len(allv), bool)
     fixed[:base] = True
+    if open_rim:                                  # the outline left open stays as the reference has it
+        fixed[newid[np.concatenate(open_rim)]] = True
     fill = simplify(allv, fill, fixed, flat_deg)
     # a grafted vertex where a loop vertex is (the reference's corner under the mesh's) is that
     # vertex, and the strip triangles that then repeat a corner go
-    ring = np.unique(np.concatenate(lps))
     d, j = cKDTree(Vx[ring]).query(allv[base:], distance_upper_bound=GateConfig.tau_weld)
     same = np.arange(len(allv))
     hit = np.isfinite(d)
@@ -441,8 +658,7 @@ def _stitch(mesh: PolyMesh, target: np.ndarray, reference, F: np.ndarray, W: np.
     if not rebuild:
         rows = np.concatenate([np.pad(mesh.faces[target], ((0, 0), (0, k - mesh.faces.shape[1])),
                                       constant_values=-1), rows])
-    grafted = [frozenset(loops[k][0]) for k in pairs]
     return Patch(new_v, rows, "regraft" if rebuild else "graft",
-                 {"grafted_loops": len(pairs), "loops": grafted if not rebuild else [],
-                  "reference_triangles": int(len(F)), "fill_faces": int(len(fill)),
+                 {"grafted_loops": len(grafted), "loops": grafted if not rebuild else [],
+                  "at_border": at_border, "reference_triangles": int(len(F)), "fill_faces": int(len(fill)),
                   "new_vertices": int(len(new_v))})

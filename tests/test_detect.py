@@ -197,3 +197,41 @@ def test_the_support_filter_drops_the_thin_bands_of_a_jittered_clean_mesh():
     assert found is not None, "no jittered copy disagreed with its reference"
     assert found.clusters == []
     assert all(c.size < 100 and c.support < 0.02 and c.local_support < 0.3 for c in found.unfiltered)
+
+
+def _slit_box(width: float):
+    """A closed box (8 x 8 quads a side) whose front face (z = 0.5) is cut along x = 0 into
+    two halves, unwelded and pulled `width` apart: a slit the rays pass through."""
+    from conftest import box_grid
+
+    box = box_grid((1.0, 1.0, 1.0), (8, 8, 8))
+    c = box.face_centroids()
+    v, f = box.vertices, box.faces.copy()
+    line = np.flatnonzero(np.isclose(v[:, 0], 0) & np.isclose(v[:, 2], 0.5))
+    new = [v]
+    for side in (-1, 1):
+        half = np.isclose(c[:, 2], 0.5) & (np.sign(c[:, 0]) == side)
+        ids = np.full(len(v), -1)
+        ids[line] = sum(len(x) for x in new) + np.arange(len(line))
+        new.append(v[line] + [side * width / 2, 0, 0])
+        rows = f[half]
+        f[half] = np.where(np.isin(rows, line), ids[rows], rows)
+    from polymesh import PolyMesh
+
+    return PolyMesh(np.concatenate(new), f), box
+
+
+def test_a_slit_narrower_than_the_near_miss_gap_is_no_defect_and_a_hole_still_is():
+    """The rays that pass through a slit 0.002 wide (unit-sphere frame) meet the box's back
+    face from inside and confirm on the reference's front face: a defect by Alg. 1, though
+    the mesh surface lies within 0.001 of every such point (a jittered seam).  The near-miss
+    guard drops them; a real hole of one face in the same front keeps its points."""
+    mesh, ref = _slit_box(0.002 / 1.1547)                     # the box's radius is sqrt(3) / 2
+    assert detect(mesh, ref, DetectConfig(near_miss_gap=0.0)).n_broken > 100
+    # (the slit's two ends, where the halves leave the top and bottom, are tiny notches the
+    # open rims see; the raster finds nothing)
+    assert [c for c in detect(mesh, ref).clusters if c.source == "raster"] == []
+    c = mesh.face_centroids()
+    hole = int(np.flatnonzero(np.isclose(c[:, 2], 0.5) & np.isclose(c[:, 0], 0.3125) & np.isclose(c[:, 1], 0.0625))[0])
+    det = detect(remove_faces(mesh, [hole]), ref)
+    assert det.n_broken > 100 and det.hole[np.concatenate([cl.members for cl in det.clusters if cl.source == "raster"])].all()

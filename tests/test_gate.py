@@ -917,3 +917,36 @@ def test_a_fill_on_a_reference_avoids_a_taken_chord_even_where_it_lies_on_the_re
     t = triangulate_loop(P, taken=np.array([[0, 2]]), reference=ref)
     chords = {tuple(sorted(e)) for tri in t.tolist() for e in zip(tri, tri[1:] + tri[:1])}
     assert len(t) == 2 and (0, 2) not in chords and (1, 3) in chords
+
+
+def test_a_new_open_edge_along_another_parts_open_edge_is_a_seam_not_a_hole():
+    """Two sheets side by side, unwelded along x = 0.8, their reference one sheet.  A patch
+    that splits the seam edge of a face at its midpoint leaves two new open edges there: along
+    the other sheet's open edge they are a seam, as the mesh has it, and pass; with seams off,
+    or where no other part lies beside them, they are new open edges."""
+    from conftest import grid_plane
+
+    left = grid_plane(4)
+    right = PolyMesh(left.vertices + [1.6, 0, 0], left.faces + left.n_vertices)
+    both = PolyMesh(np.concatenate([left.vertices, right.vertices]), np.concatenate([left.faces, right.faces]))
+    xs, ys = np.linspace(-0.8, 2.4, 33), np.linspace(-0.8, 0.8, 17)
+    X, Y = np.meshgrid(xs, ys, indexing="ij")
+    idx = np.arange(X.size).reshape(X.shape)
+    ref = PolyMesh(np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], 1),
+                   np.stack([idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()], 1))
+    rn = ReferenceNormals(ref)
+    c = left.face_centroids()
+    f = int(np.flatnonzero(np.isclose(c[:, 0], 0.6) & np.isclose(c[:, 1], 0.2))[0])
+    quad = left.faces[f]
+    k = int(np.flatnonzero(np.isclose(left.vertices[quad, 0], 0.8) & np.isclose(left.vertices[np.roll(quad, -1), 0], 0.8))[0])
+    a, b, cc, d = np.roll(quad, -k - 3)                       # b -> cc: the seam edge
+    for mesh, cfg, ok in ((both, GateConfig(), True), (both, GateConfig(seam_open=False), False),
+                          (left, GateConfig(), False)):
+        m = mesh.n_vertices                                   # the edge's midpoint, a new vertex
+        patch = Patch(left.vertices[[b, cc]].mean(0)[None], np.array([[a, b, m], [m, cc, d], [a, m, d]]))
+        target = np.array([f])
+        context = np.setdiff1d(grow(mesh, target, 1), target)
+        res, _ = check(mesh, target, context, patch, rn, cfg)
+        assert res.ok == ok, res.reason
+        if not ok:
+            assert res.new_open == 2

@@ -12,7 +12,7 @@ from repair.gate import ReferenceNormals, apply, check
 from repair.graft import graft, graft_candidates, outlines, simplify, zipper
 from repair.liepa import fill_candidates
 
-from conftest import box_grid, merged_watertight, remove_faces
+from conftest import box_grid, grid_plane, merged_watertight, remove_faces
 
 
 def _end_faces(mesh: PolyMesh, x: float) -> np.ndarray:
@@ -220,3 +220,42 @@ def test_fit_strips_brings_a_chord_across_a_curved_reference_onto_it():
     inner = np.array([x for x in set(map(tuple, e.tolist())) if x not in rim])
     inner = inner[(inner >= 4).all(1)]          # between new vertices (the outline's own chords sag)
     assert len(inner) and ref.within(V2[inner].mean(1), FIT_TOLERANCE).all()
+
+
+def test_a_closed_part_lost_all_but_one_face_is_grafted_back_whole():
+    """A box that kept one quad: the quad's outline is a loose piece's (Liepa leaves it, its
+    fill would be the quad's reversed twin), and the graft puts the other five sides back
+    from the reference, exactly."""
+    box = box_grid((0.8, 0.4, 0.4), (2, 1, 1))
+    ref = box_grid((0.8, 0.4, 0.4), (8, 4, 4))
+    rn = ReferenceNormals(ref)
+    lone = remove_faces(box, np.arange(1, box.n_faces))
+    assert not fill_candidates(lone, np.array([0]), rn)
+    cands = graft_candidates(lone, np.array([0]), rn)
+    assert cands and not cands[0].info["at_border"]
+    out = merged_watertight(lone, np.array([0]), np.array([], dtype=np.int64), cands[0], rn)
+    _exact(out, ref)
+    assert cands[0].info["fill_faces"] == 10                                # 5 quads, two triangles each
+
+
+@pytest.mark.parametrize("kept", [[0], [0, 5]])
+def test_a_sheet_lost_all_but_a_corner_is_grafted_back_up_to_its_rim(kept):
+    """A 4 x 4 sheet that kept its corner face (and one touching it at a vertex, in another
+    region): no hole loop closes, since the hole runs into the sheet's own rim.  The graft at
+    the border stitches the piece's outline to the kept faces' hole edges (both faces', joined
+    at their common corner) and leaves it open along the reference's rim: the sheet is back,
+    exactly, open only along its outline."""
+    sheet, ref = grid_plane(4), grid_plane(16)
+    rn = ReferenceNormals(ref)
+    damaged = remove_faces(sheet, np.setdiff1d(np.arange(16), kept))
+    target = np.array([0])
+    cands = graft_candidates(damaged, target, rn)
+    assert cands and cands[0].info["at_border"]
+    res, welded = check(damaged, target, np.array([], dtype=np.int64), cands[0], rn)
+    assert res.ok, res.reason
+    out = apply(damaged, [(target, welded)])
+    assert len(nonmanifold_edges(out)) == 0
+    e = boundary_edges(out)
+    mid = out.vertices[e].mean(1)
+    assert np.all(np.isclose(np.abs(mid[:, :2]), 0.8).any(1))              # open only along the outline
+    _exact(out, ref)

@@ -223,6 +223,42 @@ def test_within_distance_is_the_exact_distance_test():
         exact = df <= eps
         assert 0 < exact.sum() < (d <= eps).sum()
         np.testing.assert_array_equal(within_distance(p, v, t, eps, facing=(pn, tn)), exact)
+    # min_dot: only triangles whose unit normal lies within 60 degrees of the point's count,
+    # against every (point, triangle) pair measured
+    from polymesh.proximity import closest_points_on_triangles
+
+    un = tn / np.linalg.norm(tn, axis=1, keepdims=True)
+    q = p[:400]
+    pi, ti = np.repeat(np.arange(len(q)), len(t)), np.tile(np.arange(len(t)), len(q))
+    dd = np.linalg.norm(closest_points_on_triangles(q[pi], v[t[ti, 0]], v[t[ti, 1]], v[t[ti, 2]]) - q[pi], axis=1)
+    ok = np.einsum("ij,ij->i", pn[pi], un[ti]) > 0.5
+    for eps in (0.02, 0.1):
+        exact = np.zeros(len(q), bool)
+        exact[pi[ok & (dd <= eps)]] = True
+        assert 0 < exact.sum()
+        np.testing.assert_array_equal(within_distance(q, v, t, eps, facing=(pn[:400], un), min_dot=0.5), exact)
+
+
+def test_segments_along_agrees_with_point_segment_distances():
+    """A segment lies along others when its ends and midpoint each lie within tol of one."""
+    from polymesh.proximity import segment_distance, segments_along
+
+    rng = np.random.default_rng(5)
+    A = rng.uniform(-1, 1, (300, 3))
+    B = A + rng.normal(0, 0.1, (300, 3))
+    P = A[:100] + (B[:100] - A[:100]) * 0.1 + rng.normal(0, 0.004, (100, 3))   # along, up to noise
+    Q = A[:100] + (B[:100] - A[:100]) * 0.9 + rng.normal(0, 0.004, (100, 3))
+    P = np.concatenate([P, rng.uniform(-1, 1, (100, 3))])                          # and random ones
+    Q = np.concatenate([Q, rng.uniform(-1, 1, (100, 3))])
+    for tol in (0.005, 0.02):
+        brute = np.array([max(np.min([np.linalg.norm(x - (a + np.clip((x - a) @ (b - a) / ((b - a) @ (b - a)), 0, 1)
+                                                          * (b - a))) for a, b in zip(A, B)]) for x in (p, q, (p + q) / 2))
+                          for p, q in zip(P, Q)]) <= tol
+        assert 0 < brute.sum() < len(P)
+        np.testing.assert_array_equal(segments_along(P, Q, A, B, tol), brute)
+    np.testing.assert_allclose(segment_distance(P[:5], A, B),
+                               [min(np.linalg.norm(x - (a + np.clip((x - a) @ (b - a) / ((b - a) @ (b - a)), 0, 1) * (b - a)))
+                                    for a, b in zip(A, B)) for x in P[:5]])
 
 
 # --- coherent winding -------------------------------------------------------------------------

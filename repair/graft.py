@@ -315,42 +315,42 @@ def grafts(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfi
         if not isinstance(out, str):
             return out
         why = out
-    chains, keys = _hole_chains(cover, mesh.faces[target], reference, gap, closed)
-    if not any(not c for _, c in chains):
+    # every hole chain of the mesh; the target's own are those through one of its vertices
+    every = list(zip(*_hole_chains(cover, reference, gap, closed)))
+    touch = set(np.unique(mesh.faces[target][mesh.faces[target] >= 0]).tolist())
+    own = [(ch, k) for ch, k in every if not touch.isdisjoint(k)]
+    if not any(not c for (_, c), _ in own):
         return why
-    # the open edges of the mesh off the target and off the chains: a seam with another part
+    # the open edges of the mesh off the target and off every chain: a seam with another part
     # the piece may leave open beside them, as the mesh has it
     he, fo = open_half_edges(cover)
     off = np.ones(cover.n_faces, bool)
     if not rebuild:
         off[target] = False
-    all_chains = _hole_chains(cover, None, reference, gap, closed)[0]
-    on_chain = {frozenset(e) for ids, c in all_chains for e in zip(ids.tolist(), np.roll(ids, -1).tolist()
+    on_chain = {frozenset(e) for (ids, c), _ in every for e in zip(ids.tolist(), np.roll(ids, -1).tolist()
                                                                   if c else ids[1:].tolist())}
     keep = off[fo] & np.array([frozenset(e) not in on_chain for e in he.tolist()], bool)
     seams = (cover.vertices[he[keep, 0]], cover.vertices[he[keep, 1]])
     # the hole's other chains, off the target (what is left of a sheet in other regions): an
     # outline may run along them too
-    own = {k for k in keys}
-    more = [(ch, k) for ch, k in zip(*_hole_chains(cover, None, reference, gap, closed)) if k not in own]
-    out = _graft(mesh, target, reference, cover, welded_ref, mesh.vertices, chains, keys, rebuild, flat_deg, gap,
-                 seams, more)
+    more = [(ch, k) for ch, k in every if touch.isdisjoint(k)]
+    out = _graft(mesh, target, reference, cover, welded_ref, mesh.vertices, [ch for ch, _ in own],
+                 [k for _, k in own], rebuild, flat_deg, gap, seams, more)
     return out if not isinstance(out, str) else f"{why}; at the border: {out}"
 
 
-def _hole_chains(cover: PolyMesh, faces: np.ndarray, reference, gap: float, closed: set | None):
-    """The hole chains along `faces` (vertex ids, fill orientation: the edge c[i] -> c[i+1]
-    runs along an open mesh edge the other way): per open cycle of `cover` through one of
-    their vertices (None: every open cycle), its runs of edges that are not along the reference's rim (the whole cycle,
-    closed, where none is).  Returns ([(ids, closed)], [the cycle's vertex set per chain])."""
+def _hole_chains(cover: PolyMesh, reference, gap: float, closed: set | None):
+    """The hole chains of `cover` (vertex ids, fill orientation: the edge c[i] -> c[i+1] runs
+    along an open mesh edge the other way): per open cycle, its runs of edges that are not
+    along the reference's rim (the whole cycle, closed, where none is), less the cycles in
+    `closed`.  Returns ([(ids, closed)], [the cycle's vertex set, per chain])."""
     he, fo = open_half_edges(cover)
     if not len(he):
         return [], []
-    touch = set(np.unique(faces[faces >= 0]).tolist()) if faces is not None else None
     hole = ~reference.along_rim(cover.vertices, he, gap)
     chains, keys = [], []
     for v, e in rim_cycles(cover, he):
-        if (touch is not None and touch.isdisjoint(v.tolist())) or not hole[e].any():
+        if not hole[e].any():
             continue
         key = frozenset(v.tolist())
         if closed and key in closed:

@@ -41,7 +41,8 @@ from .gate import Patch
 from .liepa import FIT_TOLERANCE, _loose_piece, _runs, _target_loops, fill_new_openings, project_onto, refine, triangulate_loop
 
 FLAT_DEG = 2.0     # a collapse may turn no face by more than this (degrees)
-COVER_DOT = 0.5    # mesh surface covers a reference triangle facing within 60 degrees of it
+COVER_DOT = 0.0    # mesh surface covers a reference triangle facing its way (dot product above this;
+                   # 0.5 cost a graft the benchmark had: low-poly faces tilt far from the reference)
 SMALL_HOLE = 8     # a second outline along a loop is closed only up to this many vertices
 
 
@@ -285,8 +286,9 @@ def grafts(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfi
     else:
         loops = [(lp, extra) for t, lp, extra in _target_loops(mesh, target, reference, gap)
                  if t is not None and not (closed and frozenset(lp) in closed)]
-        loops += [(lp, np.zeros((0, 3))) for lp in _loose_loops(mesh, target, reference, gap)
-                  if not (closed and frozenset(lp) in closed)]
+        if not loops:          # else a loose piece there is a fragment beside the hole, not a part's remains
+            loops = [(lp, np.zeros((0, 3))) for lp in _loose_loops(mesh, target, reference, gap)
+                     if not (closed and frozenset(lp) in closed)]
         cover = mesh
     if not len(cover.faces):
         return "no hole loop"
@@ -434,8 +436,7 @@ def _graft(mesh, target, reference, cover, welded_ref, Vx, chains, keys, rebuild
         if not len(near):
             return "no reference near the loops"
         inner = (W[T[near]] * 0.8 + cen[near, None] * 0.2).reshape(-1, 3)
-        # covered by mesh surface facing the same way only (within 60 degrees): a thin part's
-        # other side is no cover, nor is a face at right angles along the rim
+        # covered by mesh surface facing the same way only: a thin part's other side is no cover
         rn = reference.normals[near]
         on_c = within_distance(cen[near], cover.vertices, ctris, gap / 2, facing=(rn, cn), min_dot=COVER_DOT)
         on_i = within_distance(inner, cover.vertices, ctris, gap / 4, facing=(np.repeat(rn, 3, 0), cn),
@@ -505,7 +506,7 @@ def _graft(mesh, target, reference, cover, welded_ref, Vx, chains, keys, rebuild
 
 
 def _loose_loops(mesh: PolyMesh, target: np.ndarray, reference, gap: float) -> list[list]:
-    """The outlines (fill orientation) of the loose pieces on the target, all of whose
+    """The outlines (fill orientation) of the loose pieces of the target, all of whose
     vertices lie on their outline: what is left of a part whose other faces are lost.  Liepa
     leaves them (its fill would be their reversed twin); the graft puts the rest of the part
     back where the reference has it.  Only outlines with no edge along the reference's rim."""
@@ -515,13 +516,28 @@ def _loose_loops(mesh: PolyMesh, target: np.ndarray, reference, gap: float) -> l
     on_target = set(he[inside[fo]].ravel().tolist())
     out = []
     for v, e in rim_cycles(mesh, he):
-        if on_target.isdisjoint(v.tolist()):
+        if on_target.isdisjoint(v.tolist()) or not inside[fo[e]].all():   # the piece is the target's
             continue
         if len(np.unique(fo[e])) > 1 and not _loose_piece(mesh, fo[e], v):
             continue
         if not reference.along_rim(mesh.vertices, he[e], gap).any():
             out.append(v[::-1].tolist())
     return out
+
+
+def _manifold(tris: np.ndarray, chains: list) -> bool:
+    """No edge of the triangles used twice the same way or by three, and none of the chains'
+    edges (ids, closed) used by two (one face of the mesh has each already)."""
+    he = np.stack([tris, np.roll(tris, -1, 1)], 2).reshape(-1, 2)
+    if len(np.unique(he, axis=0)) < len(he):
+        return False
+    e, count = np.unique(np.sort(he, 1), axis=0, return_counts=True)
+    if count.max(initial=0) > 2:
+        return False
+    own = np.concatenate([np.sort(np.stack([ids[:-1], ids[1:]], 1) if not c else
+                                  np.stack([ids, np.roll(ids, -1)], 1), 1) for ids, c in chains])
+    m = int(max(e.max(initial=0), own.max(initial=0))) + 1
+    return not np.isin(own[:, 0] * m + own[:, 1], (e[:, 0] * m + e[:, 1])[count > 1]).any()
 
 
 def _stitch(mesh: PolyMesh, target: np.ndarray, reference, F: np.ndarray, W: np.ndarray, Vx: np.ndarray,
@@ -630,8 +646,11 @@ def _stitch(mesh: PolyMesh, target: np.ndarray, reference, F: np.ndarray, W: np.
     mutual = hit[back == hit]
     same = np.arange(len(allv))
     same[rim[mutual]] = ring[j[mutual]]
-    fill = same[fill]
-    fill = fill[(fill[:, 0] != fill[:, 1]) & (fill[:, 1] != fill[:, 2]) & (fill[:, 2] != fill[:, 0])]
+    snapped = same[fill]
+    snapped = snapped[(snapped[:, 0] != snapped[:, 1]) & (snapped[:, 1] != snapped[:, 2])
+                      & (snapped[:, 2] != snapped[:, 0])]
+    if _manifold(snapped, chains):                          # else the strips as they were
+        fill = snapped
     allv, fill = _fit_strips(allv, fill, reference)
     fixed = np.zeros(len(allv), bool)
     fixed[:base] = True

@@ -138,20 +138,18 @@ def _pairs_within(points: np.ndarray, tv: np.ndarray, eps: float, chunk: int, sk
 
 
 def within_distance(points: np.ndarray, vertices: np.ndarray, tris: np.ndarray, eps: float,
-                    chunk: int = 2_000_000, facing: tuple[np.ndarray, np.ndarray] | None = None,
-                    min_dot: float = 0.0) -> np.ndarray:
+                    chunk: int = 2_000_000, facing: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Whether each point lies within eps of one of the triangles (exact, as
     `distance_to_triangles(...) <= eps`), measuring only the pairs that can be that close.
     With `facing` = (point normals (n, 3), triangle normals (T, 3)), only triangles facing the
-    point's way (dot product of the normals above `min_dot`) count, as in
-    `closest_on_triangles`."""
+    point's way (positive dot product) count, as in `closest_on_triangles`."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     out = np.zeros(len(points), bool)
     if len(points) == 0 or len(tris) == 0:
         return out
     for pi, ti in _pairs_within(points, vertices[tris], eps, chunk, skip=out):
         if facing is not None:
-            pi = pi[np.einsum("ij,ij->i", facing[0][pi], facing[1][ti]) > min_dot]
+            pi = pi[np.einsum("ij,ij->i", facing[0][pi], facing[1][ti]) > 0]
         out[pi] = True              # points already found need no more pairs
     return out
 

@@ -179,6 +179,7 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
     rest = np.ones(mesh.n_faces, bool)
     rest[target] = False
     rest[np.asarray(context, dtype=np.int64)] = False
+    away = rest.copy()              # outside the target and its context
     # faces welded to the patch (sharing a seam vertex) are its neighbours, as the context is:
     # a fill whose hole runs past the context touches them by construction
     seam = np.zeros(mesh.n_vertices + 1, bool)
@@ -227,9 +228,6 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
             # target and its context) is a seam between two parts, as the mesh has them
             e = np.array(sorted(new), dtype=np.int64)
             he, fo = open_half_edges(mesh)
-            away = np.ones(mesh.n_faces, bool)
-            away[target] = False
-            away[np.asarray(context, dtype=np.int64)] = False
             he = he[away[fo]]
             v = merged.vertices
             seam_ = segments_along(v[e[:, 0]], v[e[:, 1]], mesh.vertices[he[:, 0]], mesh.vertices[he[:, 1]],

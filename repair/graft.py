@@ -41,8 +41,6 @@ from .gate import Patch
 from .liepa import FIT_TOLERANCE, _loose_piece, _runs, _target_loops, fill_new_openings, project_onto, refine, triangulate_loop
 
 FLAT_DEG = 2.0     # a collapse may turn no face by more than this (degrees)
-COVER_DOT = 0.0    # mesh surface covers a reference triangle facing its way (dot product above this;
-                   # 0.5 cost a graft the benchmark had: low-poly faces tilt far from the reference)
 SMALL_HOLE = 8     # a second outline along a loop is closed only up to this many vertices
 
 
@@ -329,8 +327,7 @@ def grafts(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfi
     off = np.ones(cover.n_faces, bool)
     if not rebuild:
         off[target] = False
-    on_chain = {frozenset(e) for (ids, c), _ in every for e in zip(ids.tolist(), np.roll(ids, -1).tolist()
-                                                                  if c else ids[1:].tolist())}
+    on_chain = {frozenset(e) for (ids, c), _ in every for e in _chain_edges(ids, c).tolist()}
     keep = off[fo] & np.array([frozenset(e) not in on_chain for e in he.tolist()], bool)
     seams = (cover.vertices[he[keep, 0]], cover.vertices[he[keep, 1]])
     # the hole's other chains, off the target (what is left of a sheet in other regions): an
@@ -407,9 +404,15 @@ def _joined(chains: list, keys: list):
     return chains, keys
 
 
+def _chain_edges(ids: np.ndarray, closed: bool) -> np.ndarray:
+    """A chain's edges (k, 2): consecutive entries, and the last back to the first if closed."""
+    return np.stack([ids, np.roll(ids, -1, 0)], 1) if closed else np.stack([ids[:-1], ids[1:]], 1)
+
+
 def _segments(P: np.ndarray, closed: bool):
-    """A chain's segments (starts, ends)."""
-    return (P, np.roll(P, -1, 0)) if closed else (P[:-1], P[1:])
+    """A chain's segments (starts, ends), P its positions."""
+    e = _chain_edges(P, closed)
+    return e[:, 0], e[:, 1]
 
 
 def _graft(mesh, target, reference, cover, welded_ref, Vx, chains, keys, rebuild, flat_deg, gap, seams=None,
@@ -438,9 +441,8 @@ def _graft(mesh, target, reference, cover, welded_ref, Vx, chains, keys, rebuild
         inner = (W[T[near]] * 0.8 + cen[near, None] * 0.2).reshape(-1, 3)
         # covered by mesh surface facing the same way only: a thin part's other side is no cover
         rn = reference.normals[near]
-        on_c = within_distance(cen[near], cover.vertices, ctris, gap / 2, facing=(rn, cn), min_dot=COVER_DOT)
-        on_i = within_distance(inner, cover.vertices, ctris, gap / 4, facing=(np.repeat(rn, 3, 0), cn),
-                               min_dot=COVER_DOT)
+        on_c = within_distance(cen[near], cover.vertices, ctris, gap / 2, facing=(rn, cn))
+        on_i = within_distance(inner, cover.vertices, ctris, gap / 4, facing=(np.repeat(rn, 3, 0), cn))
         bare = ~on_c & ~on_i.reshape(-1, 3).any(1)
         if not bare.any():
             return "the mesh covers the reference near the loops"
@@ -525,6 +527,12 @@ def _loose_loops(mesh: PolyMesh, target: np.ndarray, reference, gap: float) -> l
     return out
 
 
+def _proper(tris: np.ndarray) -> np.ndarray:
+    """The triangles with three distinct corners (those that repeat one, after vertices were
+    made one, go)."""
+    return tris[(tris[:, 0] != tris[:, 1]) & (tris[:, 1] != tris[:, 2]) & (tris[:, 2] != tris[:, 0])]
+
+
 def _manifold(tris: np.ndarray, chains: list) -> bool:
     """No edge of the triangles used twice the same way or by three, and none of the chains'
     edges (ids, closed) used by two (one face of the mesh has each already)."""
@@ -534,8 +542,7 @@ def _manifold(tris: np.ndarray, chains: list) -> bool:
     e, count = np.unique(np.sort(he, 1), axis=0, return_counts=True)
     if count.max(initial=0) > 2:
         return False
-    own = np.concatenate([np.sort(np.stack([ids[:-1], ids[1:]], 1) if not c else
-                                  np.stack([ids, np.roll(ids, -1)], 1), 1) for ids, c in chains])
+    own = np.sort(np.concatenate([_chain_edges(ids, c) for ids, c in chains]), 1)
     m = int(max(e.max(initial=0), own.max(initial=0))) + 1
     return not np.isin(own[:, 0] * m + own[:, 1], (e[:, 0] * m + e[:, 1])[count > 1]).any()
 
@@ -646,9 +653,7 @@ def _stitch(mesh: PolyMesh, target: np.ndarray, reference, F: np.ndarray, W: np.
     mutual = hit[back == hit]
     same = np.arange(len(allv))
     same[rim[mutual]] = ring[j[mutual]]
-    snapped = same[fill]
-    snapped = snapped[(snapped[:, 0] != snapped[:, 1]) & (snapped[:, 1] != snapped[:, 2])
-                      & (snapped[:, 2] != snapped[:, 0])]
+    snapped = _proper(same[fill])
     if _manifold(snapped, chains):                          # else the strips as they were
         fill = snapped
     allv, fill = _fit_strips(allv, fill, reference)
@@ -663,8 +668,7 @@ def _stitch(mesh: PolyMesh, target: np.ndarray, reference, F: np.ndarray, W: np.
     same = np.arange(len(allv))
     hit = np.isfinite(d)
     same[base + np.flatnonzero(hit)] = ring[j[hit]]
-    fill = same[fill]
-    fill = fill[(fill[:, 0] != fill[:, 1]) & (fill[:, 1] != fill[:, 2]) & (fill[:, 2] != fill[:, 0])]
+    fill = _proper(same[fill])
     # renumber: the mesh's vertices, then the used rim points and grafted vertices
     used = np.unique(fill[fill >= n_v])
     remap = np.full(len(allv), -1, np.int64)

@@ -223,20 +223,6 @@ def test_within_distance_is_the_exact_distance_test():
         exact = df <= eps
         assert 0 < exact.sum() < (d <= eps).sum()
         np.testing.assert_array_equal(within_distance(p, v, t, eps, facing=(pn, tn)), exact)
-    # min_dot: only triangles whose unit normal lies within 60 degrees of the point's count,
-    # against every (point, triangle) pair measured
-    from polymesh.proximity import closest_points_on_triangles
-
-    un = tn / np.linalg.norm(tn, axis=1, keepdims=True)
-    q = p[:400]
-    pi, ti = np.repeat(np.arange(len(q)), len(t)), np.tile(np.arange(len(t)), len(q))
-    dd = np.linalg.norm(closest_points_on_triangles(q[pi], v[t[ti, 0]], v[t[ti, 1]], v[t[ti, 2]]) - q[pi], axis=1)
-    ok = np.einsum("ij,ij->i", pn[pi], un[ti]) > 0.5
-    for eps in (0.02, 0.1):
-        exact = np.zeros(len(q), bool)
-        exact[pi[ok & (dd <= eps)]] = True
-        assert 0 < exact.sum()
-        np.testing.assert_array_equal(within_distance(q, v, t, eps, facing=(pn[:400], un), min_dot=0.5), exact)
 
 
 def test_segments_along_agrees_with_point_segment_distances():

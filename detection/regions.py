@@ -155,7 +155,10 @@ def seen_inverted(mesh: PolyMesh, clusters, min_points: int = 10) -> np.ndarray:
 def enclose(mesh: PolyMesh, target: np.ndarray) -> np.ndarray:
     """The target plus every face whose edges all border it (ours): removing the target
     would leave such a face hanging by its corners, its outline open, where no fill of the
-    target's rim can reach it."""
+    target's rim can reach it.  So would a piece whose edges each border the target or are
+    open, every vertex of it on the target, and whose open edges run round cracks between it
+    and the target only (a fragment an earlier fill left beside its crack; not a face at the
+    mesh's outline)."""
     he, face_of = graph.directed_edges(mesh)
     _, inv, counts = graph.edge_groups(mesh)
     target = np.asarray(target, dtype=np.int64)
@@ -170,6 +173,30 @@ def enclose(mesh: PolyMesh, target: np.ndarray) -> np.ndarray:
         if not len(add):
             break
         target = np.union1d(target, add)
+    inside = np.zeros(mesh.n_faces, bool)
+    inside[target] = True
+    on = np.zeros(mesh.n_vertices + 1, bool)
+    tf = mesh.faces[target]
+    on[tf[tf >= 0]] = True
+    on[-1] = True                                  # a padded corner (a triangle among quads)
+    f = mesh.faces
+    cand = ~inside & (n_he > 0) & on[np.where(f >= 0, f, mesh.n_vertices)].all(1)
+    if cand.any():
+        # per undirected edge: used by a face outside the target that is no candidate?
+        other = np.bincount(inv, ~inside[face_of] & ~cand[face_of], minlength=len(counts)) > 0
+        ohe, ofo = graph.open_half_edges(mesh)
+        cycles = None
+        for piece in graph.connected_components(mesh, np.flatnonzero(cand)):
+            in_piece = np.zeros(mesh.n_faces, bool)
+            in_piece[piece] = True
+            if other[inv[in_piece[face_of]]].any():
+                continue
+            if in_piece[ofo].any():
+                cycles = graph.rim_cycles(mesh, ohe) if cycles is None else cycles
+                through = [e for _, e in cycles if in_piece[ofo[e]].any()]
+                if not through or not all((inside | in_piece)[ofo[e]].all() for e in through):
+                    continue
+            target = np.union1d(target, piece)
     return target
 
 

@@ -125,3 +125,18 @@ def test_a_face_whose_edges_all_border_the_target_joins_it(plane):
     assert np.array_equal(enclose(plane, ring), np.union1d(ring, [27]))
     edge = graph.neighbors(plane, [3])                       # quad (0, 3) has an open edge: stays out
     assert np.array_equal(enclose(plane, edge), np.sort(edge))
+
+
+def test_a_fragment_hemmed_in_by_the_target_and_its_crack_joins_it(plane):
+    """Quad (3, 3) beside a lost quad (3, 4): its other edges border the target, its open
+    edge runs round a crack whose every other face is the target's.  Removing the target
+    would leave it hanging by its corners; with a face outside the target on the crack, or
+    for a face at the outline (see above), it stays out."""
+    from detection.regions import enclose
+
+    holed = remove_faces(plane, [28])
+    new = lambda ids: [i - (i > 28) for i in ids]                # noqa: E731  (ids after removing 28)
+    ring = new([19, 35, 26, 20, 36, 29])        # round (3, 3) and round the hole, but (3, 3) itself
+    assert np.array_equal(enclose(holed, ring), np.sort(new([19, 35, 26, 20, 36, 29, 27])))
+    part = new([19, 35, 26, 20, 36])            # (3, 5) on the crack is not the target's
+    assert np.array_equal(np.sort(enclose(holed, part)), np.sort(part))

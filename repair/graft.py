@@ -342,7 +342,18 @@ def _hole_chains(cover: PolyMesh, reference, gap: float, closed: set | None):
     """The hole chains of `cover` (vertex ids, fill orientation: the edge c[i] -> c[i+1] runs
     along an open mesh edge the other way): per open cycle, its runs of edges that are not
     along the reference's rim (the whole cycle, closed, where none is), less the cycles in
-    `closed`.  Returns ([(ids, closed)], [the cycle's vertex set, per chain])."""
+    `closed`.  Returns ([(ids, closed)], [the cycle's vertex set, per chain]).  Computed once
+    per mesh (every region of a round asks the same mesh)."""
+    chains, keys = cover.cached(("graft_hole_chains", id(reference), gap),
+                                lambda: _all_hole_chains(cover, reference, gap))
+    if not closed:
+        return list(chains), list(keys)
+    kept = [i for i, k in enumerate(keys) if k not in closed]
+    return [chains[i] for i in kept], [keys[i] for i in kept]
+
+
+def _all_hole_chains(cover: PolyMesh, reference, gap: float):
+    """`_hole_chains` with nothing closed."""
     he, fo = open_half_edges(cover)
     if not len(he):
         return [], []
@@ -352,8 +363,6 @@ def _hole_chains(cover: PolyMesh, reference, gap: float, closed: set | None):
         if not hole[e].any():
             continue
         key = frozenset(v.tolist())
-        if closed and key in closed:
-            continue
         lp = v[::-1]
         h = hole[e][::-1]                 # fill edge lp[i] -> lp[i+1] runs along mesh edge e[::-1][i]
         h = np.roll(h, -1)

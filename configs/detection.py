@@ -29,6 +29,10 @@ class DetectConfig(Overridable):
     # the mesh has a camera-facing surface less than mesh_sheet_gap behind the back face seen.
     sheet_gap: float = 0.01
     mesh_sheet_gap: float = 0.01
+    # ... except (ours; 0 disables) where the mesh shows a back face with another facing away
+    # less than double_back_gap behind it and no camera-facing one within mesh_sheet_gap: a
+    # flip in a sheet drawn as two layers (both layers then face away).
+    double_back_gap: float = 0.003
     # Rim margin (ours): broken points closer than this to an open edge of the reference
     # are dropped (a jittered or approximate mesh ends a little short of the reference's rims).
     rim_gap: float = 0.01

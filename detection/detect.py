@@ -287,7 +287,25 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
         src_a = np.concatenate(sources)
         view_a = np.concatenate(views)
         md = np.concatenate(mesh_dist)  # distance to the mesh surface seen (inf: background)
-        ok, loc, tri = ref_surface.confirm(orig_a, dirs_a, cfg.ref_facing, cfg.sheet_gap)
+        ok, loc, tri = ref_surface.confirm(orig_a, dirs_a, cfg.ref_facing)
+        sheet = np.zeros(len(ok), bool)
+        if cfg.sheet_gap > 0 and ok.any():
+            # the reference's sheet guard (see ReferenceSurface.confirm)
+            idx = np.flatnonzero(ok)
+            sheet[idx[ref_surface.layer_behind(loc[idx], dirs_a[idx], cfg.sheet_gap, facing=False,
+                                               margin=cfg.ref_facing)]] = True
+            if cfg.double_back_gap > 0:
+                # ... except where the mesh shows two layers there and both face away (a flip in
+                # a sheet drawn as two layers: the flipped face lies on the other layer's, both
+                # turned from the camera), with no camera-facing one behind them
+                idx = np.flatnonzero(sheet & (src_a == BACKFACE) & np.isfinite(md))
+                if len(idx):
+                    seen_pt = orig_a[idx] + dirs_a[idx] * md[idx, None]
+                    ms = mesh_surface()
+                    two = ms.layer_behind(seen_pt, dirs_a[idx], cfg.double_back_gap, facing=False)
+                    two &= ~ms.front_behind(seen_pt, dirs_a[idx], cfg.mesh_sheet_gap)
+                    sheet[idx[two]] = False
+            ok &= ~sheet
         if cfg.confirm_open > 0:
             ok = _open_per_view(ok, np.concatenate(pixels), view_a * 2 + src_a, cfg.H, cfg.confirm_open)
         if cfg.mesh_sheet_gap > 0:

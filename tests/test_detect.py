@@ -149,8 +149,9 @@ def test_two_sided_sheet_whose_layers_swap_under_jitter_is_no_defect():
 def test_flip_in_a_two_sided_sheet_needs_only_the_mesh_side_guard():
     # Flipping a face of the lower (-z facing) layer leaves both layers facing +z there.
     # Seen from below, the reference's lower layer faces the camera with the upper layer
-    # 0.003 behind it facing away, so the reference-side guard (sheet_gap) rejects most views:
-    # a known cost of that guard.  The mesh-side guard alone finds the flip from many views.
+    # 0.003 behind it facing away, so the reference-side guard (sheet_gap) rejects most views
+    # (the double-back rule, next test, lifts it there).  The mesh-side guard alone finds the
+    # flip from many views.
     two = two_sided_sheet()
     bad = jitter(flip_faces(two, [64 + 27]), 1e-3, np.random.default_rng(2))
     det = detect(bad, subdivide_reference(two), DetectConfig(sheet_gap=0.0))
@@ -158,6 +159,22 @@ def test_flip_in_a_two_sided_sheet_needs_only_the_mesh_side_guard():
     assert len(np.unique(det.view[best.members])) >= 10 and not best.hole.any()
     g = extract_regions(det.mesh_unit, [best])[0]
     assert 64 + 27 in g.target
+
+
+def test_flip_in_a_two_sided_sheet_is_found_where_both_mesh_layers_face_away():
+    # The same flip with the reference-side guard on: where the mesh shows a back face with
+    # another facing away right behind it and no camera-facing one, the guard yields (both
+    # layers of a two-layer sheet turned from the camera are a flip, not swapped layers).
+    two = two_sided_sheet()
+    bad = jitter(flip_faces(two, [64 + 27]), 1e-3, np.random.default_rng(2))
+    ref = subdivide_reference(two)
+    det = detect(bad, ref)
+    assert det.clusters and not any(c.hole.any() for c in det.clusters)
+    g = extract_regions(det.mesh_unit, [det.clusters[0]])[0]
+    assert 64 + 27 in g.target
+    views = lambda d: len(np.unique(d.view[np.concatenate([c.members for c in d.clusters] + [[]]).astype(int)]))  # noqa: E731
+    without = detect(bad, ref, DetectConfig(double_back_gap=0.0))   # the guard alone: 1 view (540 points)
+    assert views(det) >= 10 and views(det) >= 2 * views(without)
 
 
 def test_support_of_a_real_defect_is_high_and_the_filter_keeps_only_what_is_supported(sphere):

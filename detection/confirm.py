@@ -41,17 +41,11 @@ class ReferenceSurface(RayScene):
         """Is there a camera-facing surface less than `gap` behind each point (along its ray)?"""
         return self.layer_behind(points, dirs, gap, facing=True)
 
-    def confirm(self, origins: np.ndarray, dirs: np.ndarray, ref_facing: float, sheet_gap: float = 0.0):
-        """Confirmed mask, reference hit points and reference triangles of candidate rays.
-
-        With `sheet_gap` > 0, a hit is not confirmed when the reference itself has a surface
-        facing away within `sheet_gap` behind it along the ray (through up to 4 layers): a
-        two-sided sheet (or two crossing sheets, or a stack of cards) whose depth order a
-        little vertex noise in the mesh can swap."""
+    def confirm(self, origins: np.ndarray, dirs: np.ndarray, ref_facing: float):
+        """Confirmed mask (the first hit faces the camera by more than `ref_facing`), reference
+        hit points and reference triangles of candidate rays.  The sheet guards that then
+        withdraw confirmations are in `detection.detect`."""
         hit, loc, tri = self.first_hits(origins, dirs)
         facing = np.zeros(len(dirs), dtype=bool)
         facing[hit] = np.einsum("ij,ij->i", self.normals[tri[hit]], dirs[hit]) < -ref_facing
-        if sheet_gap > 0 and facing.any():
-            idx = np.flatnonzero(facing)
-            facing[idx[self.layer_behind(loc[idx], dirs[idx], sheet_gap, facing=False, margin=ref_facing)]] = False
         return facing, loc, tri

@@ -290,7 +290,10 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
         ok, loc, tri = ref_surface.confirm(orig_a, dirs_a, cfg.ref_facing)
         sheet = np.zeros(len(ok), bool)
         if cfg.sheet_gap > 0 and ok.any():
-            # the reference's sheet guard (see ReferenceSurface.confirm)
+            # Sheet guard (ours): no confirmation where the reference itself has a surface facing
+            # away within sheet_gap behind its hit (through up to 4 layers): a two-sided sheet
+            # (or two crossing sheets, or a stack of cards) whose depth order a little vertex
+            # noise in the mesh can swap.
             idx = np.flatnonzero(ok)
             sheet[idx[ref_surface.layer_behind(loc[idx], dirs_a[idx], cfg.sheet_gap, facing=False,
                                                margin=cfg.ref_facing)]] = True

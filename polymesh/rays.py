@@ -82,16 +82,73 @@ class RayScene:
             return np.full(len(points), np.inf)
         return tree.query(points)[0]
 
-    def along_rim(self, vertices: np.ndarray, edges: np.ndarray, gap: float) -> np.ndarray:
+    def along_rim(self, vertices: np.ndarray, edges: np.ndarray, gap: float,
+                  normals: np.ndarray | None = None) -> np.ndarray:
         """For each edge (k, 2) of `vertices`: does it run along an open edge of this mesh
-        (every point of it within `gap` of one)?"""
+        (every point of it within `gap` of one)?  With `normals` (k, 3), the unit normal of
+        the face each edge is open on (the edge then a half-edge in that face's winding):
+        along the rim of the same surface, an open edge of a face of this mesh that faces
+        within 60 degrees of it and lies on the same side of its edge, within 60 degrees in
+        its plane (another part's rim may run beside a hole's edge: a roof's eave over a lost
+        stretch of floor)."""
         from .sampling import sample_segments
 
         if len(edges) == 0:
             return np.zeros(0, dtype=bool)
         pts, seg = sample_segments(vertices[edges[:, 0]], vertices[edges[:, 1]], gap / 2)
-        far = self.rim_distance(pts, gap / 2) > gap
+        if normals is None:
+            far = self.rim_distance(pts, gap / 2) > gap
+        else:
+            a, b = vertices[edges[:, 0]], vertices[edges[:, 1]]
+            far = self._rim_distance_facing(pts, normals[seg], _inward(a, b, normals)[seg], gap / 2, gap) > gap
         return np.bincount(seg[far], minlength=len(edges)) == 0
+
+    def open_along_rim(self, mesh: PolyMesh, half_edges: np.ndarray, faces: np.ndarray,
+                       gap: float) -> np.ndarray:
+        """For each open half-edge of `mesh` (in the winding of its face, faces[i]): is it
+        along this mesh's rim of the same surface (`along_rim` with the faces' normals)?
+        False where it is a hole's edge.  An edge shorter than `gap`, or of a face too thin
+        for its normal to be more than noise (twice its area over its longest edge under
+        gap / 2: a sliver), is judged by distance alone."""
+        out = self.along_rim(mesh.vertices, half_edges, gap)
+        if not len(half_edges):
+            return out
+        u, v = mesh.vertices[half_edges[:, 0]], mesh.vertices[half_edges[:, 1]]
+        length = np.linalg.norm(v - u, axis=1)
+        big = np.flatnonzero(out & (length >= gap) & (_thickness(mesh)[faces] >= gap / 2))
+        out[big] = self.along_rim(mesh.vertices, half_edges[big], gap, mesh.face_normals()[faces[big]])
+        return out
+
+    def _rim_distance_facing(self, points: np.ndarray, normals: np.ndarray, inward: np.ndarray,
+                             spacing: float, reach: float) -> np.ndarray:
+        """rim_distance over the open edges of faces facing within 60 degrees of each
+        point's normal and lying within 60 degrees of its `inward` direction from the edge, up
+        to `reach` (inf beyond, or where the nearest 16 rim samples within it are others)."""
+        from scipy.spatial import cKDTree
+
+        from . import graph
+        from .sampling import sample_segments
+
+        key = ("facing", spacing)
+        if key not in self._rim_trees:
+            he, fo = graph.open_half_edges(self.mesh)
+            entry = None
+            if len(he):
+                a, b = self.mesh.vertices[he[:, 0]], self.mesh.vertices[he[:, 1]]
+                q, s = sample_segments(a, b, spacing)
+                n = self.mesh.face_normals()[fo]
+                entry = (cKDTree(q), n[s], _inward(a, b, n)[s])
+            self._rim_trees[key] = entry
+        entry = self._rim_trees[key]
+        if entry is None or len(points) == 0:
+            return np.full(len(points), np.inf)
+        tree, rim_n, rim_in = entry
+        d, j = tree.query(points, k=16, distance_upper_bound=reach + spacing)
+        found = np.isfinite(d)
+        jj = np.where(found, j, 0)
+        agree = (found & (np.einsum("pkc,pc->pk", rim_n[jj], normals) > 0.5)
+                 & (np.einsum("pkc,pc->pk", rim_in[jj], inward) > 0.5))
+        return np.where(agree, d, np.inf).min(1)
 
     def rim_loops(self):
         """The mesh's open rims as vertex loops in face winding (graph.boundary_loops), and a
@@ -110,3 +167,28 @@ class RayScene:
             else:
                 self._rim_loops = ([], None, None, None)
         return self._rim_loops
+
+
+def _inward(a: np.ndarray, b: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """Unit direction from each half-edge a -> b into its face (normal `normals`, the face to
+    the edge's left), in the face's plane."""
+    d = np.cross(normals, b - a)
+    return d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+
+
+def _thickness(mesh: PolyMesh) -> np.ndarray:
+    """Per face: twice its area over its longest edge (a triangle's smallest height; twice a
+    rectangle's width)."""
+    def build():
+        tris, face_of = triangulate(mesh)
+        v = mesh.vertices
+        area = np.bincount(face_of, 0.5 * np.linalg.norm(np.cross(v[tris[:, 1]] - v[tris[:, 0]],
+                                                                   v[tris[:, 2]] - v[tris[:, 0]]), axis=1),
+                           minlength=mesh.n_faces)
+        f = mesh.faces
+        nxt = np.where(np.roll(f, -1, 1) >= 0, np.roll(f, -1, 1), f[:, :1])
+        ok = f >= 0
+        e = np.where(ok, np.linalg.norm(v[np.where(ok, f, 0)] - v[np.where(ok, nxt, 0)], axis=2), 0.0)
+        return 2 * area / np.maximum(e.max(1), 1e-12)
+
+    return mesh.cached("face_thickness", build)

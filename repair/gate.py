@@ -220,9 +220,15 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
         new = _edge_set(after) - _edge_set(before) if on else set()
         if new and what == "open" and ref is not None:
             # an open edge along the reference's own rim is where the surface ends (a hole
-            # at a sheet's border is closed up to the border, which stays open)
+            # at a sheet's border is closed up to the border, which stays open): the rim of
+            # the surface the edge's face lies on (RayScene.open_along_rim)
             e = np.array(sorted(new), dtype=np.int64)
-            new = set(map(tuple, e[~ref.along_rim(merged.vertices, e, cfg.reference_gap)].tolist()))
+            he_m, fo_m = open_half_edges(merged)
+            m = merged.n_vertices
+            key = np.sort(he_m, 1) @ np.array([m, 1])
+            order = np.argsort(key)
+            i = order[np.searchsorted(key[order], e @ np.array([m, 1]))]     # each new edge's half-edge
+            new = set(map(tuple, e[~ref.open_along_rim(merged, he_m[i], fo_m[i], cfg.reference_gap)].tolist()))
         if new and what == "open" and cfg.seam_open:
             # an open edge along an open edge of the mesh away from the region (outside the
             # target and its context) is a seam between two parts, as the mesh has them

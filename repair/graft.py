@@ -357,7 +357,7 @@ def _all_hole_chains(cover: PolyMesh, reference, gap: float):
     he, fo = open_half_edges(cover)
     if not len(he):
         return [], []
-    hole = ~reference.along_rim(cover.vertices, he, gap)
+    hole = ~reference.open_along_rim(cover, he, fo, gap)
     chains, keys = [], []
     for v, e in rim_cycles(cover, he):
         if not hole[e].any():
@@ -531,7 +531,7 @@ def _loose_loops(mesh: PolyMesh, target: np.ndarray, reference, gap: float) -> l
             continue
         if len(np.unique(fo[e])) > 1 and not _loose_piece(mesh, fo[e], v):
             continue
-        if not reference.along_rim(mesh.vertices, he[e], gap).any():
+        if not reference.open_along_rim(mesh, he[e], fo[e], gap).any():
             out.append(v[::-1].tolist())
     return out
 

@@ -950,3 +950,42 @@ def test_a_new_open_edge_along_another_parts_open_edge_is_a_seam_not_a_hole():
         assert res.ok == ok, res.reason
         if not ok:
             assert res.new_open == 2
+
+
+def _floor_and_wall():
+    """An 8 x 8 floor (z = 0, facing +z; face 8 i + j, x column i) and an unwelded 8 x 2
+    wall standing on it along x = 0, facing -x, its foot an open edge lying on the floor."""
+    from conftest import grid_plane
+
+    floor = grid_plane(8)
+    ys, zs = np.linspace(-0.8, 0.8, 9), np.linspace(0.0, 0.4, 3)
+    Y, Z = np.meshgrid(ys, zs, indexing="ij")
+    wv = np.stack([np.zeros(Y.size), Y.ravel(), Z.ravel()], 1)
+    idx = floor.n_vertices + np.arange(Y.size).reshape(9, 3)
+    wf = np.stack([idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()], 1)
+    return PolyMesh(np.concatenate([floor.vertices, wv]), np.concatenate([floor.faces, wf]))
+
+
+def test_a_hole_beside_another_parts_rim_is_a_hole_not_the_rim():
+    """A stretch of floor lost beside the foot of a wall: the hole's edge along the foot lies
+    on the wall's open edge, yet the floor goes on past it.  Only a rim of the same surface
+    (facing the face's way, on its side of the edge) makes an edge the reference's rim, so the
+    fill closes the whole hole, and only the outlines stay open."""
+    clean = _floor_and_wall()
+    assert clean.face_normals()[64:, 0] == pytest.approx(-1.0)
+    lost = [8 * 4 + j for j in (3, 4)]          # the floor's column x in [0, 0.2], beside the foot
+    damaged = remove_faces(clean, lost)
+    ref_n = ReferenceNormals(clean)
+    from polymesh.graph import open_half_edges
+    he, fo = open_half_edges(damaged)
+    foot = np.isclose(damaged.vertices[he][:, :, 0], 0).all(1) & (fo < 62)     # the floor's edges at x = 0
+    assert foot.sum() == 2
+    assert ref_n.along_rim(damaged.vertices, he[foot], 1e-2).all()     # near the wall's rim, by distance
+    assert not ref_n.open_along_rim(damaged, he[foot], fo[foot], 1e-2).any()
+    outline = ~np.isin(he, np.unique(clean.faces[lost])).any(1)
+    assert ref_n.open_along_rim(damaged, he[outline], fo[outline], 1e-2).all()
+    seeds = [i for i in range(62) if np.isin(damaged.faces[i], clean.faces[lost]).any()]
+    out = _check_fill(clean, damaged, seeds)
+    key = lambda e: set(map(tuple, np.sort(e, 1).tolist()))
+    assert key(boundary_edges(out)) == key(boundary_edges(clean))
+    assert _covered(clean, lost, out) < 1e-9

@@ -12,7 +12,7 @@ Each damaged copy's ground truth (its clean faces on its jittered vertices: the 
 undone) is run through the detector too: where the detector flags it, no repair could meet the
 paper's criterion, and the rate is also printed without those meshes.
 
-    .venv/bin/python -m bench.repair_bench [--meshes 40] [--workers 1] [--repairers flip,liepa]
+    .venv/bin/python -m bench.repair_bench [--meshes 40] [--start 0] [--workers 1] [--repairers flip,liepa]
                                            [--weights CKPT] [--sampling NAME=VALUE ...] [--region NAME=VALUE ...]
 """
 from __future__ import annotations
@@ -37,13 +37,15 @@ from polymesh.transform import Similarity
 from polymesh.triangulate import triangulate
 
 
-def build(paths, folder: Path):
+def build(paths, folder: Path, first: int = 0):
+    """The set of `paths`, the dev meshes from index `first` on (each mesh's damage and seed
+    come from its index in the dev list)."""
     from bench.inject import jitter, make_damaged, subdivide_reference, visible_faces
 
     (folder / "in").mkdir(parents=True, exist_ok=True)
     (folder / "refs").mkdir(exist_ok=True)
     truth = {}
-    for i, p in enumerate(paths):
+    for i, p in enumerate(paths, start=first):
         rng = np.random.default_rng(5000 + i)
         clean = load(p)
         name = Path(p).stem
@@ -126,6 +128,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default="../shared/data")
     ap.add_argument("--meshes", type=int, default=40)
+    ap.add_argument("--start", type=int, default=0,
+                    help="skip the first START dev meshes (a set held out from the first ones)")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--repairers", default="meshfim,flip,graft,liepa,regraft,refill,drop")
     ap.add_argument("--out", default="bench_out/repair")
@@ -137,9 +141,9 @@ def main(argv=None):
     args = ap.parse_args(argv)
     sampling = SamplingConfig().override(**parse_settings(args.sampling))
     root = Path(args.out)
-    paths = dev_meshes(Path(args.data), args.meshes)
+    paths = dev_meshes(Path(args.data), args.start + args.meshes)[args.start:]
     if not (root / "set" / "truth.json").exists():
-        build(paths, root / "set")
+        build(paths, root / "set", first=args.start)
     truth = json.loads((root / "set" / "truth.json").read_text())
     t0 = time.time()
     stats = repair_batch(root / "set" / "in", root / "set" / "refs", root / "out", workers=args.workers,

@@ -989,3 +989,28 @@ def test_a_hole_beside_another_parts_rim_is_a_hole_not_the_rim():
     key = lambda e: set(map(tuple, np.sort(e, 1).tolist()))
     assert key(boundary_edges(out)) == key(boundary_edges(clean))
     assert _covered(clean, lost, out) < 1e-9
+
+
+def test_a_sliver_at_the_rim_is_judged_by_distance_not_by_its_noisy_normal():
+    """A sliver along a sheet's border (0.001 high), its apex lifted 0.002 in the jittered
+    copy: its normal turns 60 degrees from the reference's, yet its open edges are the rim.
+    A face thinner than half the gap is judged by distance alone."""
+    from conftest import grid_plane
+    from polymesh.graph import open_half_edges
+
+    sheet = grid_plane(8)                       # vertex 9 i + j; j = 0 is the border y = -0.8
+    v = np.concatenate([sheet.vertices, [[-0.7, -0.801, 0.0]]])
+    apex = len(v) - 1
+    sliver = [[9, 0, apex, -1]]                 # on the border edge (0, 9), wound as the sheet
+    clean = PolyMesh(v, np.concatenate([sheet.faces, sliver]))
+    moved = clean.vertices.copy()
+    moved[apex, 2] = 0.002
+    noisy = PolyMesh(moved, clean.faces)
+    n_ref, n_noisy = clean.face_normals()[-1], noisy.face_normals()[-1]
+    assert n_ref @ n_noisy < 0.5                # more than 60 degrees apart
+    he, fo = open_half_edges(noisy)
+    on = fo == noisy.n_faces - 1
+    assert on.sum() == 2
+    ref_n = ReferenceNormals(clean)
+    assert not ref_n.along_rim(noisy.vertices, he[on], 1e-2, noisy.face_normals()[fo[on]]).any()
+    assert ref_n.open_along_rim(noisy, he[on], fo[on], 1e-2).all()

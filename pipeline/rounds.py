@@ -197,7 +197,7 @@ def _hole_faces(mesh_u: PolyMesh, ref_normals, gap: float) -> np.ndarray:
     he, fo = open_half_edges(mesh_u)
     out = np.zeros(mesh_u.n_faces, bool)
     if len(he):
-        out[fo[~ref_normals.open_along_rim(mesh_u, he, fo, gap)]] = True
+        out[fo[~ref_normals.rim_half_edges(mesh_u, gap)]] = True
     return out
 
 

@@ -158,7 +158,7 @@ def open_half_edges(mesh: PolyMesh) -> tuple[np.ndarray, np.ndarray]:
     return he[single], face_of[single]
 
 
-def _key_lookup(keys: np.ndarray):
+def key_lookup(keys: np.ndarray):
     """A function from query keys to the index of the one equal key in `keys`; -1 where
     there is none, or more than one."""
     order = np.argsort(keys, kind="stable")
@@ -194,7 +194,7 @@ def rim_cycles(mesh: PolyMesh, halfedges: np.ndarray) -> list[tuple[np.ndarray, 
     sizes = np.diff(np.r_[starts, len(face_of)])
     first, size = np.repeat(starts, sizes), np.repeat(sizes, sizes)
     nxt = first + (np.arange(len(face_of)) - first + 1) % size
-    find = _key_lookup(all_he[:, 0] * n_v + all_he[:, 1])   # half-edge index by (from, to); -1
+    find = key_lookup(all_he[:, 0] * n_v + all_he[:, 1])   # half-edge index by (from, to); -1
 
     # turn through the fan around v: from u -> v to the face's v -> w, across to its twin
     # w -> v, to that face's v -> x, ... until an edge out of v with no twin
@@ -215,7 +215,7 @@ def rim_cycles(mesh: PolyMesh, halfedges: np.ndarray) -> list[tuple[np.ndarray, 
     # the successor within the subset
     succ = np.full(len(he), -1, dtype=np.int64)
     has = out >= 0
-    succ[has] = _key_lookup(he[:, 0] * n_v + he[:, 1])(all_he[out[has], 0] * n_v + all_he[out[has], 1])
+    succ[has] = key_lookup(he[:, 0] * n_v + he[:, 1])(all_he[out[has], 0] * n_v + all_he[out[has], 1])
     out_count = np.bincount(he[:, 0], minlength=int(n_v))
     only = np.full(int(n_v), -1, dtype=np.int64)
     only[he[:, 0]] = np.arange(len(he))

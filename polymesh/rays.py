@@ -119,6 +119,15 @@ class RayScene:
         out[big] = self.along_rim(mesh.vertices, half_edges[big], gap, mesh.face_normals()[faces[big]])
         return out
 
+    def rim_half_edges(self, mesh: PolyMesh, gap: float) -> np.ndarray:
+        """`open_along_rim` for every open half-edge of `mesh` (in `graph.open_half_edges`
+        order), computed once per mesh: every region of a round, and each fill and graft of
+        it, asks the same mesh."""
+        from . import graph
+
+        return mesh.cached(("rim_half_edges", id(self), gap),
+                           lambda: self.open_along_rim(mesh, *graph.open_half_edges(mesh), gap))
+
     def _rim_distance_facing(self, points: np.ndarray, normals: np.ndarray, inward: np.ndarray,
                              spacing: float, reach: float) -> np.ndarray:
         """rim_distance over the open edges of faces facing within 60 degrees of each

@@ -24,8 +24,8 @@ from scipy.spatial import cKDTree
 
 from configs import GateConfig
 from polymesh import PolyMesh
-from polymesh.graph import (boundary_edges, edge_island, misoriented_edges, nonmanifold_edges, open_half_edges,
-                            region_boundary_vertices)
+from polymesh.graph import (boundary_edges, edge_island, key_lookup, misoriented_edges, nonmanifold_edges,
+                            open_half_edges, region_boundary_vertices)
 from polymesh.facing import inverted_faces
 from polymesh.proximity import (closest_on_triangles, distance_to_triangles, labels_within, segments_along,
                                 within_distance)
@@ -225,9 +225,7 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
             e = np.array(sorted(new), dtype=np.int64)
             he_m, fo_m = open_half_edges(merged)
             m = merged.n_vertices
-            key = np.sort(he_m, 1) @ np.array([m, 1])
-            order = np.argsort(key)
-            i = order[np.searchsorted(key[order], e @ np.array([m, 1]))]     # each new edge's half-edge
+            i = key_lookup(np.sort(he_m, 1) @ np.array([m, 1]))(e @ np.array([m, 1]))   # each new edge's half-edge
             new = set(map(tuple, e[~ref.open_along_rim(merged, he_m[i], fo_m[i], cfg.reference_gap)].tolist()))
         if new and what == "open" and cfg.seam_open:
             # an open edge along an open edge of the mesh away from the region (outside the

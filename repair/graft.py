@@ -357,7 +357,7 @@ def _all_hole_chains(cover: PolyMesh, reference, gap: float):
     he, fo = open_half_edges(cover)
     if not len(he):
         return [], []
-    hole = ~reference.open_along_rim(cover, he, fo, gap)
+    hole = ~reference.rim_half_edges(cover, gap)
     chains, keys = [], []
     for v, e in rim_cycles(cover, he):
         if not hole[e].any():
@@ -531,7 +531,7 @@ def _loose_loops(mesh: PolyMesh, target: np.ndarray, reference, gap: float) -> l
             continue
         if len(np.unique(fo[e])) > 1 and not _loose_piece(mesh, fo[e], v):
             continue
-        if not reference.open_along_rim(mesh, he[e], fo[e], gap).any():
+        if not reference.rim_half_edges(mesh, gap)[e].any():
             out.append(v[::-1].tolist())
     return out
 

@@ -375,7 +375,7 @@ def _with_islands(mesh: PolyMesh, loops: list, reference, gap: float) -> list:
     he, fo = open_half_edges(mesh)
     if len(he) == 0:
         return loops
-    along = reference.open_along_rim(mesh, he, fo, gap)
+    along = reference.rim_half_edges(mesh, gap)
     loose = _loose_pieces(mesh, he, fo, along)
     if not loose:
         return loops
@@ -615,7 +615,7 @@ def _target_loops(mesh: PolyMesh, target: np.ndarray, reference=None,
         # the closed loops of edges the reference does not share come first: a hole that
         # touches the outline at a vertex is its own loop there, while the whole rim, chained
         # through that vertex, is ambiguous
-        hole = ~reference.open_along_rim(mesh, he, fo, gap)
+        hole = ~reference.rim_half_edges(mesh, gap)
         on_rim = {(int(u), int(v)): not h for (u, v), h in zip(he.tolist(), hole)}
         for t, lp in zip(*fill_loops(mesh, he[hole], fo[hole], reference, on_target)):
             if on_target.intersection(lp):

@@ -35,6 +35,9 @@ class GateConfig(Overridable):
                                           # (a flip-back undoes such edges, a wrong flip makes them)
     forbid_inverted: bool = True      # no patch face facing away from the reference near it (a target
                                       # face the patch keeps as it was is not counted)
+    sliver_width: float = 0.0025      # ... except a face narrower than this (twice its area over its
+                                      # longest edge): its facing is jitter, under a pixel of the
+                                      # detector's views (ours)
     facing_radius: float = 0.01       # facing test: ray from this far outside a patch point
     max_off_reference: float = 0.05   # at most this share of the patch farther than
     reference_gap: float = 0.01       # ... this from the reference (never close an intended opening)

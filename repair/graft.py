@@ -8,7 +8,9 @@ target (`liepa._target_loops`: closed loops and loops at a border, closed along 
 reference's rim):
 
 1. the reference triangles the mesh does not cover (a centre and three inner points each
-   farther than a fraction of the gap from mesh surface facing the same way) near the loop,
+   farther than a fraction of the gap from mesh surface facing the same way; the inner
+   points twice that far from the triangle's own edges, so that a small triangle's
+   neighbour across the rim does not cover it) near the loop,
    in connected pieces (reference vertices welded by position), and the pieces that reach
    the loop kept;
 2. pieces of covered reference enclosed by them (a small part of the mesh lying over the
@@ -35,13 +37,28 @@ from polymesh import PolyMesh
 from polymesh.facing import inverted_faces
 from polymesh.graph import face_adjacency, open_half_edges, rim_cycles
 from polymesh.proximity import distance_to_triangles, segment_distance, segments_along, within_distance
-from polymesh.triangulate import triangle_normals, triangulate
+from polymesh.triangulate import face_widths, triangle_normals, triangulate
 
 from .gate import Patch
 from .liepa import FIT_TOLERANCE, _loose_piece, _runs, _target_loops, fill_new_openings, project_onto, refine, triangulate_loop
 
 FLAT_DEG = 2.0     # a collapse may turn no face by more than this (degrees)
 SMALL_HOLE = 8     # a second outline along a loop is closed only up to this many vertices
+
+
+def _inner_points(P: np.ndarray, clear: float) -> np.ndarray:
+    """Per triangle (t, 3, 3), a point towards each corner (t, 3, 3): a fifth of the way from
+    the corner to the centre, or farther, up to the centre, until it lies twice `clear` from
+    both edges at that corner.  Mesh surface within `clear` of one then overlaps the
+    triangle there; a face that only meets the triangle at that corner or along an edge (a
+    small triangle's coplanar neighbour across the hole's rim) does not reach it."""
+    c = P.mean(1, keepdims=True)
+    e = np.roll(P, -1, 1) - P                              # edge i: corner i -> i + 1
+    area2 = np.linalg.norm(np.cross(e[:, 0], e[:, 1]), axis=1)[:, None]
+    h = area2 / np.maximum(np.linalg.norm(e, axis=2), 1e-30) / 3      # centre's distance to edge i
+    near_corner = np.minimum(h, np.roll(h, 1, 1))          # to the two edges at corner i
+    t = np.clip(2.0 * clear / np.maximum(near_corner, 1e-30), 0.2, 1.0)[..., None]
+    return P + t * (c - P)
 
 
 def _pieces(adj, sub: np.ndarray) -> np.ndarray:
@@ -88,14 +105,15 @@ def _pinches(F: np.ndarray) -> np.ndarray:
 
 
 def zipper(A: np.ndarray, PA: np.ndarray, B: np.ndarray, PB: np.ndarray, reference=None,
-           distance=None, closed: bool = True) -> np.ndarray:
+           distance=None, closed: bool = True, thin: float = GateConfig.reference_gap / 2) -> np.ndarray:
     """The strip of triangles between loop A (ids, wound as its fill: (a_i, a_i+1) in a
     triangle) and outline B (ids, wound as the triangles inside it), both closed, from a_0
     and B's vertex nearest it (`closed=False`: two open chains, a_0 beside b_0 and the last
     beside the last): the cheapest walk (dynamic programming over how far along each), a
     triangle costing its area (in squared mean edges), and with a `reference` also the
     largest distance from it of its centre and edge midpoints (in steps of
-    liepa.FIT_TOLERANCE) and 100 if it is turned away from it (the gate's facing test)."""
+    liepa.FIT_TOLERANCE) and 100 if it is turned away from it (the gate's facing test) and no
+    thinner than `thin` (twice its area over its longest edge)."""
     if closed:
         k = int(np.argmin(np.linalg.norm(PB - PA[0], axis=1)))
         B, PB = np.roll(B, -k), np.roll(PB, -k, axis=0)
@@ -128,8 +146,10 @@ def zipper(A: np.ndarray, PA: np.ndarray, B: np.ndarray, PB: np.ndarray, referen
                               (t3[:, 2] + t3[:, 0]) / 2], 1)
             d = (distance or (lambda q: reference.distance(q, 0.05)))(probe.reshape(-1, 3)).reshape(-1, 4).max(1)
             flat = PolyMesh(tri[new].reshape(-1, 3), np.arange(3 * int(new.sum())).reshape(-1, 3))
+            # a sliver thinner than `thin` (the jitter between a loop vertex and the
+            # reference's corner under it, which _stitch snaps into one) faces by noise
             cost[new] += np.floor(np.minimum(d, 0.05) / FIT_TOLERANCE) + \
-                100.0 * inverted_faces(flat, reference, GateConfig.facing_radius)
+                100.0 * (inverted_faces(flat, reference, GateConfig.facing_radius) & (face_widths(flat) >= thin))
         judged |= todo
         step = _walk(np.where(judged, cost, np.inf), n, m, tb0)
         if step is not None:
@@ -447,7 +467,7 @@ def _graft(mesh, target, reference, cover, welded_ref, Vx, chains, keys, rebuild
         near = np.flatnonzero(np.linalg.norm(cen - c, axis=1) < reach)
         if not len(near):
             return "no reference near the loops"
-        inner = (W[T[near]] * 0.8 + cen[near, None] * 0.2).reshape(-1, 3)
+        inner = _inner_points(W[T[near]], gap / 4).reshape(-1, 3)
         # covered by mesh surface facing the same way only: a thin part's other side is no cover
         rn = reference.normals[near]
         on_c = within_distance(cen[near], cover.vertices, ctris, gap / 2, facing=(rn, cn))

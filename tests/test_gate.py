@@ -74,6 +74,29 @@ def test_gate_rejects_an_inverted_face(ref, normals):
     assert not res.ok and res.inverted == 1 and "reference" in res.reason
 
 
+def test_a_turned_away_sliver_narrower_than_a_pixel_is_not_judged_by_its_facing(ref, normals):
+    """A patch whose quad takes a vertex m just off one of its edges, on the far side, and a
+    sliver (v0, v1, m) to close the edge: wound with its neighbours, yet turned away from the
+    reference by its 2e-4 of width (a strip's sliver between a loop and a jittered corner).
+    Under GateConfig.sliver_width its facing is not judged; 0.01 wide, it is."""
+    t, c = region(ref)
+    f = ref.faces[t].copy()
+    v0, v1 = f[3][0], f[3][1]
+    P = ref.vertices
+    n = np.cross(P[f[3][1]] - P[f[3][0]], P[f[3][2]] - P[f[3][0]])
+    out_dir = np.cross(P[v1] - P[v0], n)                    # in the quad's plane, away from it
+    out_dir /= np.linalg.norm(out_dir)
+    for width, ok in ((2e-4, True), (1e-2, False)):
+        m = (P[v0] + P[v1]) / 2 + width * out_dir
+        quads = np.pad(f, ((0, 0), (0, 1)), constant_values=-1)
+        quads[3] = [v0, ref.n_vertices, v1, f[3][2], f[3][3]]
+        sliver = [v0, v1, ref.n_vertices, -1, -1]
+        res, _ = check(ref, t, c, Patch(m[None], np.concatenate([quads, [sliver]])), normals)
+        assert res.ok == ok, (width, res.reason)
+        if not ok:
+            assert res.inverted == 1 and "turned away" in res.reason
+
+
 def test_gate_rejects_a_face_wound_against_its_neighbours_where_the_reference_cannot_tell(ref):
     """A two-sided reference (both windings present) cannot say a reversed face is wrong;
     its windings disagreeing with its untouched neighbours can.  Flipping back a face that

@@ -72,6 +72,48 @@ def test_a_lost_beam_end_is_grafted_back_exactly_where_the_liepa_fill_cuts_the_c
         assert _distance(pts, merged).max() > 0.02
 
 
+def test_a_jittered_beam_end_is_grafted_along_its_loop_by_slivers_not_across_the_corners(beam):
+    """The beam with its vertices jittered (sigma 0.001, as the bench's damaged copies): the
+    piece as cut reaches the loop, so the strip between them is slivers a jitter wide whose
+    facing is noise.  Judged turned away, they made the zipper span the corners with fat
+    triangles (22% of the patch off the reference); now the strip follows the loop, the
+    mesh's corners snap onto the reference's, and the end comes back in 10 triangles."""
+    clean, ref, damaged = beam
+    rng = np.random.default_rng(3)
+    damaged = PolyMesh(damaged.vertices + rng.normal(0, 1e-3, damaged.vertices.shape), damaged.faces)
+    rn = ReferenceNormals(ref)
+    target = np.flatnonzero(damaged.face_centroids()[:, 0] > 0.4)
+    context = _context(damaged, target)
+    whole = [p for p in graft_candidates(damaged, target, rn) if p.info["reference_triangles"] == 160]
+    assert len(whole) == 1
+    res, welded = check(damaged, target, context, whole[0], rn)
+    assert res.ok, res.reason
+    assert whole[0].info["fill_faces"] == 10
+    out = apply(damaged, [(target, welded)])
+    assert len(boundary_edges(out)) == 0 and len(nonmanifold_edges(out)) == 0
+    pts, _ = sample_surface(out, 4000, np.random.default_rng(0))
+    assert _distance(pts, ref).max() < 5e-3                 # on the surface to within the jitter
+
+
+def test_a_fine_reference_is_cut_out_up_to_the_loop():
+    """Four quads lost from a slab's top, its reference 8 times finer (triangles 0.03 across,
+    a few times the gap): the piece as cut is every reference triangle over the hole, 512.
+    A small triangle's inner points a fifth of the way in lay within a quarter gap of the
+    mesh face across the rim, which covered it: 58 of the ring were left out."""
+    clean = box_grid((1.0, 1.0, 0.2), (4, 4, 1))
+    ref = box_grid((1.0, 1.0, 0.2), (32, 32, 2))
+    c = clean.face_centroids()
+    top = np.flatnonzero((c[:, 2] > 0) & (np.abs(c[:, 0]) < 0.3) & (np.abs(c[:, 1]) < 0.3))
+    damaged = remove_faces(clean, top)
+    dc = damaged.face_centroids()
+    target = np.flatnonzero((dc[:, 2] > 0) & (np.abs(dc[:, :2]) < 0.6).all(1))
+    rn = ReferenceNormals(ref)
+    cands = graft_candidates(damaged, target, rn)
+    assert [p.info["reference_triangles"] for p in cands] == [392, 512]   # less its ring, as cut
+    for p in cands:
+        _exact(merged_watertight(damaged, target, _context(damaged, target), p, rn), ref)
+
+
 def test_the_other_side_of_a_thin_plate_does_not_cover_the_hole():
     """A plate 0.004 thick (less than the half gap a reference triangle must be off the mesh
     to count as bare) with a hole in its top: its bottom lies within that distance of the

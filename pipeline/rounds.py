@@ -140,7 +140,8 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
                                                  seed=_round_seed(cfg.seed, r, gi))
                     if res.ok and _fingerprint(target, welded) in banned:
                         res.ok, res.reason = False, "made the mesh worse in an earlier round (undone)"
-                    if res.ok and accepted and _clashes(cur_u, accepted, target, welded):
+                    others = _rivals(accepted, welded, cfg.defer_rebuilds)
+                    if res.ok and others and _clashes(cur_u, others, target, welded):
                         res.ok, res.reason = False, "closes a hole another patch of this round closes"
                     verdicts.append(res)
                     if res.ok:
@@ -236,6 +237,16 @@ def _fingerprint(target, welded) -> str:
     h.update(np.ascontiguousarray(welded.vertices, np.float64).tobytes())
     h.update(np.ascontiguousarray(welded.faces, np.int64).tobytes())
     return h.hexdigest()
+
+
+def _rivals(accepted: list, welded, defer: bool) -> list:
+    """The round's accepted patches a new one must not clash with: all of them; or, where
+    rebuilds wait for the next round once a fix is accepted (`defer`, _defer_rebuilds) and
+    the new patch is a fix, the fixes only (a region rebuilt first must not bar the fill of
+    the hole beside it: the rebuild would be deferred anyway)."""
+    if defer and welded.repairer in FIXES:
+        return [(t, w) for t, w in accepted if w.repairer not in REBUILDS]
+    return accepted
 
 
 def _clashes(mesh_u, accepted, target, welded) -> bool:

@@ -388,6 +388,41 @@ def test_two_patches_of_a_round_never_close_the_same_hole():
     assert not _clashes(holed, [], *welded[0])
 
 
+def test_a_region_rebuilt_first_never_bars_the_fill_of_the_hole_beside_it():
+    """The same two fills, the first as a region rebuild (refill) accepted earlier in the
+    round: the second, a hole fill, is not barred by it, since the round then defers the
+    rebuild (`RoundsConfig.defer_rebuilds`); what is merged closes the hole once.  Without
+    deferral, or for a second rebuild, the clash stands."""
+    from dataclasses import replace
+
+    from bench.inject import subdivide_reference
+    from conftest import grid_plane, remove_faces
+    from pipeline.rounds import _clashes, _defer_rebuilds, _rivals
+    from polymesh.graph import boundary_edges, nonmanifold_edges
+    from repair import gate
+    from repair.liepa import fill_candidates
+
+    clean = grid_plane(8)
+    holed = remove_faces(clean, [3 * 8 + 3])
+    ref = gate.ReferenceNormals(subdivide_reference(clean))
+    welded = []
+    for t in (np.array([2 * 8 + 3]), np.array([4 * 8 + 3 - 1])):
+        res, w = gate.check(holed, t, np.array([0]), fill_candidates(holed, t, ref)[0], ref)
+        assert res.ok, res.reason
+        welded.append((t, w))
+    rebuilt = [(welded[0][0], replace(welded[0][1], repairer="refill"))]
+    t, w = welded[1]
+    assert w.repairer == "liepa"
+    assert not _clashes(holed, _rivals(rebuilt, w, True), t, w)
+    assert _clashes(holed, _rivals(rebuilt, w, False), t, w)
+    assert _clashes(holed, _rivals(rebuilt, replace(w, repairer="regraft"), True), t, w)
+    regions = [{"fixed_by": "refill"}, {"fixed_by": "liepa"}]
+    kept = _defer_rebuilds(rebuilt + [(t, w)], regions)
+    merged = gate.apply(holed, kept)
+    assert [x.repairer for _, x in kept] == ["liepa"] and regions[0]["deferred"] == "refill"
+    assert len(nonmanifold_edges(merged)) == 0 and len(boundary_edges(merged)) == len(boundary_edges(clean))
+
+
 def test_a_hole_one_patch_of_the_round_closes_is_left_out_of_the_next_regions_fill():
     """Two holes, the second region's rims running along both: once the first region's patch
     closes the hole they share (`Patch.info["loops"]`), the second region's fill leaves it

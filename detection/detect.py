@@ -37,7 +37,7 @@ from polymesh import PolyMesh, Similarity, graph
 from polymesh.facing import SAMPLES_PER_TRIANGLE, inverted_faces
 from polymesh.transform import used_vertices
 from polymesh.proximity import within_distance
-from polymesh.triangulate import face_widths, triangle_normals, triangulate
+from polymesh.triangulate import triangle_normals, triangulate
 
 from .cluster import Cluster, cluster_points
 from .confirm import ReferenceSurface
@@ -181,8 +181,7 @@ def _inside_out(mesh_u: PolyMesh, ref_surface: ReferenceSurface, clusters: list[
     """Clusters of the faces the reference sees wound the other way (ours, `cfg.facing`):
     one per connected group of them, not within eps_cls of a raster cluster's points.  Its
     size is the number of facing samples on it (SAMPLES_PER_TRIANGLE, 7, per triangle)."""
-    bad = np.flatnonzero(inverted_faces(mesh_u, ref_surface, cfg.facing_radius)
-                         & (face_widths(mesh_u) >= cfg.facing_min_width))
+    bad = np.flatnonzero(inverted_faces(mesh_u, ref_surface, cfg.facing_radius, cfg.facing_min_width))
     if len(bad) == 0:
         return []
     centroids = mesh_u.face_centroids()

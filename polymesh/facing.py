@@ -9,7 +9,7 @@ from scipy.spatial import cKDTree
 from .mesh import PolyMesh
 from .proximity import closest_points_on_triangles
 from .rays import RayScene
-from .triangulate import triangulate
+from .triangulate import face_widths, triangulate
 
 
 def facing(scene: RayScene, points: np.ndarray, normals: np.ndarray, radius: float, tol: float = 0.003) -> np.ndarray:
@@ -57,11 +57,16 @@ _BARY = np.array([[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1
 SAMPLES_PER_TRIANGLE = len(_BARY)
 
 
-def inverted_faces(mesh: PolyMesh, scene: RayScene, radius: float) -> np.ndarray:
+def inverted_faces(mesh: PolyMesh, scene: RayScene, radius: float, min_width: float = 0.0) -> np.ndarray:
     """Faces (boolean per face) where samples seeing the reference turned the other way
     outnumber those seeing it the same way two to one: a face inside out against the
-    reference (see `facing`).  Deterministic per face."""
+    reference (see `facing`).  Deterministic per face.  A face narrower than `min_width`
+    (`triangulate.face_widths`: a sliver, whose normal is noise) is never judged inverted,
+    and no ray is cast for it."""
     tris, face_of = triangulate(mesh)
+    if min_width > 0:
+        wide = (face_widths(mesh) >= min_width)[face_of]
+        tris, face_of = tris[wide], face_of[wide]
     v = mesh.vertices
     a, b, c = v[tris[:, 0]], v[tris[:, 1]], v[tris[:, 2]]
     n_tri = np.cross(b - a, c - a)

@@ -31,7 +31,7 @@ from polymesh.proximity import (closest_on_triangles, distance_to_triangles, lab
                                 within_distance)
 from polymesh.sampling import sample_surface
 from polymesh.rays import RayScene
-from polymesh.triangulate import face_widths, triangle_normals, triangulate
+from polymesh.triangulate import triangle_normals, triangulate
 
 
 @dataclass
@@ -256,8 +256,7 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
         # a face of the target that the patch keeps as it is (a fill keeps the target and adds
         # to it) is not the patch's doing: it was turned that way before (ours; the facing
         # verdict is deterministic per face)
-        inv = inverted_faces(pm, ref, cfg.facing_radius)
-        inv &= face_widths(pm) >= cfg.sliver_width
+        inv = inverted_faces(pm, ref, cfg.facing_radius, cfg.sliver_width)
         if inv.any():
             k = max(pm.faces.shape[1], mesh.faces.shape[1])
             pad = lambda f: np.pad(f, ((0, 0), (0, k - f.shape[1])), constant_values=-1)

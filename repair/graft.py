@@ -37,7 +37,7 @@ from polymesh import PolyMesh
 from polymesh.facing import inverted_faces
 from polymesh.graph import face_adjacency, open_half_edges, rim_cycles
 from polymesh.proximity import distance_to_triangles, segment_distance, segments_along, within_distance
-from polymesh.triangulate import face_widths, triangle_normals, triangulate
+from polymesh.triangulate import triangle_normals, triangulate
 
 from .gate import Patch
 from .liepa import FIT_TOLERANCE, _loose_piece, _runs, _target_loops, fill_new_openings, project_onto, refine, triangulate_loop
@@ -149,7 +149,7 @@ def zipper(A: np.ndarray, PA: np.ndarray, B: np.ndarray, PB: np.ndarray, referen
             # a sliver thinner than `thin` (the jitter between a loop vertex and the
             # reference's corner under it, which _stitch snaps into one) faces by noise
             cost[new] += np.floor(np.minimum(d, 0.05) / FIT_TOLERANCE) + \
-                100.0 * (inverted_faces(flat, reference, GateConfig.facing_radius) & (face_widths(flat) >= thin))
+                100.0 * inverted_faces(flat, reference, GateConfig.facing_radius, thin)
         judged |= todo
         step = _walk(np.where(judged, cost, np.inf), n, m, tb0)
         if step is not None:

@@ -78,3 +78,6 @@ class SamplingConfig(Overridable):
     orient: bool = True           # each candidate's faces wound coherently with the rim (polymesh/orient.py)
     fit_iterations: int = 4       # new vertices then fitted to the reference (repair/fit.py); 0: not
     fit_density: int = 4          # ... lattice points per triangle edge in that fit
+    refine_candidates: int = 2    # the best this many candidates then refined on the reference (repair/refine.py:
+                                  # edge flips, edge splits), all re-ranked; 0: none
+    refine_budget: float = 1.0    # ... a refined patch has at most this many faces per target face

@@ -6,6 +6,8 @@ to the reference surface (repair/fim/surface.py), decoded with the weld in token
 vertices are reused exactly), and ranked by a stated score: boundary vertices matched (more is
 better), then overflow onto the rest of the mesh above the gate's theta_ovf or not (the gate's
 own test), then the one-way Chamfer distance from the patch to the reference, then overflow.
+The best few are then refined on the reference (repair/refine.py: edge flips and splits within
+the target's face count) and all ranked again.
 """
 from __future__ import annotations
 
@@ -24,6 +26,7 @@ from polymesh.triangulate import triangulate
 
 from .fit import fit_patch, locator_spacing, reference_locator
 from .gate import Patch, overflow_ratio
+from .refine import refine_patch, rim_edges_of
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "meshfim-tiny.pt"
 
@@ -150,15 +153,37 @@ class MeshFIMRepairer:
                                      density=sc.fit_density)
             p = Patch(nv, faces, "meshfim", {"candidate": i, "ended": bool(r["ended"]), "stuck": bool(r["stuck"]),
                                             "faces": int(len(faces))})
-            pm = PolyMesh(np.concatenate([mesh.vertices, nv]), faces)
-            pts, _ = sample_surface(pm, 500, np.random.default_rng(seed))
-            if len(pts) == 0:
-                continue
-            ovf = overflow_ratio(pts, K, gate_cfg.eps_ovf)
-            ch = float(distance_near(pts, locator, reference.vertices, r_tris).mean())
-            out.append(Scored(p, matched, len(bd), ovf, ch, ovf > gate_cfg.theta_ovf))
+            s = self._score(mesh, p, matched, len(bd), K, locator, reference, r_tris, gate_cfg, seed)
+            if s is not None:
+                out.append(s)
         out.sort(key=Scored.key)
+        if sc.refine_candidates > 0 and out:
+            # the best few laid out again where the reference says (repair/refine.py), then all
+            # re-ranked; a refined patch replaces its candidate only if it scores better
+            budget = max(1, int(sc.refine_budget * len(target)))
+            for j, s in enumerate(out[:sc.refine_candidates]):
+                nv, faces, before, after = refine_patch(mesh.vertices, s.patch.vertices, s.patch.faces,
+                                                        rim_edges_of(s.patch.faces, kept), locator, budget,
+                                                        density=sc.fit_density)
+                if not after < before:
+                    continue
+                p = Patch(nv, faces, "meshfim", {**s.patch.info, "faces": int(len(faces)), "refined": True})
+                r = self._score(mesh, p, s.matched, s.boundary, K, locator, reference, r_tris, gate_cfg, seed)
+                if r is not None and r.key() < s.key():
+                    out[j] = r
+            out.sort(key=Scored.key)
         return out
+
+    @staticmethod
+    def _score(mesh, patch, matched, boundary, K, locator, reference, r_tris, gate_cfg, seed) -> Scored | None:
+        """The stated score of one candidate (overflow and Chamfer from 500 points on it)."""
+        pm = PolyMesh(np.concatenate([mesh.vertices, patch.vertices]), patch.faces)
+        pts, _ = sample_surface(pm, 500, np.random.default_rng(seed))
+        if len(pts) == 0:
+            return None
+        ovf = overflow_ratio(pts, K, gate_cfg.eps_ovf)
+        ch = float(distance_near(pts, locator, reference.vertices, r_tris).mean())
+        return Scored(patch, matched, boundary, ovf, ch, ovf > gate_cfg.theta_ovf)
 
 
 class InfillError(ValueError):

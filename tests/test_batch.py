@@ -278,12 +278,12 @@ def test_shipped_model_puts_every_new_vertex_on_the_reference():
         c = r.candidates(mesh_u, target, ref_u, k=4, seed=0)
         return np.concatenate([x.patch.vertices for x in c] + [np.zeros((0, 3))])
 
-    # decoded and held (before the fit, which may move a vertex off the reference to bring
-    # the patch's faces nearer it: tests/test_fit.py); without face redraws, which hold every
+    # decoded and held (before the fit and the refinement, which may move a vertex off the
+    # reference to bring the patch's faces nearer it: tests/test_fit.py); without face redraws, which hold every
     # draw the same way but here keep to context vertices alone
-    held = new_vertices(rep.with_sampling(fit_iterations=0, face_retries=0))
+    held = new_vertices(rep.with_sampling(fit_iterations=0, refine_candidates=0, face_retries=0))
     assert len(held) and distance_to_triangles(held, ref_u.vertices, tris).max() < 1e-9
-    free = new_vertices(rep.with_sampling(on_reference=False, fit_iterations=0, face_retries=0))
+    free = new_vertices(rep.with_sampling(on_reference=False, fit_iterations=0, refine_candidates=0, face_retries=0))
     assert len(free) and distance_to_triangles(free, ref_u.vertices, tris).max() > 1e-3
 
 
@@ -308,7 +308,7 @@ def test_shipped_model_candidates_are_wound_as_the_rim_decides():
     from repair.infill import MeshFIMRepairer
     mesh_u, ref_u, target, kept = well_region()
     # without the manifold rule, which winds faces like the rim as they are decoded
-    rep = MeshFIMRepairer().with_sampling(fit_iterations=0, manifold=False)
+    rep = MeshFIMRepairer().with_sampling(fit_iterations=0, refine_candidates=0, manifold=False)
 
     def by_candidate(r):
         return {c.patch.info["candidate"]: c.patch.faces for c in r.candidates(mesh_u, target, ref_u, k=8, seed=0)}

@@ -192,7 +192,7 @@ def _faults(T: np.ndarray, rim: np.ndarray, nk: int) -> np.ndarray:
     """Per triangle: has an edge that is not a clean manifold edge, i.e. used by more than two
     triangles, twice the same way, or twice where it is also the rim's."""
     he, tri, _, key = _edge_table(T, nk)
-    u, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
+    _, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
     d_u, d_cnt = np.unique(he[:, 0] * nk + he[:, 1], return_counts=True)
     same = np.isin(he[:, 0] * nk + he[:, 1], d_u[d_cnt > 1])
     bad = (cnt[inv] > 2) | same | ((cnt[inv] > 1) & np.isin(key, rim))
@@ -293,7 +293,7 @@ def _unclean(faces: np.ndarray, rim: np.ndarray, nk: int) -> int:
     key = _keys(he[:, 0], he[:, 1], nk)
     _, cnt = np.unique(key, return_counts=True)
     _, d_cnt = np.unique(he[:, 0] * nk + he[:, 1], return_counts=True)
-    u_rim, r_cnt = np.unique(key[np.isin(key, rim)], return_counts=True)
+    _, r_cnt = np.unique(key[np.isin(key, rim)], return_counts=True)
     return int((d_cnt > 1).sum() + (cnt > 2).sum() + (r_cnt > 1).sum())
 
 

@@ -28,10 +28,10 @@ from __future__ import annotations
 import numpy as np
 
 from polymesh import PolyMesh
-from polymesh.graph import half_edges
+from polymesh.graph import edge_groups, half_edges, misoriented_edges, nonmanifold_edges
 from polymesh.proximity import TriangleLocator
 from polymesh.sampling import barycentric_lattice
-from polymesh.triangulate import triangulate
+from polymesh.triangulate import triangle_areas, triangulate
 
 from .fit import fit_patch
 
@@ -45,7 +45,7 @@ def triangle_errors(V: np.ndarray, T: np.ndarray, locator: TriangleLocator, dens
     lat = barycentric_lattice(density)
     pts = np.einsum("pk,tkj->tpj", lat, V[T]).reshape(-1, 3)
     d, _ = locator.closest(pts)
-    area = 0.5 * np.linalg.norm(_cross(V, T), axis=1)
+    area = triangle_areas(V, T)
     return area * d.reshape(len(T), len(lat)).mean(1), area
 
 
@@ -83,8 +83,7 @@ def _keys(a: np.ndarray, b: np.ndarray, n: int) -> np.ndarray:
 def _edge_table(T: np.ndarray, n: int):
     """Half-edges of the triangles: (from, to), triangle, corner (the edge is corner ->
     corner + 1), undirected key."""
-    he = np.stack([T, np.roll(T, -1, axis=1)], axis=2).reshape(-1, 2)
-    tri = np.repeat(np.arange(len(T)), 3)
+    he, tri = half_edges(T)                  # row-major: triangle t's corners 3t, 3t + 1, 3t + 2
     corner = np.tile(np.arange(3), len(T))
     return he, tri, corner, _keys(he[:, 0], he[:, 1], n)
 
@@ -152,9 +151,8 @@ def _flips(V: np.ndarray, T: np.ndarray, rim: np.ndarray, errors: _Errors, nk: i
 def _splits(V: np.ndarray, T: np.ndarray, rim: np.ndarray, err: np.ndarray, most: int, nk: int,
             frozen: np.ndarray):
     """Up to `most` edge splits at the worst triangles' longest non-rim edges, no triangle
-    split twice, none `frozen`: (midpoints (S, 3), triangles, mask of the rows of T kept as they were; the
-    kept rows come first in the new triangles, in order, then the new ones).  The midpoints
-    take the ids len(V), len(V) + 1, ..."""
+    split twice, none `frozen`: (midpoints (S, 3), triangles, the row of T each comes from,
+    which rows are new).  The midpoints take the ids len(V), len(V) + 1, ..."""
     n = len(V)
     he, tri, corner, key = _edge_table(T, nk)
     length = np.linalg.norm(V[he[:, 0]] - V[he[:, 1]], axis=1)
@@ -172,9 +170,8 @@ def _splits(V: np.ndarray, T: np.ndarray, rim: np.ndarray, err: np.ndarray, most
                           & ~frozen[np.maximum(mate, 0)])
     cand = cand[np.argsort(-err[cand], kind="stable")]
     take = cand[_claim(cand, mate[cand], err[cand], len(T))][:most]
-    keep = np.ones(len(T), bool)
     if len(take) == 0:
-        return np.zeros((0, 3)), T, keep
+        return np.zeros((0, 3)), T, np.arange(len(T)), np.zeros(len(T), bool)
     mid = n + np.arange(len(take))
     midpoints = 0.5 * (V[he[h[take], 0]] + V[he[h[take], 1]])
     # every triangle on a split edge becomes two: (a, m, c) and (m, b, c), a -> b its own edge
@@ -184,18 +181,28 @@ def _splits(V: np.ndarray, T: np.ndarray, rim: np.ndarray, err: np.ndarray, most
     edge_h = np.concatenate([h[take], pair[take][both]])
     a, b = he[edge_h, 0], he[edge_h, 1]
     c = T[owners, (corner[edge_h] + 2) % 3]
+    keep = np.ones(len(T), bool)
     keep[owners] = False
-    return midpoints, np.concatenate([T[keep], np.stack([a, m_of, c], 1), np.stack([m_of, b, c], 1)]), keep
+    parent = np.concatenate([np.flatnonzero(keep), owners, owners])
+    fresh = np.arange(len(parent)) >= keep.sum()
+    return midpoints, np.concatenate([T[keep], np.stack([a, m_of, c], 1), np.stack([m_of, b, c], 1)]), parent, fresh
 
 
-def _faults(T: np.ndarray, rim: np.ndarray, nk: int) -> np.ndarray:
-    """Per triangle: has an edge that is not a clean manifold edge, i.e. used by more than two
-    triangles, twice the same way, or twice where it is also the rim's."""
-    he, tri, _, key = _edge_table(T, nk)
-    _, inv, cnt = np.unique(key, return_inverse=True, return_counts=True)
-    d_u, d_cnt = np.unique(he[:, 0] * nk + he[:, 1], return_counts=True)
-    same = np.isin(he[:, 0] * nk + he[:, 1], d_u[d_cnt > 1])
-    bad = (cnt[inv] > 2) | same | ((cnt[inv] > 1) & np.isin(key, rim))
+def _unclean_edges(V: np.ndarray, faces: np.ndarray, rim: np.ndarray, nk: int) -> np.ndarray:
+    """Keys of the faces' edges that are not clean: used by more than two faces, twice the
+    same way (polymesh.graph's nonmanifold and misoriented edges), or by two where it is
+    also the rim's (the mesh's own face is the other one)."""
+    m = PolyMesh(V, faces)
+    bad = np.concatenate([nonmanifold_edges(m), misoriented_edges(m)])
+    uniq, _, counts = edge_groups(m)
+    ku = _keys(uniq[:, 0], uniq[:, 1], nk)
+    return np.unique(np.concatenate([_keys(bad[:, 0], bad[:, 1], nk), ku[(counts > 1) & np.isin(ku, rim)]]))
+
+
+def _faults(V: np.ndarray, T: np.ndarray, rim: np.ndarray, nk: int) -> np.ndarray:
+    """Per triangle: has an edge that is not clean (`_unclean_edges`)."""
+    _, tri, _, key = _edge_table(T, nk)
+    bad = np.isin(key, _unclean_edges(V, T, rim, nk))
     return np.bincount(tri[bad], minlength=len(T)) > 0
 
 
@@ -245,7 +252,7 @@ def refine_patch(vertices: np.ndarray, new_vertices: np.ndarray, faces: np.ndarr
         return new_vertices, faces, before, before
     # a decoded face with a triangle on an edge that is not clean (a quad folded onto a
     # neighbour, say) is never changed: its triangles could not stand alone
-    bad = _faults(T, rim, nk)
+    bad = _faults(V, T, rim, nk)
     frozen = bad | np.isin(own, own[bad])
     T1, flipped = _flips(V, T, rim, errors, nk, frozen)
     now, err1 = mean(errors, T1)
@@ -258,12 +265,11 @@ def refine_patch(vertices: np.ndarray, new_vertices: np.ndarray, faces: np.ndarr
         if room < 2:
             break
         most = max(1, min(int(share * len(T)), room // 2, most or len(T)))
-        pos, T2, keep = _splits(V, T, rim, err, most, nk, frozen)
+        pos, T2, parent, fresh = _splits(V, T, rim, err, most, nk, frozen)
         if len(pos) == 0:
             break
-        frozen2 = np.r_[frozen[keep], np.zeros(len(T2) - keep.sum(), bool)]
-        split = own[~keep]
-        own2 = np.r_[np.where(np.isin(own[keep], split[split >= 0]), -1, own[keep]), np.full(len(T2) - keep.sum(), -1)]
+        frozen2 = frozen[parent]                 # a frozen triangle is never split
+        own2 = _unmake(own[parent], fresh)
         nv, _, _ = fit_patch(vertices, np.concatenate([V[n0:], pos]), T2, locator, iterations=fit_iterations,
                              density=density)
         V2 = np.concatenate([vertices, nv])
@@ -281,20 +287,9 @@ def refine_patch(vertices: np.ndarray, new_vertices: np.ndarray, faces: np.ndarr
     whole = np.unique(own[own >= 0])
     loose = np.pad(T[own < 0], ((0, 0), (0, faces.shape[1] - 3)), constant_values=-1)
     out = np.concatenate([faces[whole], loose])
-    if _unclean(out, rim, nk) > _unclean(faces, rim, nk):      # never: every change keeps the edges clean
+    if len(_unclean_edges(V, out, rim, nk)) > len(_unclean_edges(V, faces, rim, nk)):   # never seen
         return new_vertices, faces, before, before
     return V[n0:], out, before, best
-
-
-def _unclean(faces: np.ndarray, rim: np.ndarray, nk: int) -> int:
-    """Edges of the faces used twice the same way, by more than two faces, or by a face
-    besides the rim's own."""
-    he, _ = half_edges(faces)
-    key = _keys(he[:, 0], he[:, 1], nk)
-    _, cnt = np.unique(key, return_counts=True)
-    _, d_cnt = np.unique(he[:, 0] * nk + he[:, 1], return_counts=True)
-    _, r_cnt = np.unique(key[np.isin(key, rim)], return_counts=True)
-    return int((d_cnt > 1).sum() + (cnt > 2).sum() + (r_cnt > 1).sum())
 
 
 def rim_edges_of(faces: np.ndarray, kept_faces: np.ndarray) -> np.ndarray:

@@ -1,8 +1,10 @@
 """Refining a patch on the reference (repair/refine.py): flips and splits, never the rim."""
 import numpy as np
 
-from polymesh.graph import half_edges
+from polymesh import PolyMesh
+from polymesh.graph import boundary_loops, half_edges
 from polymesh.proximity import closest_on_triangles
+from polymesh.triangulate import triangle_areas, triangulate
 from repair.fit import fit_patch, patch_locator
 from repair.refine import refine_patch, rim_edges_of
 
@@ -31,24 +33,17 @@ def _hole(V, quads, lo, hi):
 
 def _rim_loop(V, quads, target):
     """The target's boundary vertices in order (one loop), wound like the target."""
-    he, _ = half_edges(quads[target])
-    key = {(int(a), int(b)) for a, b in he}
-    rim = [(a, b) for a, b in key if (b, a) not in key]
-    nxt = dict(rim)
-    loop = [rim[0][0]]
-    while nxt[loop[-1]] != loop[0]:
-        loop.append(nxt[loop[-1]])
-    return np.array(loop)
+    (loop,) = boundary_loops(PolyMesh(V, quads[target]))
+    return loop
 
 
 def _check_weld(quads, target, faces):
     """The patch welded in: every edge used exactly twice, once each way (a closed, coherently
     wound disc in the grid's interior; the grid's own outer rim excluded)."""
     kept = np.delete(quads, target, axis=0)
-    full = np.concatenate([np.pad(kept, ((0, 0), (0, faces.shape[1] - 4)), constant_values=-1)
-                           if faces.shape[1] > 4 else kept, faces if faces.shape[1] >= 4
-                           else np.pad(faces, ((0, 0), (0, 1)), constant_values=-1)])
-    he, _ = half_edges(full)
+    k = max(kept.shape[1], faces.shape[1])
+    pad = lambda f: np.pad(f, ((0, 0), (0, k - f.shape[1])), constant_values=-1)
+    he, _ = half_edges(np.concatenate([pad(kept), pad(faces)]))
     used_by_patch = np.unique(faces[faces >= 0])
     inner = np.isin(he, used_by_patch).all(1)
     directed = {(int(a), int(b)) for a, b in he[inner]}
@@ -57,9 +52,9 @@ def _check_weld(quads, target, faces):
 
 
 def _mean_distance(V, faces, rv, rt, n=4000):
-    tris = np.concatenate([faces[:, [0, k, k + 1]][faces[:, k + 1] >= 0] for k in range(1, faces.shape[1] - 1)])
+    tris, _ = triangulate(PolyMesh(V, faces))
     rng = np.random.default_rng(0)
-    a = 0.5 * np.linalg.norm(np.cross(V[tris[:, 1]] - V[tris[:, 0]], V[tris[:, 2]] - V[tris[:, 0]]), axis=1)
+    a = triangle_areas(V, tris)
     t = tris[rng.choice(len(tris), size=n, p=a / a.sum())]
     u = rng.dirichlet(np.ones(3), size=n)
     return closest_on_triangles((u[:, :, None] * V[t]).sum(1), rv, rt)[0].mean()

@@ -4,9 +4,9 @@
 network and training.  Values that are ours rather than the paper's say so.
 """
 from .detection import DetectConfig, RegionConfig
-from .repair import GateConfig, RoundsConfig, SamplingConfig
+from .repair import BatchConfig, GateConfig, RoundsConfig, SamplingConfig
 from .model import DataConfig, ModelConfig, TokenizerConfig, TrainConfig, load_preset
 
 __all__ = ["DetectConfig", "RegionConfig", "DataConfig", "ModelConfig", "TokenizerConfig",
-           "TrainConfig", "load_preset", "GateConfig", "RoundsConfig",
+           "TrainConfig", "load_preset", "BatchConfig", "GateConfig", "RoundsConfig",
            "SamplingConfig"]

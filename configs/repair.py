@@ -81,3 +81,19 @@ class SamplingConfig(Overridable):
     refine_candidates: int = 2    # the best this many candidates then refined on the reference (repair/refine.py:
                                   # edge flips, edge splits), all re-ranked; 0: none
     refine_budget: float = 1.0    # ... a refined patch has at most this many faces per target face
+
+
+@dataclass(frozen=True)
+class BatchConfig(Overridable):
+    """How `repair` and `check` run each mesh of a folder (ours): a mesh past a limit, or whose
+    worker died, is recorded as an error with its input copied through, and the batch goes on."""
+    mesh_seconds: float = 900.0   # a mesh still running after this is `error: timeout` (0: no limit)
+    mesh_memory_gb: float = 6.0   # ... one whose work needs more memory than this, `error: memory` (0: no limit)
+    hard_grace: float = 60.0      # a worker still busy this long past mesh_seconds is killed (a call that
+                                  # never returns to Python cannot see its own timer)
+    worker_retries: int = 1       # a mesh whose worker process died is tried again this often on a fresh one,
+                                  # then recorded as `error: worker lost`
+
+    @property
+    def memory_bytes(self) -> int:
+        return int(self.mesh_memory_gb * 2 ** 30)

@@ -5,22 +5,23 @@ Exit codes: 0 no mesh has a defect, 1 some mesh has one, 2 some input could not 
 from __future__ import annotations
 
 import json
+import os
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
-from multiprocessing import get_context
 from pathlib import Path
 from xml.sax.saxutils import quoteattr
 
 import numpy as np
 
-from configs import DetectConfig, RegionConfig
+from configs import BatchConfig, DetectConfig, RegionConfig
 from detection.detect import detect
 from detection.regions import extract_regions
 from polymesh import MeshError, SUPPORTED, load
 from polymesh import graph
 from polymesh.io import atomic_write_bytes
 
+from .limits import MeshMemory, MeshTimeout, mesh_limits
+from .pool import run_supervised
 from .progress import Progress
 
 REFERENCE_PREFERENCE = (".obj", ".ply", ".glb", ".gltf", ".stl", ".off")
@@ -31,6 +32,12 @@ def find_meshes(root: Path) -> list[Path]:
     if root.is_file():
         return [root]
     return sorted(p for p in root.rglob("*") if p.is_file() and p.suffix.lower() in SUPPORTED)
+
+
+def display_name(name: str) -> str:
+    """A file name fit for a report: bytes that are not UTF-8 (kept by Python as surrogate
+    escapes) shown as \\xNN."""
+    return os.fsencode(name).decode("utf-8", "backslashreplace")
 
 
 def reference_for(mesh_rel: Path, ref_dir: Path) -> Path | None:
@@ -68,40 +75,48 @@ class CheckResult:
 
 
 def check_one(mesh_path: Path, ref_path: Path | None, rel: str,
-              det_cfg: DetectConfig = DetectConfig(), reg_cfg: RegionConfig = RegionConfig()) -> CheckResult:
-    """Check one mesh; every failure becomes a one-line error in the result."""
+              det_cfg: DetectConfig = DetectConfig(), reg_cfg: RegionConfig = RegionConfig(),
+              batch: BatchConfig = BatchConfig()) -> CheckResult:
+    """Check one mesh; every failure (a time or memory limit of `batch` too) becomes a one-line
+    error in the result."""
     t0 = time.perf_counter()
     try:
-        if ref_path is None:
-            raise MeshError("no reference mesh found")
-        try:
-            mesh = load(mesh_path)
-        except MeshError as exc:
-            raise MeshError(f"mesh: {exc}") from None
-        try:
-            ref = load(ref_path)
-        except MeshError as exc:
-            raise MeshError(f"reference {ref_path.name}: {exc}") from None
-        warnings = []
-        nm = len(graph.nonmanifold_edges(mesh))
-        if nm:
-            warnings.append(f"{nm} non-manifold edges (checked anyway)")
-        det = detect(mesh, ref, det_cfg)
-        groups = extract_regions(det.mesh_unit, det.clusters, reg_cfg)
-        clusters = [{"size": int(c.size), "center": det.transform.invert(c.center).tolist(), "source": c.source}
-                    for c in det.clusters]
-        status = "defective" if det.clusters else "clean"
-        return CheckResult(rel, status, None, clusters, [g.to_json() for g in groups],
-                           time.perf_counter() - t0, warnings, det.timings)
-    except MeshError as exc:
+        with mesh_limits(batch.mesh_seconds, batch.memory_bytes):
+            return _check(mesh_path, ref_path, rel, det_cfg, reg_cfg, t0)
+    except (MeshError, MeshTimeout, MeshMemory) as exc:
         return CheckResult(rel, "error", str(exc), seconds=time.perf_counter() - t0)
     except Exception as exc:  # an unexpected failure on one mesh must not stop the batch
         msg = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}".strip()
         return CheckResult(rel, "error", f"internal error: {msg}", seconds=time.perf_counter() - t0)
 
 
-def _check_job(args):
-    return check_one(*args)
+def _check(mesh_path: Path, ref_path: Path | None, rel: str, det_cfg: DetectConfig, reg_cfg: RegionConfig,
+           t0: float) -> CheckResult:
+    if ref_path is None:
+        raise MeshError("no reference mesh found")
+    try:
+        mesh = load(mesh_path)
+    except MeshError as exc:
+        raise MeshError(f"mesh: {exc}") from None
+    try:
+        ref = load(ref_path)
+    except MeshError as exc:
+        raise MeshError(f"reference {display_name(ref_path.name)}: {exc}") from None
+    warnings = []
+    nm = len(graph.nonmanifold_edges(mesh))
+    if nm:
+        warnings.append(f"{nm} non-manifold edges (checked anyway)")
+    det = detect(mesh, ref, det_cfg)
+    groups = extract_regions(det.mesh_unit, det.clusters, reg_cfg)
+    clusters = [{"size": int(c.size), "center": det.transform.invert(c.center).tolist(), "source": c.source}
+                for c in det.clusters]
+    status = "defective" if det.clusters else "clean"
+    return CheckResult(rel, status, None, clusters, [g.to_json() for g in groups],
+                       time.perf_counter() - t0, warnings, det.timings)
+
+
+def _lost(job: tuple, reason: str) -> CheckResult:
+    return CheckResult(job[2], "error", reason)
 
 
 def exit_code(results: list[CheckResult]) -> int:
@@ -119,14 +134,16 @@ def junit_xml(results: list[CheckResult]) -> str:
     out = [f'<?xml version="1.0" encoding="UTF-8"?>\n<testsuites>\n<testsuite name="meshfim.check" '
            f'tests="{len(results)}" failures="{fails}" errors="{errs}" time="{total_t:.3f}">\n']
     for r in results:
-        out.append(f'  <testcase classname="meshfim.check" name={quoteattr(r.mesh)} time="{r.seconds:.3f}"')
+        out.append(f'  <testcase classname="meshfim.check" name={quoteattr(display_name(r.mesh))} '
+                   f'time="{r.seconds:.3f}"')
         if r.status == "clean":
             out.append("/>\n")
         elif r.status == "defective":
             msg = f"{len(r.clusters)} defect cluster(s), {sum(c['size'] for c in r.clusters)} broken points"
             out.append(f">\n    <failure message={quoteattr(msg)} type=\"defect\"/>\n  </testcase>\n")
         else:
-            out.append(f">\n    <error message={quoteattr(r.error or '')} type=\"input\"/>\n  </testcase>\n")
+            out.append(f">\n    <error message={quoteattr(display_name(r.error or ''))} type=\"input\"/>\n"
+                       f"  </testcase>\n")
     out.append("</testsuite>\n</testsuites>\n")
     return "".join(out)
 
@@ -145,13 +162,13 @@ def summary(results: list[CheckResult], max_lines: int = 20) -> str:
             break
         sizes = ", ".join(str(c["size"]) for c in r.clusters[:5])
         faces = sum(len(g["target_faces"]) for g in r.groups)
-        lines.append(f"  DEFECT {r.mesh}: {len(r.clusters)} cluster(s) of {sizes} points; "
+        lines.append(f"  DEFECT {display_name(r.mesh)}: {len(r.clusters)} cluster(s) of {sizes} points; "
                      f"{len(r.groups)} region(s), {faces} target faces")
         shown += 1
     for r in err:
         if shown >= max_lines:
             break
-        lines.append(f"  ERROR  {r.mesh}: {r.error}")
+        lines.append(f"  ERROR  {display_name(r.mesh)}: {display_name(r.error or '')}")
         shown += 1
     if len(bad) + len(err) > shown:
         lines.append(f"  ... and {len(bad) + len(err) - shown} more in the report")
@@ -160,7 +177,11 @@ def summary(results: list[CheckResult], max_lines: int = 20) -> str:
 
 def run_check(meshes: Path, ref_dir: Path | None = None, ref: Path | None = None,
               workers: int = 1, det_cfg: DetectConfig = DetectConfig(),
-              reg_cfg: RegionConfig = RegionConfig(), progress: bool = True) -> list[CheckResult]:
+              reg_cfg: RegionConfig = RegionConfig(), progress: bool = True,
+              batch: BatchConfig = BatchConfig()) -> list[CheckResult]:
+    """Every mesh checked, in file order.  With workers > 1 each runs in a worker process; a
+    mesh whose process died (`batch.worker_retries` retries) or ran past the time limit is an
+    error of that mesh alone."""
     meshes = Path(meshes)
     if not meshes.exists():
         raise FileNotFoundError(f"no such file or folder: {meshes}")
@@ -175,9 +196,8 @@ def run_check(meshes: Path, ref_dir: Path | None = None, ref: Path | None = None
         else:
             rel = f.relative_to(meshes)
             ref_path = reference_for(rel, Path(ref_dir)) if ref_dir else None
-        jobs.append((f, ref_path, rel.as_posix(), det_cfg, reg_cfg))
+        jobs.append((f, ref_path, rel.as_posix(), det_cfg, reg_cfg, batch))
     bar = Progress(len(jobs), "check") if progress else None
-    results: list[CheckResult] = []
     counts = {"defective": 0, "error": 0}
 
     def note(r):
@@ -187,15 +207,14 @@ def run_check(meshes: Path, ref_dir: Path | None = None, ref: Path | None = None
             bar.update(1, f"{counts['defective']} defective, {counts['error']} errors")
 
     if workers > 1 and len(jobs) > 1:
-        with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as ex:
-            for r in ex.map(_check_job, jobs):
-                results.append(r)
-                note(r)
-    else:
-        for j in jobs:
-            r = check_one(*j)
-            results.append(r)
-            note(r)
+        hard = batch.mesh_seconds + batch.hard_grace if batch.mesh_seconds > 0 else None
+        return run_supervised(check_one, jobs, workers, _lost, seconds=hard, retries=batch.worker_retries,
+                              on_result=note)
+    results = []
+    for j in jobs:
+        r = check_one(*j)
+        results.append(r)
+        note(r)
     return results
 
 

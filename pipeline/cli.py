@@ -28,8 +28,9 @@ def parse_settings(items: list[str]) -> dict:
 
 
 def cmd_check(args) -> int:
-    from configs import DetectConfig, RegionConfig
-    from .check import exit_code, junit_xml, run_check, summary, write_report
+    from configs import BatchConfig, DetectConfig, RegionConfig
+    from .check import display_name, exit_code, junit_xml, run_check, summary, write_report
+    from .safety import check_writable
     from polymesh.io import atomic_write_bytes
 
     meshes = Path(args.meshes)
@@ -42,13 +43,28 @@ def cmd_check(args) -> int:
     if not meshes.exists():
         print(f"meshfim check: no such file or folder: {meshes}", file=sys.stderr)
         return 2
+    if args.workers < 1:
+        print("meshfim check: --workers must be at least 1", file=sys.stderr)
+        return 2
+    detect_items = [i for i in args.set or [] if not i.startswith("batch.")]
+    batch_items = [i[len("batch."):] for i in args.set or [] if i.startswith("batch.")]
     try:
-        det_cfg = DetectConfig().override(**parse_settings(args.set))
+        det_cfg = DetectConfig().override(**parse_settings(detect_items))
+        batch = BatchConfig().override(**parse_settings(batch_items))
+        for path in [args.report] + ([args.junit] if args.junit else []):
+            check_writable(Path(path), folder=False)
     except KeyError as exc:
         print(f"meshfim check: {exc.args[0]}", file=sys.stderr)
         return 2
-    results = run_check(meshes, ref_dir=args.ref_dir, ref=args.ref, workers=args.workers,
-                        det_cfg=det_cfg, reg_cfg=RegionConfig(), progress=not args.quiet)
+    except ValueError as exc:
+        print(f"meshfim check: {exc}", file=sys.stderr)
+        return 2
+    try:
+        results = run_check(meshes, ref_dir=args.ref_dir, ref=args.ref, workers=args.workers,
+                            det_cfg=det_cfg, reg_cfg=RegionConfig(), progress=not args.quiet, batch=batch)
+    except KeyboardInterrupt:
+        print("\nmeshfim check: interrupted; no report written", file=sys.stderr)
+        return 130
     if not results:
         print(f"meshfim check: no meshes found under {meshes}", file=sys.stderr)
         return 2
@@ -56,7 +72,7 @@ def cmd_check(args) -> int:
     if args.junit:
         atomic_write_bytes(Path(args.junit), junit_xml(results).encode())
     print(summary(results), file=sys.stderr)
-    print(f"report: {args.report}", file=sys.stderr)
+    print(f"report: {display_name(args.report)}", file=sys.stderr)
     return exit_code(results)
 
 
@@ -105,8 +121,8 @@ def cmd_export(args) -> int:
 def cmd_repair(args) -> int:
     import os
 
-    from configs import DetectConfig, GateConfig, RegionConfig, RoundsConfig, SamplingConfig
-    from .batch import repair_batch
+    from configs import BatchConfig, DetectConfig, GateConfig, RegionConfig, RoundsConfig, SamplingConfig
+    from .batch import Interrupted, repair_batch
 
     meshes = Path(args.meshes)
     if not meshes.exists():
@@ -115,15 +131,13 @@ def cmd_repair(args) -> int:
     if args.ref_dir is None and args.ref is None:
         print("meshfim repair: give --ref-dir REFS (or --ref FILE for one mesh)", file=sys.stderr)
         return 2
-    groups = {"detect": {}, "region": {}, "gate": {}, "rounds": {}, "sampling": {}}
+    groups = {"detect": {}, "region": {}, "gate": {}, "rounds": {}, "sampling": {}, "batch": {}}
     for item in args.set or []:
         key, _, val = item.partition("=")
         group, _, name = key.partition(".")
         if group not in groups or not name:
-            print(f"meshfim repair: --set expects detect.NAME=V, region.NAME=V, gate.NAME=V, rounds.NAME=V or "
-                  f"sampling.NAME=V, "
-                  f"got {item!r}",
-                  file=sys.stderr)
+            print(f"meshfim repair: --set expects detect.NAME=V, region.NAME=V, gate.NAME=V, rounds.NAME=V, "
+                  f"sampling.NAME=V or batch.NAME=V, got {item!r}", file=sys.stderr)
             return 2
         groups[group].update(parse_settings([f"{name}={val}"]))
     try:
@@ -131,54 +145,90 @@ def cmd_repair(args) -> int:
         reg_cfg = RegionConfig().override(**groups["region"])
         gate_cfg = GateConfig().override(**groups["gate"])
         sampling = SamplingConfig().override(**groups["sampling"])
+        batch = BatchConfig().override(**groups["batch"])
         rounds = RoundsConfig().override(T=args.rounds, seed=args.seed, **groups["rounds"])
         if args.repairers:
             rounds = rounds.override(repairers=tuple(args.repairers.split(",")))
     except KeyError as exc:
         print(f"meshfim repair: {exc.args[0]}", file=sys.stderr)
         return 2
-    workers = os.cpu_count() or 1 if args.workers is None else args.workers
+    workers = (os.cpu_count() or 1) if args.workers is None else args.workers
+    if workers < 0:
+        print("meshfim repair: --workers must be 0 (in-process) or more", file=sys.stderr)
+        return 2
+    if args.rounds < 1:
+        print("meshfim repair: --rounds must be at least 1", file=sys.stderr)
+        return 2
     try:
         stats = repair_batch(meshes, Path(args.ref_dir) if args.ref_dir else None, Path(args.out),
                              workers=workers, address=args.address, rounds=rounds, det_cfg=det_cfg,
                              reg_cfg=reg_cfg, gate_cfg=gate_cfg, weights=args.weights, sampling=sampling,
-                             progress=not args.quiet,
+                             progress=not args.quiet, batch=batch,
                              ref=Path(args.ref) if args.ref else None)
     except ValueError as exc:
         print(f"meshfim repair: {exc}", file=sys.stderr)
         return 2
+    except Interrupted as exc:
+        print(f"meshfim repair: {exc}", file=sys.stderr)
+        return 130
     print(f"{stats['total']} meshes: {stats['repaired']} repaired of {stats['initially_damaged']} damaged "
           f"({stats['repaired_pct_of_damaged']}%), {stats['never_damaged']} clean, {stats['errors']} errors; "
           f"{args.out}/stats.md, {args.out}/report.html", file=sys.stderr)
     return 2 if stats["errors"] else 0
 
 
-def cmd_infill(args) -> int:
+def _face_ids(text: str) -> list[int]:
+    """FACES.json's face ids: a JSON list of non-negative integers (not booleans)."""
     import json
+
+    try:
+        faces = json.loads(text)
+    except RecursionError:
+        raise ValueError("FACES.json is nested too deeply") from None
+    except ValueError as exc:
+        raise ValueError(f"FACES.json is not JSON: {exc}") from None
+    if not (isinstance(faces, list) and faces
+            and all(isinstance(f, int) and not isinstance(f, bool) and f >= 0 for f in faces)):
+        raise ValueError("FACES.json must be a non-empty list of 0-based integer face ids")
+    return faces
+
+
+def cmd_infill(args) -> int:
     import time
 
     from polymesh import MeshError, load, save
+    from repair.fim.train import WeightsError
 
     t0 = time.perf_counter()
+    if args.samples < 1:
+        print("meshfim infill: --samples must be at least 1", file=sys.stderr)
+        return 2
     try:
         mesh = load(args.mesh).validate()
         ref = load(args.ref).validate()
-        faces = json.loads(Path(args.faces).read_text())
-        if not isinstance(faces, list) or not all(isinstance(f, int) for f in faces):
-            raise ValueError("FACES.json must be a list of integer face ids")
-    except (OSError, MeshError, ValueError) as exc:
+        faces = _face_ids(Path(args.faces).read_text(errors="replace"))
+        big = max(faces)
+        if big >= mesh.n_faces:
+            raise ValueError(f"face {big} does not exist (the mesh has {mesh.n_faces} faces)")
+    except OSError as exc:
+        print(f"meshfim infill: {exc.strerror or exc}: {exc.filename}", file=sys.stderr)
+        return 2
+    except (MeshError, ValueError) as exc:
         print(f"meshfim infill: {exc}", file=sys.stderr)
         return 2
-    if Path(args.out).resolve() == Path(args.mesh).resolve():
-        print("meshfim infill: --out must not be the input mesh", file=sys.stderr)
+    out = Path(args.out)
+    if out.resolve() in (Path(args.mesh).resolve(), Path(args.ref).resolve()):
+        print("meshfim infill: --out must not be the input mesh or the reference", file=sys.stderr)
         return 2
+    from .safety import check_writable
     from repair.infill import InfillError, MeshFIMRepairer, check_target, infill
     try:
+        check_writable(out, folder=False)
         check_target(mesh, faces)           # before the model loads: a bad target fails fast
         rep = MeshFIMRepairer(args.weights)
-        out, best = infill(mesh, faces, ref, rep, k=args.samples, seed=args.seed)
-        save(out, args.out)
-    except (InfillError, FileNotFoundError, MeshError) as exc:
+        result, best = infill(mesh, faces, ref, rep, k=args.samples, seed=args.seed)
+        save(result, out)
+    except (InfillError, FileNotFoundError, MeshError, WeightsError, ValueError) as exc:
         print(f"meshfim infill: {exc}", file=sys.stderr)
         return 2
     print(f"faces in {len(set(faces))}, faces out {len(best.patch.faces)}, boundary vertices matched "
@@ -194,13 +244,19 @@ def cmd_edit(args) -> int:
     if not (THREE / "build" / "three.module.js").is_file():
         print("meshfim edit: three.js is not installed: run `npm install` in the project root", file=sys.stderr)
         return 2
+    from repair.fim.train import WeightsError, load_checkpoint
+    if not 0 <= args.port <= 65535:
+        print("meshfim edit: --port must be 0..65535", file=sys.stderr)
+        return 2
     try:
+        if args.weights is not None:
+            load_checkpoint(args.weights)      # a bad --weights fails now, not at the first regenerate
         session = Session(Path(args.mesh), Path(args.ref), weights=args.weights)
         srv = serve(session, args.port)
-    except (OSError, MeshError) as exc:
+    except (OSError, MeshError, WeightsError) as exc:
         print(f"meshfim edit: {exc}", file=sys.stderr)
         return 2
-    print(f"meshfim edit: http://127.0.0.1:{srv.server_address[1]}/  (Ctrl+C to stop)", file=sys.stderr, flush=True)
+    print(f"meshfim edit: {srv.url}  (Ctrl+C to stop)", file=sys.stderr, flush=True)
     try:
         srv.serve_forever()
     except KeyboardInterrupt:
@@ -211,7 +267,10 @@ def cmd_edit(args) -> int:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="meshfim", description="Local low-poly mesh repair with MeshFIM.")
     sub = p.add_subparsers(dest="command", required=True)
-    c = sub.add_parser("check", help="detect defects (Alg. 1 + 2) for CI; exit 0 clean, 1 defective, 2 error")
+    c = sub.add_parser("check", help="detect defects (Alg. 1 + 2) for CI; exit 0 clean, 1 defective, 2 error",
+                       epilog="exit codes: 0 every mesh clean, 1 some mesh defective, 2 some mesh or argument could "
+                              "not be used (each such mesh is one line in the report; the others are checked), "
+                              "130 interrupted")
     c.add_argument("meshes", help="a folder of meshes (searched recursively) or one mesh file")
     c.add_argument("--ref-dir", help="folder of references: REFS/<name>.<any supported extension>")
     c.add_argument("--ref", help="the reference of a single mesh file")
@@ -223,7 +282,11 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--quiet", action="store_true", help="no progress bar")
     c.set_defaults(func=cmd_check)
 
-    r = sub.add_parser("repair", help="the batch: detect, regenerate, gate and merge, up to T rounds per mesh")
+    r = sub.add_parser("repair", help="the batch: detect, regenerate, gate and merge, up to T rounds per mesh",
+                       epilog="exit codes: 0 every mesh processed (repaired, still broken or clean: see stats.md), "
+                              "2 some mesh could not be processed (its record says why; its input is copied "
+                              "through; the others run) or a bad argument (nothing done), 130 interrupted "
+                              "(the same command resumes)")
     r.add_argument("meshes", help="a folder of meshes (searched recursively) or one mesh file")
     r.add_argument("--ref-dir", help="folder of references: REFS/<name>.<any supported extension>")
     r.add_argument("--ref", help="the reference of a single mesh file")
@@ -240,7 +303,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     r.set_defaults(func=cmd_repair)
 
-    i = sub.add_parser("infill", help="regenerate a set of faces with MeshFIM")
+    i = sub.add_parser("infill", help="regenerate a set of faces with MeshFIM",
+                       epilog="exit codes: 0 the edited mesh written, 2 a bad input or argument (nothing written)")
     i.add_argument("mesh")
     i.add_argument("--ref", required=True, help="the reference (dense) mesh")
     i.add_argument("--faces", required=True, help="JSON list of 0-based face ids (the file's face order)")
@@ -250,14 +314,16 @@ def build_parser() -> argparse.ArgumentParser:
     i.add_argument("--weights", help="checkpoint (default: the shipped one)")
     i.set_defaults(func=cmd_infill)
 
-    e = sub.add_parser("edit", help="the brush editor in the browser (a local server on 127.0.0.1)")
+    e = sub.add_parser("edit", help="the brush editor in the browser (a local server on 127.0.0.1)",
+                       epilog="exit codes: 0 stopped with Ctrl+C, 2 a bad input or argument")
     e.add_argument("mesh")
     e.add_argument("--ref", required=True, help="the reference (dense) mesh")
     e.add_argument("--port", type=int, default=0, help="port (default: a free one)")
     e.add_argument("--weights", help="MeshFIM checkpoint (default: the shipped one)")
     e.set_defaults(func=cmd_edit)
 
-    t = sub.add_parser("train", help="train MeshFIM on a folder of meshes or a manifest CSV")
+    t = sub.add_parser("train", help="train MeshFIM on a folder of meshes or a manifest CSV",
+                       epilog="exit codes: 0 trained, 2 a bad input or argument, 130 interrupted (--resume continues)")
     t.add_argument("--model", default="tiny", help="preset (tiny, paper) or a JSON config file")
     t.add_argument("--data", required=True, help="a folder of meshes (recursive) or a manifest CSV with a split column")
     t.add_argument("--steps", type=int, help="total optimizer steps (default: the preset's)")
@@ -270,7 +336,8 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--quiet", action="store_true", help="no progress line")
     t.set_defaults(func=cmd_train)
 
-    x = sub.add_parser("export", help="a checkpoint's weights only, fp16, for shipping or --weights")
+    x = sub.add_parser("export", help="a checkpoint's weights only, fp16, for shipping or --weights",
+                       epilog="exit codes: 0 written, 2 a bad input or argument")
     x.add_argument("checkpoint")
     x.add_argument("out")
     x.add_argument("--fp32", action="store_true", help="keep fp32 weights")
@@ -279,8 +346,27 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    """Every failure is one line on stderr and an exit code, never a traceback (set
+    MESHFIM_TRACEBACK=1 to see one for an internal error)."""
+    import os
+
     args = build_parser().parse_args(argv)
-    return args.func(args)
+    try:
+        return args.func(args)
+    except KeyboardInterrupt:
+        print(f"\nmeshfim {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except OSError as exc:
+        print(f"meshfim {args.command}: {exc.strerror or exc}" + (f": {exc.filename}" if exc.filename else ""),
+              file=sys.stderr)
+        return 2
+    except Exception as exc:
+        if os.environ.get("MESHFIM_TRACEBACK"):
+            raise
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
+        print(f"meshfim {args.command}: internal error: {type(exc).__name__}: {first} "
+              f"(MESHFIM_TRACEBACK=1 shows where)", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":

@@ -1,7 +1,8 @@
 """Reading and writing polygon meshes without triangulating.
 
 OBJ and PLY (ASCII and binary) are read and written natively with quads and n-gons kept and
-the file's face order preserved.  GLB/GLTF/STL/OFF are read through trimesh (triangles).
+the file's face order preserved.  GLB/GLTF/STL/OFF are read and written through trimesh
+(triangles).
 Coordinates are written with 17 significant digits, so a written mesh reads back bit-exact.
 Writes are atomic: a temporary file beside the target, then a rename.
 """
@@ -33,6 +34,7 @@ def _pack(face_lists: list[list[int]]) -> np.ndarray:
 def _read_obj(path: Path) -> PolyMesh:
     verts: list[list[float]] = []
     faces: list[list[int]] = []
+    face_lines: list[int] = []         # the line of each face, to name it when an index is past the end
     with open(path, "r", encoding="utf-8", errors="replace") as fh:
         for lineno, line in enumerate(fh, 1):
             if line.startswith("v "):
@@ -48,9 +50,22 @@ def _read_obj(path: Path) -> PolyMesh:
                         i = int(tok.split("/", 1)[0])
                     except ValueError:
                         raise MeshError(f"bad face on line {lineno}") from None
+                    if i == 0:
+                        raise MeshError(f"face on line {lineno} has vertex index 0 (OBJ indices start at 1)")
+                    if i < 0 and -i > len(verts):
+                        raise MeshError(f"face on line {lineno} has relative vertex index {i}, before the "
+                                        f"first vertex ({len(verts)} vertices precede it)")
                     idx.append(i - 1 if i > 0 else len(verts) + i)
                 faces.append(idx)
-    return PolyMesh(np.array(verts, dtype=np.float64).reshape(-1, 3), _pack(faces))
+                face_lines.append(lineno)
+    packed = _pack(faces)
+    if len(packed):
+        past = np.flatnonzero(packed.max(1) >= len(verts))
+        if len(past):
+            f = int(past[0])
+            raise MeshError(f"face on line {face_lines[f]} has vertex index {int(packed[f].max()) + 1}, past the "
+                            f"end ({len(verts)} vertices)")
+    return PolyMesh(np.array(verts, dtype=np.float64).reshape(-1, 3), packed)
 
 
 _PLY_TYPES = {
@@ -248,13 +263,47 @@ def atomic_write_bytes(path, data: bytes) -> None:
         raise
 
 
-def save(mesh: PolyMesh, path) -> None:
-    """Write OBJ or PLY (by extension), quads kept, face order kept, atomically."""
-    path = Path(path)
-    ext = path.suffix.lower()
+def _trimesh_bytes(mesh: PolyMesh, ext: str) -> bytes:
+    """STL/OFF/GLB/GLTF through trimesh: triangles (what those files held when read), the
+    vertex order kept; a GLTF with its buffer embedded, so the file stands alone."""
+    import trimesh
+
+    from .triangulate import triangulate
+
+    tris, _ = triangulate(mesh)
+    tm = trimesh.Trimesh(mesh.vertices, tris, process=False)
+    if ext == ".gltf":
+        from trimesh.exchange.gltf import export_gltf
+        return export_gltf(tm, embed_buffers=True)["model.gltf"]
+    data = tm.export(file_type=ext[1:])
+    return data.encode("ascii") if isinstance(data, str) else data
+
+
+def mesh_bytes(mesh: PolyMesh, ext: str) -> bytes:
+    """The file of `mesh` in the format of extension `ext` (any of SUPPORTED): OBJ and PLY
+    with quads and face order kept, the others as triangles."""
+    ext = ext.lower()
     if ext == ".obj":
-        atomic_write_bytes(path, obj_text(mesh).encode("ascii"))
-    elif ext == ".ply":
-        atomic_write_bytes(path, ply_bytes(mesh))
-    else:
-        raise MeshError(f"cannot write {ext!r}: write .obj or .ply")
+        return obj_text(mesh).encode("ascii")
+    if ext == ".ply":
+        return ply_bytes(mesh)
+    if ext in VIA_TRIMESH:
+        return _trimesh_bytes(mesh, ext)
+    raise MeshError(f"cannot write {ext!r} (supported: {', '.join(sorted(SUPPORTED))})")
+
+
+def load_bytes(data: bytes, ext: str) -> PolyMesh:
+    """`load` of a file's bytes, `ext` its extension (the batch's workers get bytes, not paths)."""
+    ext = ext.lower()
+    if ext not in SUPPORTED:
+        raise MeshError(f"unsupported mesh format {ext!r} (supported: {', '.join(sorted(SUPPORTED))})")
+    with tempfile.TemporaryDirectory(prefix="meshfim-load-") as tmp:
+        path = Path(tmp) / ("mesh" + ext)
+        path.write_bytes(data)
+        return load(path)
+
+
+def save(mesh: PolyMesh, path) -> None:
+    """Write the mesh in the format its extension names (see `mesh_bytes`), atomically."""
+    path = Path(path)
+    atomic_write_bytes(path, mesh_bytes(mesh, path.suffix))

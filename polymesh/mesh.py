@@ -11,6 +11,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
+# The unit-sphere normalization squares coordinates: past these, squares overflow or underflow
+# in float64 and a mesh would normalize to a point (and be silently "clean").
+MAX_COORDINATE = 1e150
+MIN_EXTENT = 1e-150
+
+
 class MeshError(ValueError):
     """An input mesh that cannot be used; the message is one line, fit for a report."""
 
@@ -62,6 +68,14 @@ class PolyMesh:
         if not np.all(np.isfinite(self.vertices)):
             bad = int((~np.isfinite(self.vertices)).any(axis=1).sum())
             raise MeshError(f"mesh has {bad} vertices with NaN or infinite coordinates")
+        extent = float(np.abs(self.vertices).max())
+        if extent > MAX_COORDINATE:
+            raise MeshError(f"coordinates too large (|x| up to {extent:.3g}; meshfim needs |x| <= "
+                            f"{MAX_COORDINATE:.0e}): rescale the mesh")
+        size = float((self.vertices.max(0) - self.vertices.min(0)).max())
+        if size < MIN_EXTENT:
+            raise MeshError(f"mesh too small to normalize (it spans {size:.3g}; meshfim needs at least "
+                            f"{MIN_EXTENT:.0e}): rescale the mesh")
         if self.faces.shape[1] < 3:
             raise MeshError("faces with fewer than 3 corners")
         if (self.face_sizes < 3).any():

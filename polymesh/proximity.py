@@ -108,33 +108,76 @@ def distance_to_triangles(points: np.ndarray, vertices: np.ndarray, tris: np.nda
     return closest_on_triangles(points, vertices, tris, max_dist, chunk)[0]
 
 
+def bisect_triangles(tv: np.ndarray, max_radius: float, max_pieces: int = 4_000_000):
+    """Triangles `tv` (T, 3, 3) cut by longest-edge bisection until every piece's corners lie
+    within `max_radius` of its centroid (or the pieces number `max_pieces`): (pieces (P, 3, 3),
+    the triangle each piece came from (P,)).  The pieces cover each triangle exactly, so a point's
+    distance to a triangle is its distance to the nearest of its pieces."""
+    tv = np.asarray(tv, dtype=np.float64)
+    owner = np.arange(len(tv))
+    done_v, done_o = [], []
+    while len(tv):
+        centre = tv.mean(1)
+        radius = np.linalg.norm(tv - centre[:, None], axis=2).max(1)
+        big = radius > max_radius
+        if not big.any() or sum(map(len, done_o)) + len(tv) + big.sum() > max_pieces:
+            done_v.append(tv)
+            done_o.append(owner)
+            break
+        done_v.append(tv[~big])
+        done_o.append(owner[~big])
+        t, o = tv[big], owner[big]
+        # corners rolled so the longest edge runs from corner 1 to corner 2; cut it at its middle
+        edge = np.linalg.norm(t[:, [2, 0, 1]] - t[:, [1, 2, 0]], axis=2)      # edge opposite each corner
+        first = edge.argmax(1)
+        t = t[np.arange(len(t))[:, None], (first[:, None] + np.arange(3)) % 3]
+        mid = (t[:, 1] + t[:, 2]) / 2
+        tv = np.concatenate([np.stack([t[:, 0], t[:, 1], mid], 1), np.stack([t[:, 0], mid, t[:, 2]], 1)])
+        owner = np.concatenate([o, o])
+    if not done_v:
+        return np.zeros((0, 3, 3)), np.zeros(0, np.int64)
+    return np.concatenate(done_v), np.concatenate(done_o)
+
+
 def _pairs_within(points: np.ndarray, tv: np.ndarray, eps: float, chunk: int, skip: np.ndarray | None = None):
-    """Chunks of (point, triangle) pairs closer than eps (exact), triangles `tv` (T, 3, 3).
-    Only the pairs that can be that close are measured: a point within eps of a triangle is
-    within eps + R of its centroid, R the farthest corner's distance from it (a KD-tree on the
-    points finds them).  `skip` (n,) bool: points that need no more pairs (read each chunk)."""
+    """Chunks of (point, triangle) pairs closer than eps (exact), triangles `tv` (T, 3, 3); a
+    pair may come more than once.  Only the pairs that can be that close are measured: a point
+    within eps of a triangle is within eps + R of its centroid, R the farthest corner's distance
+    from it (a KD-tree on the points finds them).  A long or large triangle would make that ball
+    hold most of the points (a fan of slivers: every pair), so triangles are first bisected into
+    pieces of R at most a few eps or the points' own spacing, whichever is larger: the work
+    grows with the pairs that are near, not with points x triangles.  `skip` (n,) bool: points
+    that need no more pairs (read each chunk)."""
     from scipy.spatial import cKDTree
 
     lo, hi = points.min(0) - eps, points.max(0) + eps
     keep = np.flatnonzero((tv.min(1) <= hi).all(1) & (tv.max(1) >= lo).all(1))
     if len(keep) == 0:
         return
-    centre = tv[keep].mean(1)
-    radius = np.linalg.norm(tv[keep] - centre[:, None], axis=2).max(1) + eps
     tree = cKDTree(points)
-    step = max(1, chunk // max(1, len(points)))
-    for s in range(0, len(keep), step):
-        balls = tree.query_ball_point(centre[s:s + step], radius[s:s + step])
+    if len(points) > 1:
+        spacing = float(np.median(tree.query(points, k=2)[0][:, 1]))
+    else:
+        spacing = 0.0
+    pieces, owner = bisect_triangles(tv[keep], max(4 * eps, 4 * spacing, 1e-12))
+    owner = keep[owner]
+    centre = pieces.mean(1)
+    radius = np.linalg.norm(pieces - centre[:, None], axis=2).max(1) + eps
+    step = max(1, chunk // 64)
+    for s in range(0, len(pieces), step):
+        balls = tree.query_ball_point(centre[s:s + step], radius[s:s + step], return_sorted=False)
         sizes = np.fromiter(map(len, balls), np.int64, len(balls))
         if not sizes.any():
             continue
         pi = np.fromiter(itertools.chain.from_iterable(balls), np.int64, int(sizes.sum()))
-        ti = keep[np.repeat(np.arange(s, s + len(balls)), sizes)]
+        si = s + np.repeat(np.arange(len(balls)), sizes)
         if skip is not None:
-            pi, ti = pi[~skip[pi]], ti[~skip[pi]]
-        cp = closest_points_on_triangles(points[pi], tv[ti, 0], tv[ti, 1], tv[ti, 2])
-        hit = np.linalg.norm(cp - points[pi], axis=1) <= eps
-        yield pi[hit], ti[hit]
+            pi, si = pi[~skip[pi]], si[~skip[pi]]
+        for a in range(0, len(pi), chunk):          # bounded memory however many pairs are near
+            p, q = pi[a:a + chunk], si[a:a + chunk]
+            cp = closest_points_on_triangles(points[p], pieces[q, 0], pieces[q, 1], pieces[q, 2])
+            hit = np.linalg.norm(cp - points[p], axis=1) <= eps
+            yield p[hit], owner[q[hit]]
 
 
 def within_distance(points: np.ndarray, vertices: np.ndarray, tris: np.ndarray, eps: float,

@@ -64,13 +64,26 @@ def server(tmp_path, small_ckpt):
     srv = serve(session)
     th = threading.Thread(target=srv.serve_forever, daemon=True)
     th.start()
-    yield f"http://127.0.0.1:{srv.server_address[1]}", session, tmp_path
+    base = f"http://127.0.0.1:{srv.server_address[1]}"
+    TOKENS[base] = srv.token
+    yield base, session, tmp_path
     srv.shutdown()
+    srv.server_close()
 
 
-def call(base, path, body=None, raw=None):
+TOKENS = {}    # base URL -> that server's per-launch token (the page's own requests carry it)
+
+
+def call(base, path, body=None, raw=None, headers=None):
+    """A request as the editor's own page sends it (JSON, the token), `headers` changed."""
     data = raw if raw is not None else (None if body is None else json.dumps(body).encode())
     req = urllib.request.Request(base + path, data=data, method="POST" if data is not None else "GET")
+    if data is not None:
+        req.add_header("Content-Type", "application/json")
+        req.add_header("X-Meshfim-Token", TOKENS.get(base, ""))
+    for k, v in (headers or {}).items():
+        req.remove_header(k.capitalize())
+        req.add_header(k, v)
     try:
         with urllib.request.urlopen(req, timeout=60) as r:
             return r.status, json.loads(r.read())
@@ -123,6 +136,8 @@ def test_non_local_clients_are_refused(tmp_path):
     for addr, ok in (("10.1.2.3", False), ("192.168.0.7", False), ("127.0.0.1", True), ("::1", True)):
         h = Handler.__new__(Handler)          # the request plumbing is not needed for the check
         h.client_address = (addr, 50000)
+        h.server = type("S", (), {"server_address": ("127.0.0.1", 8123), "url": "http://127.0.0.1:8123/"})()
+        h.headers = {"Host": "127.0.0.1:8123"}
         h._json = lambda code, obj: sent.append((code, obj))
         assert h._local() is ok
     assert [c for c, _ in sent] == [403, 403] and "local" in sent[0][1]["error"]

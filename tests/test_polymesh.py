@@ -82,8 +82,14 @@ def test_stl_and_glb_read_via_trimesh(tmp_path):
 @pytest.mark.parametrize("content, message", [
     ("", "empty mesh"),
     ("v 0 0 0\nv nan 0 0\nv 0 1 0\nf 1 2 3\n", "NaN"),
-    ("v 0 0 0\nv 1 0 0\nf 1 2 9\n", "past the end"),
+    ("v 0 0 0\nv 1 0 0\nf 1 2 9\n", "line 3 has vertex index 9, past the end (2 vertices)"),
+    ("v 0 0 0\nv 1 0 0\nv 0 1 0\n# c\nf 1 2 3 -4\n", "line 5 has relative vertex index -4, before the first"),
+    ("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 1 -4 2 3\n", "line 4 has relative vertex index -4"),
+    ("v 0 0 0\nv 1 0 0\nv 0 1 0\nf 0 1 2\n", "line 4 has vertex index 0"),
     ("v 0 0 x\n", "bad vertex"),
+    ("v 0 0 0\nv 1e300 0 0\nv 0 1 0\nf 1 2 3\n", "coordinates too large"),
+    ("v 0 0 0\nv 1e-300 0 0\nv 0 1e-300 0\nf 1 2 3\n", "too small to normalize"),
+    ("v 1 1 1\nv 1 1 1\nv 1 1 1\nf 1 2 3\n", "too small to normalize"),
 ])
 def test_bad_files_give_one_line_errors(tmp_path, content, message):
     p = tmp_path / "bad.obj"
@@ -91,6 +97,34 @@ def test_bad_files_give_one_line_errors(tmp_path, content, message):
     with pytest.raises(MeshError) as e:
         load(p)
     assert message in str(e.value) and "\n" not in str(e.value)
+
+
+@pytest.mark.parametrize("scale", [1e-120, 1e-6, 1e6, 1e120])
+def test_any_scale_the_normalization_keeps_exact_is_read(tmp_path, scale):
+    m = mixed_mesh()
+    save(PolyMesh(m.vertices * scale, m.faces), tmp_path / "m.obj")
+    got = load(tmp_path / "m.obj")
+    assert np.array_equal(got.vertices, m.vertices * scale)
+    u = Similarity.unit_sphere(got.vertices).apply(got.vertices)
+    assert np.isclose(np.linalg.norm(u, axis=1).max(), 1.0)
+
+
+@pytest.mark.parametrize("ext", [".obj", ".ply", ".stl", ".off", ".glb", ".gltf"])
+def test_every_format_read_is_written_in_that_format(tmp_path, ext):
+    """A repaired mesh goes back in its input's format: the same vertices, the same faces
+    (STL/OFF/GLB/GLTF hold triangles: the faces' fan triangulation)."""
+    from polymesh.io import load_bytes, mesh_bytes
+    from polymesh.triangulate import triangulate
+
+    m = mixed_mesh()
+    got = load_bytes(mesh_bytes(m, ext), ext)
+    if ext in (".obj", ".ply"):
+        assert np.array_equal(got.vertices, m.vertices) and np.array_equal(got.faces, m.faces)
+    else:
+        tris, _ = triangulate(m)
+        want = {tuple(sorted(map(tuple, m.vertices[t].round(6).tolist()))) for t in tris}
+        have = {tuple(sorted(map(tuple, got.vertices[t].round(6).tolist()))) for t in got.faces}
+        assert have == want and got.n_faces == len(tris)
 
 
 def test_unreadable_binary_and_unknown_format(tmp_path):
@@ -223,6 +257,45 @@ def test_within_distance_is_the_exact_distance_test():
         exact = df <= eps
         assert 0 < exact.sum() < (d <= eps).sum()
         np.testing.assert_array_equal(within_distance(p, v, t, eps, facing=(pn, tn)), exact)
+
+
+def test_bisection_covers_each_triangle_exactly_with_small_pieces():
+    from polymesh.proximity import bisect_triangles
+    from polymesh.triangulate import triangle_areas
+
+    rng = np.random.default_rng(0)
+    tv = rng.normal(size=(50, 3, 3))
+    tv[0] = [[0, 0, 0], [10, 0, 0], [10, 0.001, 0]]                    # a sliver
+    pieces, owner = bisect_triangles(tv, 0.1)
+    radius = np.linalg.norm(pieces - pieces.mean(1, keepdims=True), axis=2).max(1)
+    assert radius.max() <= 0.1
+    area = lambda t: np.linalg.norm(np.cross(t[:, 1] - t[:, 0], t[:, 2] - t[:, 0]), axis=1) / 2
+    np.testing.assert_allclose(np.bincount(owner, area(pieces), len(tv)), area(tv), rtol=1e-9)
+    # every piece lies in its triangle's plane and inside it (barycentric coordinates >= 0)
+    for p, o in zip(pieces[::97], owner[::97]):
+        a, b, c = tv[o]
+        m = np.stack([b - a, c - a], 1)
+        for q in p:
+            uv, res, *_ = np.linalg.lstsq(m, q - a, rcond=None)
+            assert np.allclose(m @ uv, q - a, atol=1e-9) and uv.min() >= -1e-9 and uv.sum() <= 1 + 1e-9
+    few, _ = bisect_triangles(tv, 1e-6, max_pieces=5000)                # the cap holds
+    assert len(few) <= 5000
+
+
+def test_within_distance_on_a_fan_of_slivers_is_exact():
+    """A 600-gon fanned from its centre: every triangle's ball holds every point, yet the
+    answer is the brute force's (the pieces are what is measured)."""
+    from polymesh.proximity import distance_to_triangles, within_distance
+
+    n = 600
+    a = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    v = np.concatenate([[[0.0, 0, 0]], np.stack([np.cos(a), np.sin(a), 0 * a], 1)])
+    t = np.stack([np.zeros(n, int), 1 + np.arange(n), 1 + (np.arange(n) + 1) % n], 1)
+    rng = np.random.default_rng(1)
+    p = rng.uniform(-1.1, 1.1, (3000, 3)) * [1, 1, 0.01]
+    exact = distance_to_triangles(p, v, t) <= 0.003
+    assert 0 < exact.sum() < len(p)
+    np.testing.assert_array_equal(within_distance(p, v, t, 0.003), exact)
 
 
 def test_segments_along_agrees_with_point_segment_distances():

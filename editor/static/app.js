@@ -5,8 +5,10 @@ import { OrbitControls } from 'three/addons/controls/OrbitControls.js';
 const $ = (id) => document.getElementById(id);
 const COLORS = { base: new THREE.Color(0xb4b4b4), target: new THREE.Color(0x2f66e0),
                  context: new THREE.Color(0xa8c8ff), hover: new THREE.Color(0xf0c040) };
+// the server's per-launch token, inside the page it served: other sites' pages cannot read it
+const TOKEN = document.querySelector('meta[name="meshfim-token"]').content;
 const api = async (path, body) => {
-  const r = await fetch(path, body === undefined ? {} : { method: 'POST', headers: { 'Content-Type': 'application/json' }, body: JSON.stringify(body) });
+  const r = await fetch(path, body === undefined ? {} : { method: 'POST', headers: { 'Content-Type': 'application/json', 'X-Meshfim-Token': TOKEN }, body: JSON.stringify(body) });
   const j = await r.json();
   if (!r.ok) throw new Error(j.error || r.statusText);
   return j;

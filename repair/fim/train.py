@@ -74,11 +74,24 @@ def save_checkpoint(path: Path, model, opt, step: int, cfgs: dict, extra: dict |
     os.replace(tmp, path)
 
 
+class WeightsError(ValueError):
+    """A weights file that cannot be used; the message is one line."""
+
+
 def load_checkpoint(path, device="cpu") -> tuple[MeshFIM, dict, dict]:
-    ck = torch.load(path, map_location=device, weights_only=True)
-    cfgs = configs_from_dict(ck["configs"])
-    model = MeshFIM(cfgs["model"]).to(device)
-    model.load_state_dict(ck["model"])
+    """The model, its configs and the whole checkpoint; WeightsError (one line) for a missing
+    file or anything that is not a MeshFIM checkpoint (nothing in it runs: weights_only)."""
+    path = Path(path)
+    if not path.is_file():
+        raise WeightsError(f"no such weights file: {path}")
+    try:
+        ck = torch.load(path, map_location=device, weights_only=True)
+        cfgs = configs_from_dict(ck["configs"])
+        model = MeshFIM(cfgs["model"]).to(device)
+        model.load_state_dict(ck["model"])
+    except Exception as exc:
+        first = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
+        raise WeightsError(f"not a MeshFIM checkpoint: {path}: {first}") from None
     return model, cfgs, ck
 
 

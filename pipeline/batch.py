@@ -345,11 +345,10 @@ def repair_batch(meshes: Path, ref_dir: Path | None, out: Path, workers: int = 0
     stats = repair_stats(ordered, rounds.T)
     md = stats_markdown(stats, ordered)
     atomic_write_bytes(out / "stats.json", json.dumps({"stats": stats, "meshes": ordered}, indent=1).encode())
-    atomic_write_bytes(out / "stats.md", md.encode("utf-8", "backslashreplace"))
+    atomic_write_bytes(out / "stats.md", display_name(md).encode())
     pictures = {r["name"]: [(p["caption"], p["before"], p["after"]) for p in r.get("pictures", []) if p["before"]]
                 for r in ordered}
-    atomic_write_bytes(out / "report.html",
-                       report_html(stats, md, ordered, pictures).encode("utf-8", "backslashreplace"))
+    atomic_write_bytes(out / "report.html", display_name(report_html(stats, md, ordered, pictures)).encode())
     return stats
 
 

@@ -35,8 +35,8 @@ def find_meshes(root: Path) -> list[Path]:
 
 
 def display_name(name: str) -> str:
-    """A file name fit for a report: bytes that are not UTF-8 (kept by Python as surrogate
-    escapes) shown as \\xNN."""
+    """A file name (or a text holding file names) fit for a report: the bytes of a name that
+    are not UTF-8 (kept by Python as surrogate escapes) shown as \\xNN."""
     return os.fsencode(name).decode("utf-8", "backslashreplace")
 
 

@@ -9,9 +9,13 @@ the next mesh.
   steps.  The exception derives from BaseException so that no `except Exception` on the way
   swallows it.  A single numpy call that runs long delays it; the driver's hard limit (it kills
   the worker process) covers that.
-- Memory: the process's data segment (RLIMIT_DATA: the heap and every private anonymous map,
-  which is where numpy and torch allocate) may grow by at most the limit, so an allocation past
-  it fails with MemoryError, which is raised as `MeshMemory`.  Both limits are restored after.
+- Memory: a watchdog thread reads the process's resident memory every few milliseconds and,
+  once it has grown by more than the limit since the mesh began, raises `MeshMemory` in the
+  main thread the same way (SIGUSR1).  A MemoryError on the way (an allocation the system
+  refuses) is `MeshMemory` too.  A hard cap on the address space (RLIMIT_DATA) was tried and
+  not kept: the renderer's and Embree's native code crash on a refused allocation instead of
+  reporting it, which would take an in-process batch down with the mesh.
+Both the timer and the watchdog are gone when the body ends.
 """
 from __future__ import annotations
 
@@ -29,56 +33,70 @@ class MeshMemory(BaseException):
     """The mesh needed more memory than its limit."""
 
 
-def _data_segment_bytes() -> int:
-    """This process's data segment now (VmData), in bytes; 0 where /proc does not tell."""
+def resident_bytes() -> int:
+    """This process's resident memory now, in bytes; 0 where /proc does not tell."""
     try:
-        with open("/proc/self/status") as fh:
-            for line in fh:
-                if line.startswith("VmData:"):
-                    return int(line.split()[1]) * 1024
-    except OSError:
-        pass
-    return 0
+        with open("/proc/self/statm") as fh:
+            return int(fh.read().split()[1]) * PAGE
+    except (OSError, ValueError, IndexError):
+        return 0
 
 
-def _is_out_of_memory(exc: BaseException) -> bool:
-    if isinstance(exc, MemoryError):
-        return True
-    # torch's CPU allocator reports a failed allocation as a RuntimeError
-    return isinstance(exc, RuntimeError) and "can't allocate memory" in str(exc)
+PAGE = resource.getpagesize()
+WATCH_EVERY = 0.02       # seconds between two looks at the resident memory
 
 
 @contextlib.contextmanager
 def mesh_limits(seconds: float | None, memory_bytes: int | None):
     """Run the body under a time limit (seconds; None or <= 0: none) and a memory limit (bytes
-    the data segment may grow by; None or <= 0: none)."""
-    timer = bool(seconds and seconds > 0) and threading.current_thread() is threading.main_thread()
-    old_handler = old_data = None
+    the resident memory may grow by; None or <= 0: none).  Only in the main thread (signals
+    reach no other); elsewhere the body runs without limits."""
+    main = threading.current_thread() is threading.main_thread()
+    timer = main and bool(seconds and seconds > 0)
+    watch = main and bool(memory_bytes and memory_bytes > 0)
+    old_alarm = old_usr1 = watcher = None
+    stop = threading.Event()
+    armed = [True]              # a signal already on its way when the body ends raises nothing
     if timer:
         def _expired(signum, frame):
-            raise MeshTimeout(f"timeout: still running after {seconds:g} s (BatchConfig.mesh_seconds)")
-        old_handler = signal.signal(signal.SIGALRM, _expired)
+            if armed[0]:
+                raise MeshTimeout(f"timeout: still running after {seconds:g} s (BatchConfig.mesh_seconds)")
+        old_alarm = signal.signal(signal.SIGALRM, _expired)
         signal.setitimer(signal.ITIMER_REAL, float(seconds))
-    if memory_bytes and memory_bytes > 0:
-        old_data = resource.getrlimit(resource.RLIMIT_DATA)
-        base = _data_segment_bytes()
-        soft = base + int(memory_bytes)
-        if old_data[1] != resource.RLIM_INFINITY:
-            soft = min(soft, old_data[1])
-        if base:
-            resource.setrlimit(resource.RLIMIT_DATA, (soft, old_data[1]))
-        else:
-            old_data = None
+    if watch:
+        message = (f"memory: needed more than {memory_bytes / 2 ** 30:.3g} GiB "
+                   f"(BatchConfig.mesh_memory_gb)")
+
+        def _over(signum, frame):
+            if armed[0]:
+                raise MeshMemory(message)
+        old_usr1 = signal.signal(signal.SIGUSR1, _over)
+        base = resident_bytes()
+        main_id = threading.main_thread().ident
+
+        def _watch():
+            while not stop.wait(WATCH_EVERY):
+                if resident_bytes() - base > memory_bytes and not stop.is_set():
+                    signal.pthread_kill(main_id, signal.SIGUSR1)
+                    return
+        watcher = threading.Thread(target=_watch, name="meshfim-memory-watch", daemon=True)
+        watcher.start()
     try:
         yield
-    except BaseException as exc:
-        if memory_bytes and memory_bytes > 0 and _is_out_of_memory(exc):
-            raise MeshMemory(f"memory: needed more than {memory_bytes / 2 ** 30:.3g} GiB "
-                             f"(BatchConfig.mesh_memory_gb)") from None
+    except MemoryError:
+        raise MeshMemory(f"memory: an allocation was refused (BatchConfig.mesh_memory_gb "
+                         f"{(memory_bytes or 0) / 2 ** 30:.3g} GiB)") from None
+    except RuntimeError as exc:
+        if "can't allocate memory" in str(exc):   # torch's CPU allocator says it so
+            raise MeshMemory(f"memory: an allocation was refused: {str(exc).splitlines()[0]}") from None
         raise
     finally:
+        armed[0] = False
+        stop.set()
+        if watcher is not None:
+            watcher.join()
         if timer:
             signal.setitimer(signal.ITIMER_REAL, 0)
-            signal.signal(signal.SIGALRM, old_handler)
-        if old_data is not None:
-            resource.setrlimit(resource.RLIMIT_DATA, old_data)
+            signal.signal(signal.SIGALRM, old_alarm)
+        if watch:
+            signal.signal(signal.SIGUSR1, old_usr1)

@@ -57,11 +57,17 @@ def run_supervised(fn, jobs: list[tuple], workers: int, lost, seconds: float | N
 
     try:
         while queue or any(s.index is not None for s in slots):
-            for s in slots:
+            for k, s in enumerate(slots):
                 if s.index is None and queue:
+                    if not s.proc.is_alive():          # died while idle: nothing of its was lost
+                        s.stop()
+                        slots[k] = s = _Slot(ctx, fn)
                     s.index, s.attempt = queue.popleft()
                     s.started = time.monotonic()
-                    s.conn.send(jobs[s.index])
+                    try:
+                        s.conn.send(jobs[s.index])
+                    except OSError:                    # died just now: the wait below sees it
+                        pass
             busy = [s for s in slots if s.index is not None]
             wait([s.conn for s in busy] + [s.proc.sentinel for s in busy], timeout=1.0)
             for k, s in enumerate(slots):

@@ -549,3 +549,195 @@ def test_flip_back_reverses_faces_wound_against_their_neighbours_where_the_refer
     assert set(changed.tolist()) == set(bad.tolist())
     res, _ = check(mesh, t, c, cands[0], two_sided)
     assert res.ok, res.reason
+
+
+# --- nothing lost, whatever the user gives ------------------------------------------------
+
+def _tree(tmp_path: Path) -> tuple[Path, Path]:
+    meshes, refs = tmp_path / "proj" / "meshes", tmp_path / "refs"
+    shutil.copytree(SAMPLES / "meshes", meshes)
+    shutil.copytree(SAMPLES / "refs", refs)
+    return meshes, refs
+
+
+def _snapshot(*folders: Path) -> dict:
+    return {str(p): p.read_bytes() for f in folders for p in sorted(f.rglob("*")) if p.is_file()}
+
+
+def test_an_out_that_would_write_into_the_inputs_is_refused_before_any_work(tmp_path):
+    meshes, refs = _tree(tmp_path)
+    before = _snapshot(meshes, refs)
+    for args in ([meshes, "--ref-dir", refs, "--out", meshes.parent],          # OUT/meshes is the input
+                 [meshes / "rock_flipped.obj", "--ref", refs / "rock_flipped.ply", "--out", meshes.parent],
+                 [meshes, "--ref-dir", refs, "--out", refs / "out"]):
+        p = run_cli(*args, *FAST, "--workers", "0")
+        assert p.returncode == 2 and p.stderr.count("\n") == 1 and "OUT" in p.stderr, p.stderr
+    assert _snapshot(meshes, refs) == before
+    assert not (meshes.parent / "stats.json").exists() and not (meshes.parent / "records").exists()
+
+
+def test_every_input_has_its_own_output_in_its_own_format(tmp_path):
+    import trimesh
+
+    meshes, refs = tmp_path / "in", tmp_path / "refs"
+    meshes.mkdir()
+    refs.mkdir()
+    shutil.copy(SAMPLES / "meshes" / "rock_flipped.obj", meshes / "rock.obj")
+    trimesh.load(SAMPLES / "meshes" / "rock_flipped.obj", process=False).export(meshes / "rock.stl")
+    shutil.copy(SAMPLES / "refs" / "rock_flipped.ply", refs / "rock.ply")
+    out = tmp_path / "out"
+    p = run_cli(meshes, "--ref-dir", refs, "--out", out, "--workers", "0", *FAST)
+    assert p.returncode == 0, p.stderr
+    stats = json.loads((out / "stats.json").read_text())
+    by = {m["name"]: m for m in stats["meshes"]}
+    assert {n: (m["status"], m["output"]) for n, m in by.items()} == {
+        "rock.obj": ("repaired", "meshes/rock.obj"), "rock.stl": ("repaired", "meshes/rock.stl")}
+    obj, stl = load(out / "meshes" / "rock.obj"), load(out / "meshes" / "rock.stl")
+    assert stl.faces.shape[1] == 3
+    canon = lambda m: sorted(tuple(sorted(np.round(m.vertices[f], 6).tolist())) for f in m.faces)
+    assert canon(obj) == canon(stl)                       # the same repair, each in its own file
+
+
+def test_resume_redoes_a_mesh_whose_output_is_gone_or_whose_settings_changed(tmp_path):
+    meshes, refs = _tree(tmp_path)
+    out = tmp_path / "out"
+    run_cli(meshes, "--ref-dir", refs, "--out", out, "--workers", "0", *FAST)
+    rec = lambda n: out / "records" / f"{n}.json"
+    names = ["rock_flipped.obj", "terrace_hole.obj", "well_clean.obj"]
+    first = {n: rec(n).stat().st_mtime_ns for n in names}
+    made = {n: json.loads(rec(n).read_text())["made_with"] for n in names}
+    full = outputs(out)
+    (out / "meshes" / "rock_flipped.obj").unlink()
+    run_cli(meshes, "--ref-dir", refs, "--out", out, "--workers", "0", *FAST)
+    again = {n: rec(n).stat().st_mtime_ns for n in names}
+    assert [n for n in names if again[n] != first[n]] == ["rock_flipped.obj"]     # only the lost one
+    assert outputs(out) == full
+    (meshes / "well_clean.obj").write_bytes((meshes / "well_clean.obj").read_bytes() + b"# edited\n")
+    run_cli(meshes, "--ref-dir", refs, "--out", out, "--workers", "0", *FAST)
+    third = {n: rec(n).stat().st_mtime_ns for n in names}
+    assert [n for n in names if third[n] != again[n]] == ["well_clean.obj"]       # only the changed input
+    for flag in (["--seed", "5"], ["--rounds", "2"], ["--repairers", "flip"]):
+        args = [meshes, "--ref-dir", refs, "--out", out, "--workers", "0", "--quiet"]
+        args += flag + (["--repairers", "flip,liepa"] if "--repairers" not in flag else [])
+        run_cli(*args)
+        now = {n: json.loads(rec(n).read_text())["made_with"] for n in names}
+        assert all(now[n] != made[n] for n in names), flag                        # every mesh redone
+        made = now
+
+
+def test_a_mesh_past_its_time_or_memory_limit_is_an_error_with_its_input_copied(tmp_path):
+    meshes, refs = _tree(tmp_path)
+    for setting, error in (("batch.mesh_seconds=0.3", "timeout: still running after 0.3 s"),
+                           ("batch.mesh_memory_gb=0.02", "memory: needed more than 0.02 GiB")):
+        out = tmp_path / setting
+        p = run_cli(meshes, "--ref-dir", refs, "--out", out, "--workers", "0", "--set", setting, *FAST)
+        assert p.returncode == 2 and "Traceback" not in p.stderr
+        stats = json.loads((out / "stats.json").read_text())
+        assert [m["error"].split(" (")[0] for m in stats["meshes"]] == [error] * 3
+        assert outputs(out) == {f"meshes/{p.name}": p.read_bytes() for p in sorted(meshes.iterdir())}
+        assert (out / "report.html").is_file()
+
+
+def test_coordinates_that_would_normalize_to_a_point_are_an_error_never_clean(tmp_path):
+    from polymesh import PolyMesh, save
+    meshes, refs = tmp_path / "in", tmp_path / "refs"
+    meshes.mkdir()
+    refs.mkdir()
+    m, r = load(SAMPLES / "meshes" / "well_clean.obj"), load(SAMPLES / "refs" / "well_clean.ply")
+    for name, scale in (("huge", 1e300), ("tiny", 1e-300)):
+        save(PolyMesh(m.vertices * scale, m.faces), meshes / f"{name}.obj")
+        save(PolyMesh(r.vertices * scale, r.faces), refs / f"{name}.ply")
+    spike = m.vertices.copy()
+    spike[0] = 1e300
+    save(PolyMesh(spike, m.faces), meshes / "spike.obj")
+    shutil.copy(SAMPLES / "refs" / "well_clean.ply", refs / "spike.ply")
+    out = tmp_path / "out"
+    p = run_cli(meshes, "--ref-dir", refs, "--out", out, "--workers", "0", *FAST)
+    by = {m["name"]: m for m in json.loads((out / "stats.json").read_text())["meshes"]}
+    assert p.returncode == 2
+    assert "coordinates too large" in by["huge.obj"]["error"] and "coordinates too large" in by["spike.obj"]["error"]
+    assert "too small to normalize" in by["tiny.obj"]["error"]
+
+
+def test_a_file_name_that_is_not_utf8_is_repaired_like_any_other(tmp_path):
+    meshes, refs = tmp_path / "in", tmp_path / "refs"
+    meshes.mkdir()
+    refs.mkdir()
+    name = os.fsdecode(b"caf\xe9.obj")
+    shutil.copy(SAMPLES / "meshes" / "rock_flipped.obj", meshes / name)
+    shutil.copy(SAMPLES / "refs" / "rock_flipped.ply", refs / os.fsdecode(b"caf\xe9.ply"))
+    shutil.copy(SAMPLES / "meshes" / "well_clean.obj", meshes / "well.obj")
+    shutil.copy(SAMPLES / "refs" / "well_clean.ply", refs / "well.ply")
+    out = tmp_path / "out"
+    p = run_cli(meshes, "--ref-dir", refs, "--out", out, "--workers", "0", *FAST)
+    assert p.returncode == 0, p.stderr
+    by = {m["name"]: m["status"] for m in json.loads((out / "stats.json").read_text())["meshes"]}
+    assert by == {name: "repaired", "well.obj": "clean"}
+    assert (out / "meshes" / name).is_file() and "caf\\xe9.obj" in (out / "report.html").read_text()
+
+
+def test_bad_weights_or_an_unwritable_out_are_one_line_before_any_work(tmp_path):
+    meshes, refs = _tree(tmp_path)
+    (tmp_path / "garbage.pt").write_bytes(b"\x80\x04not a checkpoint")
+    (tmp_path / "file").write_text("x")
+    cases = ((["--weights", tmp_path / "typo.pt"], "no such weights file"),
+             (["--weights", tmp_path / "garbage.pt"], "not a MeshFIM checkpoint"),
+             (["--out", tmp_path / "file" / "out"], "cannot write"))
+    for extra, text in cases:
+        args = [meshes, "--ref-dir", refs, "--out", tmp_path / "out", "--workers", "0", "--quiet"]
+        if extra[0] == "--out":
+            args = args[:3] + args[5:]
+        p = run_cli(*args, *extra)
+        assert p.returncode == 2 and p.stderr.count("\n") == 1 and text in p.stderr, p.stderr
+        assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.slow
+def test_ctrl_c_stops_with_one_line_and_the_same_command_resumes(tmp_path):
+    meshes, refs = _tree(tmp_path)
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "pipeline.cli", "repair", str(meshes), "--ref-dir", str(refs),
+           "--out", str(out), "--workers", "0", *FAST]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 300
+    while time.time() < deadline and not list((out / "records").glob("*.json")):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert "meshes done; the same command resumes" in err.strip().splitlines()[-1]
+
+
+def _descendants(pid: int) -> list[int]:
+    from test_check import _descendants as d
+    return d(pid)
+
+
+@pytest.mark.slow
+def test_a_killed_ray_worker_loses_no_mesh(tmp_path):
+    """repair --workers 2 on Ray, one worker process killed with SIGKILL while it repairs: its
+    mesh runs again on a fresh worker; outputs and stats are the in-process run's."""
+    from test_check import _cmdline
+
+    meshes, refs = tmp_path / "in", tmp_path / "refs"
+    for k in range(3):
+        shutil.copytree(SAMPLES / "meshes", meshes / f"c{k}")
+        shutil.copytree(SAMPLES / "refs", refs / f"c{k}")
+    run_cli(meshes, "--ref-dir", refs, "--out", tmp_path / "local", "--workers", "0", *FAST)
+    cmd = [sys.executable, "-m", "pipeline.cli", "repair", str(meshes), "--ref-dir", str(refs),
+           "--out", str(tmp_path / "ray"), "--workers", "2", *FAST]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    victim = None
+    deadline = time.time() + 300
+    while victim is None and time.time() < deadline and proc.poll() is None:
+        busy = [p for p in _descendants(proc.pid) if _cmdline(p).startswith("ray::Worker.run")]
+        if busy:
+            victim = busy[0]
+            os.kill(victim, signal.SIGKILL)
+        time.sleep(0.05)
+    _, err = proc.communicate(timeout=600)
+    assert victim is not None and proc.returncode == 0 and "Traceback" not in err, err
+    assert outputs(tmp_path / "ray") == outputs(tmp_path / "local")
+    a = json.loads((tmp_path / "ray" / "stats.json").read_text())["stats"]
+    b = json.loads((tmp_path / "local" / "stats.json").read_text())["stats"]
+    assert {k: v for k, v in a.items() if k != "seconds"} == {k: v for k, v in b.items() if k != "seconds"}

@@ -2,8 +2,10 @@
 import json
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import time
 import xml.etree.ElementTree as ET
 
 import numpy as np
@@ -159,3 +161,98 @@ def test_parallel_workers_match_serial(tmp_path):
     proc = meshfim("check", SAMPLES / "meshes", "--ref-dir", SAMPLES / "refs", "--report", tmp_path / "s.json", "--quiet")
     ser = {m["mesh"]: (m["status"], m["groups"]) for m in json.loads((tmp_path / "s.json").read_text())["meshes"]}
     assert par == ser
+
+
+def _descendants(pid: int) -> list[int]:
+    """Every process under `pid` (by /proc's parent links)."""
+    parent = {}
+    for d in os.listdir("/proc"):
+        if d.isdigit():
+            try:
+                with open(f"/proc/{d}/stat") as fh:
+                    parent[int(d)] = int(fh.read().rsplit(")", 1)[1].split()[1])
+            except OSError:
+                pass
+    out, todo = [], [pid]
+    while todo:
+        p = todo.pop()
+        kids = [c for c, pp in parent.items() if pp == p]
+        out += kids
+        todo += kids
+    return out
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as fh:
+            return fh.read().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
+def test_a_killed_worker_process_loses_no_mesh(tmp_path):
+    """check --workers 2, one worker process killed with SIGKILL while it checks a mesh: its mesh
+    is checked again on a fresh process, and the report is the serial run's."""
+    meshes = tmp_path / "m"
+    refs = tmp_path / "r"
+    for k in range(4):
+        shutil.copytree(SAMPLES / "meshes", meshes / f"copy{k}")
+        shutil.copytree(SAMPLES / "refs", refs / f"copy{k}")
+    cmd = [sys.executable, "-m", "pipeline.cli", "check", str(meshes), "--ref-dir", str(refs),
+           "--report", str(tmp_path / "par.json"), "--workers", "2", "--quiet"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    victim = None
+    deadline = time.time() + 120
+    while victim is None and time.time() < deadline and proc.poll() is None:
+        workers = [p for p in _descendants(proc.pid) if "spawn_main" in _cmdline(p)]
+        if len(workers) == 2:
+            time.sleep(1.0)              # each worker holds a mesh from the moment it starts
+            victim = workers[0]
+            os.kill(victim, signal.SIGKILL)
+            assert proc.poll() is None   # killed while the batch runs
+        time.sleep(0.1)
+    _, err = proc.communicate(timeout=600)
+    assert victim is not None and proc.returncode == 1, err
+    assert "Traceback" not in err
+    serial = meshfim("check", meshes, "--ref-dir", refs, "--report", tmp_path / "ser.json", "--quiet")
+    assert serial.returncode == 1
+    par = json.loads((tmp_path / "par.json").read_text())["meshes"]
+    ser = json.loads((tmp_path / "ser.json").read_text())["meshes"]
+    assert [(m["mesh"], m["status"], m["groups"]) for m in par] == [(m["mesh"], m["status"], m["groups"]) for m in ser]
+    assert len(par) == 12
+
+
+def test_file_names_that_are_not_utf8_are_checked_and_reported(tmp_path):
+    meshes = tmp_path / "m"
+    meshes.mkdir()
+    name = os.fsdecode(b"caf\xe9.obj")
+    shutil.copy(SAMPLES / "meshes" / "rock_flipped.obj", meshes / name)
+    shutil.copy(SAMPLES / "meshes" / "well_clean.obj", meshes / "well_clean.obj")
+    refs = tmp_path / "r"
+    refs.mkdir()
+    shutil.copy(SAMPLES / "refs" / "rock_flipped.ply", refs / os.fsdecode(b"caf\xe9.ply"))
+    shutil.copy(SAMPLES / "refs" / "well_clean.ply", refs / "well_clean.ply")
+    proc = meshfim("check", meshes, "--ref-dir", refs, "--report", tmp_path / "r.json", "--junit", tmp_path / "j.xml",
+                   "--quiet")
+    assert proc.returncode == 1, proc.stderr
+    by = {m["mesh"]: m["status"] for m in json.loads((tmp_path / "r.json").read_text())["meshes"]}
+    assert by == {name: "defective", "well_clean.obj": "clean"}
+    cases = ET.parse(tmp_path / "j.xml").getroot().iter("testcase")
+    assert sorted(c.get("name") for c in cases) == ["caf\\xe9.obj", "well_clean.obj"]
+    assert "DEFECT caf\\xe9.obj" in proc.stderr
+
+
+def test_a_report_that_cannot_be_written_is_one_line_before_any_work(tmp_path):
+    (tmp_path / "file").write_text("x")
+    for flag in ("--report", "--junit"):
+        proc = meshfim("check", SAMPLES / "meshes", "--ref-dir", SAMPLES / "refs", flag, tmp_path / "file" / "r.out",
+                       "--quiet")
+        assert proc.returncode == 2 and "Traceback" not in proc.stderr
+        assert proc.stderr.count("\n") == 1 and "cannot write" in proc.stderr
+
+
+def test_every_subcommands_help_says_its_exit_codes():
+    for sub in ("check", "repair", "infill", "edit", "train", "export"):
+        out = subprocess.run([sys.executable, "-m", "pipeline.cli", sub, "--help"], cwd=ROOT, capture_output=True,
+                             text=True).stdout
+        assert "exit codes: 0" in " ".join(out.split()), sub

@@ -1,7 +1,6 @@
 """pipeline/limits.py: a mesh's work stops at its time or memory limit, and only that work."""
 from __future__ import annotations
 
-import resource
 import time
 
 import numpy as np
@@ -25,13 +24,24 @@ def test_work_past_its_time_stops_and_no_except_exception_swallows_it():
     time.sleep(0.1)
 
 
-def test_an_allocation_past_the_memory_limit_is_mesh_memory_and_the_limit_goes_after():
-    before = resource.getrlimit(resource.RLIMIT_DATA)
-    with pytest.raises(MeshMemory, match="memory: needed more than 0.25 GiB"):
-        with mesh_limits(None, 2 ** 28):
-            np.ones(2 ** 30 // 8)          # 1 GiB
-    assert resource.getrlimit(resource.RLIMIT_DATA) == before
-    with mesh_limits(None, 2 ** 28):
-        a = np.ones(2 ** 24 // 8)          # well inside the limit
-    assert a.sum() == 2 ** 21
-    np.ones(2 ** 30 // 8)                  # and outside it, the whole machine again
+def test_memory_grown_past_the_limit_stops_the_work_and_nothing_after():
+    t0 = time.monotonic()
+    with pytest.raises(MeshMemory, match="memory: needed more than 0.0625 GiB"):
+        with mesh_limits(None, 2 ** 26):
+            held = []
+            while True:                           # 8 MiB more every step, touched
+                held.append(np.ones(2 ** 20))
+                time.sleep(0.001)
+    assert time.monotonic() - t0 < 10
+    del held
+    with mesh_limits(None, 2 ** 26):
+        a = np.ones(2 ** 20)                      # well inside the limit
+    big = np.ones(2 ** 25)                        # 256 MiB outside it: the watch is gone
+    time.sleep(0.1)
+    assert a.sum() == 2 ** 20 and big.sum() == 2 ** 25
+
+
+def test_an_allocation_the_system_refuses_is_mesh_memory():
+    with pytest.raises(MeshMemory, match="refused"):
+        with mesh_limits(None, 2 ** 30):
+            np.empty(2 ** 62, dtype=np.uint8)     # more than any machine: refused at once

@@ -84,14 +84,22 @@ def load_checkpoint(path, device="cpu") -> tuple[MeshFIM, dict, dict]:
     path = Path(path)
     if not path.is_file():
         raise WeightsError(f"no such weights file: {path}")
+    import warnings
+
     try:
-        ck = torch.load(path, map_location=device, weights_only=True)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")          # torch's notes on pickle protocols: not the user's concern
+            ck = torch.load(path, map_location=device, weights_only=True)
+    except Exception:
+        raise WeightsError(f"not a MeshFIM checkpoint: {path} (not a torch weights file, or one that holds "
+                           f"more than weights)") from None
+    try:
         cfgs = configs_from_dict(ck["configs"])
         model = MeshFIM(cfgs["model"]).to(device)
         model.load_state_dict(ck["model"])
     except Exception as exc:
         first = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
-        raise WeightsError(f"not a MeshFIM checkpoint: {path}: {first}") from None
+        raise WeightsError(f"not a MeshFIM checkpoint: {path}: {type(exc).__name__}: {first}") from None
     return model, cfgs, ck
 
 

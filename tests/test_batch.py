@@ -362,6 +362,30 @@ def test_infill_of_a_whole_separate_part_is_a_one_line_error(tmp_path, capsys):
     assert len(err) == 1 and "separate part" in err[0]
 
 
+@pytest.mark.parametrize("faces, extra, text", [
+    ("[100000000000000000000000000000]", [], "face 100000000000000000000000000000 does not exist"),
+    ("[" * 100000 + "]" * 100000, [], "nested too deeply"),
+    ("[true, false]", [], "integer face ids"),
+    ("[-1]", [], "integer face ids"),
+    ("[]", [], "non-empty"),
+    ("{not json", [], "not JSON"),
+    ("[3]", ["--samples", "0"], "--samples must be at least 1"),
+    ("[3]", ["--samples", "-3"], "--samples must be at least 1"),
+    ("[3]", ["--weights", "typo.pt"], "weights not found"),
+    ("[3]", ["--weights", "garbage.pt"], "not a MeshFIM checkpoint"),
+])
+def test_infill_refuses_bad_faces_samples_and_weights_in_one_line(tmp_path, capsys, faces, extra, text):
+    from pipeline.cli import main
+    (tmp_path / "faces.json").write_text(faces)
+    (tmp_path / "garbage.pt").write_bytes(b"PK\x03\x04 not a checkpoint")
+    extra = [str(tmp_path / e) if e.endswith(".pt") else e for e in extra]
+    rc = main(["infill", str(SAMPLES / "meshes" / "well_clean.obj"), "--ref", str(SAMPLES / "refs" / "well_clean.ply"),
+               "--faces", str(tmp_path / "faces.json"), "--out", str(tmp_path / "x.obj"), *extra])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and not (tmp_path / "x.obj").exists()
+    assert len(err) == 1 and text in err[0], err
+
+
 def test_two_patches_of_a_round_never_close_the_same_hole():
     """A hole whose rim runs along two regions: each region's fill passes the gate alone, but
     merged together they would close it twice (non-manifold rim edges); the second clashes."""

@@ -141,3 +141,98 @@ def test_non_local_clients_are_refused(tmp_path):
         h._json = lambda code, obj: sent.append((code, obj))
         assert h._local() is ok
     assert [c for c, _ in sent] == [403, 403] and "local" in sent[0][1]["error"]
+
+
+# --- nobody but the user's own page drives the editor (real HTTP on loopback) -------------
+
+def raw_request(base: str, data: bytes, split: bool = False, timeout: float = 10.0) -> tuple[int, dict]:
+    """Send bytes as they are (headers, then the body after a pause when `split`); the status
+    and the JSON answer."""
+    import socket
+    import time
+
+    host, port = base.rsplit("/", 1)[-1].split(":")
+    with socket.create_connection((host, int(port)), timeout=timeout) as s:
+        if split:
+            head, body = data.split(b"\r\n\r\n", 1)
+            s.sendall(head + b"\r\n\r\n")
+            time.sleep(0.05)
+            s.sendall(body)
+        else:
+            s.sendall(data)
+        reply = b""
+        while True:
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            reply += chunk
+    head, _, body = reply.partition(b"\r\n\r\n")
+    return int(head.split()[1]), json.loads(body)
+
+
+def test_a_foreign_page_cannot_drive_the_editor_or_touch_the_input(server):
+    base, session, folder = server
+    mesh_bytes = (folder / "well.obj").read_bytes()
+    evil = {"Origin": "http://evil.example"}
+    # what a cross-site form or fetch can send: no token, text/plain, a foreign Origin
+    assert call(base, "/api/save", raw=b"{}", headers={**evil, "Content-Type": "text/plain",
+                                                        "X-Meshfim-Token": ""})[0] == 403
+    assert call(base, "/api/save", raw=b"{}", headers={"Content-Type": "text/plain"})[0] == 415
+    assert call(base, "/api/save", raw=b"{}", headers={**evil, "X-Meshfim-Token": ""})[0] == 403
+    assert call(base, "/api/save", {}, headers=evil)[0] == 403            # even holding the token
+    assert call(base, "/api/stroke", {"mode": "2d", "face": 5, "rings": 1}, headers={"X-Meshfim-Token": "guess"})[0] == 403
+    assert session.selection.size == 0
+    # DNS rebinding: a page on another name that resolves to 127.0.0.1
+    for path, body in (("/api/mesh", None), ("/", None), ("/api/stroke", {"mode": "2d", "face": 5})):
+        st, r = call(base, path, body, headers={"Host": "evil.example"})
+        assert st == 403 and "Host" in r["error"]
+    assert not list(folder.glob("*.edited*")) and (folder / "well.obj").read_bytes() == mesh_bytes
+    # the user's own page: the token is in the page it was served
+    page = urllib.request.urlopen(base + "/", timeout=10).read().decode()
+    assert f'content="{TOKENS[base]}"' in page
+    st, r = call(base, "/api/save", {"overwrite": True}, headers={"Origin": base})
+    assert st == 200 and r["saved"].endswith("well.edited.obj")        # never over the input
+    assert (folder / "well.obj").read_bytes() == mesh_bytes
+    (folder / "well.edited.obj").unlink()
+    (folder / "well.edited.obj").symlink_to(folder / "well.obj")         # a symlink at the target
+    assert call(base, "/api/save", {})[0] == 400
+    assert (folder / "well.obj").read_bytes() == mesh_bytes
+
+
+def test_malformed_requests_get_a_json_400_and_never_hang(server):
+    base, session, _ = server
+    port = base.rsplit(":", 1)[1]
+    token = TOKENS[base]
+    post = lambda body, length=None: (f"POST /api/stroke HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n"
+                                      f"Content-Type: application/json\r\nX-Meshfim-Token: {token}\r\n"
+                                      f"Content-Length: {len(body) if length is None else length}\r\n\r\n"
+                                      ).encode() + body
+    deep = b"[" * 200000 + b"]" * 200000
+    assert len(deep) < 1 << 20
+    st, r = raw_request(base, post(deep[:1 << 19] + deep[-(1 << 19):]))
+    assert st == 400 and "nested too deeply" in r["error"]
+    st, r = raw_request(base, post(b"", length=-1))
+    assert st == 400 and "Content-Length" in r["error"]
+    st, r = raw_request(base, f"GET /static/a\x00b HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\n\r\n".encode())
+    assert st == 400 and "error" in r
+    for body in ({"mode": "2d", "face": 5, "eye": "abc"}, {"mode": "2d", "face": 5, "rings": 10 ** 9},
+                 {"mode": "2d", "face": 10 ** 29}, {"mode": "3d", "center": [0, 0, float("nan")], "radius": 1},
+                 {"mode": "2d", "face": True}):
+        st, r = call(base, "/api/stroke", body)
+        assert st == 400 and r["error"], body
+    assert call(base, "/api/regenerate", {"samples": 0})[0] == 400
+    assert session.selection.size == 0
+
+
+def test_a_burst_of_concurrent_requests_is_answered_in_full(server):
+    from concurrent.futures import ThreadPoolExecutor
+
+    base, session, _ = server
+    port = base.rsplit(":", 1)[1]
+    body = json.dumps({"width": 2}).encode()
+    req = (f"POST /api/context HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nContent-Type: application/json\r\n"
+           f"X-Meshfim-Token: {TOKENS[base]}\r\nContent-Length: {len(body)}\r\nConnection: close\r\n\r\n"
+           ).encode() + body
+    with ThreadPoolExecutor(100) as ex:
+        got = list(ex.map(lambda _: raw_request(base, req, split=True, timeout=60)[0], range(200)))
+    assert got == [200] * 200 and session.width == 2

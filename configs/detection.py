@@ -89,6 +89,12 @@ class DetectConfig(Overridable):
     # shows a camera-facing reference surface; Embree still decides each one.
     raster_prefilter: bool = True
     dedupe_voxel: float = 0.005  # voxel size for the weighted DBSCAN dedupe
+    # Rays cast per view at most (ours): a view with more candidates keeps an evenly strided
+    # share of them.  A mesh that matches its reference has a few thousand candidates over all
+    # 48 views (a bundled sample's: 1.5k to 39k); one that does not (another mesh's reference,
+    # a disc against a sphere) has millions, which would take gigabytes to confirm.  Counts
+    # are then a sample of the pixels, and the mesh is still defective.
+    max_view_rays: int = 10_000
 
 
 @dataclass(frozen=True)

@@ -93,6 +93,8 @@ class BatchConfig(Overridable):
                                   # never returns to Python cannot see its own timer)
     worker_retries: int = 1       # a mesh whose worker process died is tried again this often on a fresh one,
                                   # then recorded as `error: worker lost`
+    start_timeout: float = 300.0  # with meshes queued and no worker alive, wait this long for one to start
+                                  # (a cluster that lost its nodes), then record them as `worker lost`
 
     @property
     def memory_bytes(self) -> int:

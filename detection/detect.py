@@ -61,6 +61,7 @@ class Detection:
     candidates: int                  # candidate pixels before confirmation
     timings: dict = field(default_factory=dict)
     unfiltered: list[Cluster] = field(default_factory=list)  # the clusters without the support filter
+    strided_views: int = 0           # views whose candidates were strided to DetectConfig.max_view_rays
 
     @property
     def n_broken(self) -> int:
@@ -225,6 +226,7 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
 
     origins, dirs, sources, pixels, views, mesh_dist = [], [], [], [], [], []
     t_render = 0.0
+    strided = 0
     for cam_index, cam in enumerate(cams):
         t = time.perf_counter()
         img = rast.render("mesh", cam, cfg.eps_dot)
@@ -263,6 +265,9 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
             cpix = np.flatnonzero(cand)
             cand[cpix[_near(agree, cpix, cfg.H, cfg.agree_radius)]] = False
         pix = np.flatnonzero(cand)
+        if cfg.max_view_rays > 0 and len(pix) > cfg.max_view_rays:
+            pix = pix[::-(-len(pix) // cfg.max_view_rays)]
+            strided += 1
         d = cam.pixel_rays(pix)
         if len(pix) and cfg.back_facing > -cfg.eps_dot:
             # The back-face test with a margin (ours): a face seen almost edge-on flips
@@ -382,4 +387,4 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
         if rest:
             _local_support(rest, points, ref_tri, rast, cams, ref_surface, cfg)
     return Detection(transform, mesh_u, points, source, view, normal, hole, clusters, n_cand, timings,
-                     unfiltered)
+                     unfiltered, strided)

@@ -89,7 +89,20 @@ class Worker:
         return os.getpid()
 
     def run(self, job: dict, mesh_data: bytes, ref_data: bytes | None) -> dict:
-        return repair_one(job, mesh_data, ref_data, self.meshfim, self.warning)
+        res = repair_one(job, mesh_data, ref_data, self.meshfim, self.warning)
+        res["record"]["node"] = _node()
+        return res
+
+
+def _node() -> str:
+    """The Ray node this runs on (its id), or "local" outside Ray."""
+    try:
+        ray = sys.modules.get("ray")          # imported only where Ray runs this
+        if ray is not None and ray.is_initialized():
+            return ray.get_runtime_context().get_node_id()
+    except Exception:         # no Ray, or not inside a worker: in-process
+        pass
+    return "local"
 
 
 def _record_path(out: Path, rel: str) -> Path:
@@ -233,7 +246,7 @@ def _ray_start(workers: int, address: str | None):
         scratch = make_scratch()
         token = scratch / "auth_token"
         token.write_text(hashlib.blake2b(os.urandom(32)).hexdigest())
-        os.environ.setdefault("RAY_AUTH_TOKEN_PATH", str(token))
+        os.environ["RAY_AUTH_TOKEN_PATH"] = str(token)    # this run's own; put back after (_ray_stop)
         ray.init(num_cpus=workers, include_dashboard=False, _temp_dir=str(scratch), log_to_driver=False,
                  _node_ip_address="127.0.0.1", configure_logging=False)
     return ray, scratch
@@ -291,6 +304,8 @@ def repair_batch(meshes: Path, ref_dir: Path | None, out: Path, workers: int = 0
 
     ref_digests: dict = {}
     jobs, records = [], {}
+    configs = {"rounds": asdict(rounds), "detect": asdict(det_cfg), "region": asdict(reg_cfg),
+               "gate": asdict(gate_cfg), "batch": asdict(batch)}
     for rel, p, refp in plan:
         try:
             mesh_d = digest(p.read_bytes())
@@ -305,8 +320,7 @@ def repair_batch(meshes: Path, ref_dir: Path | None, out: Path, workers: int = 0
             records[rel] = rec
             continue
         jobs.append({"mesh": str(p), "ref": str(refp) if refp else None, "rel": rel, "made_with": made_with,
-                     "seed": mesh_seed(rounds.seed, rel), "rounds": asdict(rounds), "detect": asdict(det_cfg),
-                     "region": asdict(reg_cfg), "gate": asdict(gate_cfg), "batch": asdict(batch)})
+                     "seed": mesh_seed(rounds.seed, rel), **configs})     # one set of config dicts for all
 
     bar = Progress(len(paths), "repair", stream=sys.stderr) if progress else None
     if bar and records:
@@ -367,25 +381,32 @@ def _read_inputs(job: dict) -> tuple[bytes | None, bytes | str | None]:
 def _run_on_ray(jobs: list, workers: int, address: str | None, weights, use: bool, sampling: SamplingConfig,
                 batch: BatchConfig, finish) -> None:
     """The jobs on Ray actors, one mesh per actor at a time, each result handed to `finish`.
-    A dead actor is replaced; its mesh is tried again on the new one up to
-    `batch.worker_retries` times.  An actor still busy `hard_grace` past the time limit is
-    killed and replaced, its mesh recorded as a timeout."""
+
+    An actor takes meshes once it has answered a first call (so a replacement that cannot be
+    placed, its node gone, holds no mesh).  A dead actor is replaced; its mesh goes back to the
+    queue for the next free actor, up to `batch.worker_retries` times, then is recorded as
+    `worker lost`.  An actor still busy `hard_grace` past the time limit is killed and
+    replaced, its mesh recorded as a timeout.  When no actor is left and none could be started
+    for `batch.start_timeout` seconds, the meshes still queued are recorded as `worker lost`."""
+    saved_env = {k: os.environ.get(k) for k in ("RAY_AUTH_TOKEN_PATH", "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER")}
     ray, scratch = _ray_start(workers, address)
     try:
         from ray.exceptions import RayActorError, RayError
 
         Actor = ray.remote(num_cpus=1, max_restarts=0, max_task_retries=0)(Worker)
         n = workers if not address else max(1, int(ray.cluster_resources().get("CPU", 1)))
-
-        def spawn():
-            return Actor.remote(weights, use, sampling=sampling)
-
-        idle = [spawn() for _ in range(min(n, len(jobs)))]
+        starting: dict = {}                           # first call -> (actor, when asked)
+        idle: list = []
+        inflight: dict = {}                           # task -> (job, attempt, actor, started, mesh bytes)
         queue = deque((job, 0) for job in jobs)
         left = Counter(job["ref"] for job in jobs)     # meshes still to finish, per reference
         shared: dict = {}                             # reference path -> its bytes in the object store
-        inflight: dict = {}                           # task -> (job, attempt, actor, started, mesh bytes)
         hard = batch.mesh_seconds + batch.hard_grace if batch.mesh_seconds > 0 else None
+        stalled_since = None
+
+        def spawn():
+            actor = Actor.remote(weights, use, sampling=sampling)
+            starting[actor.pid.remote()] = (actor, time.monotonic())
 
         def done(job, res):
             left[job["ref"]] -= 1
@@ -393,6 +414,8 @@ def _run_on_ray(jobs: list, workers: int, address: str | None, weights, use: boo
                 shared.pop(job["ref"], None)          # out of the object store once nothing needs it
             finish(res)
 
+        for _ in range(min(n, len(jobs))):
+            spawn()
         while queue or inflight:
             while idle and queue:
                 job, attempt = queue.popleft()
@@ -405,16 +428,22 @@ def _run_on_ray(jobs: list, workers: int, address: str | None, weights, use: boo
                 actor = idle.pop()
                 task = actor.run.remote(job, data, shared.get(job["ref"]))
                 inflight[task] = (job, attempt, actor, time.monotonic(), data)
-            if not inflight:
-                continue
-            ready, _ = ray.wait(list(inflight), num_returns=1, timeout=1.0)
-            for task in ready:
-                job, attempt, actor, started, data = inflight.pop(task)
+            ready, _ = ray.wait(list(inflight) + list(starting), num_returns=1, timeout=1.0)
+            for ref in ready:
+                if ref in starting:
+                    actor, _ = starting.pop(ref)
+                    try:
+                        ray.get(ref)
+                        idle.append(actor)
+                    except RayError:                  # could not start (its node died): try again
+                        spawn()
+                    continue
+                job, attempt, actor, started, data = inflight.pop(ref)
                 try:
-                    res = ray.get(task)
+                    res = ray.get(ref)
                     idle.append(actor)
-                except RayActorError:                 # the worker process died (killed, out of memory)
-                    idle.append(spawn())
+                except RayActorError:                 # the worker process or its node died
+                    spawn()
                     if attempt < batch.worker_retries:
                         queue.appendleft((job, attempt + 1))
                         continue
@@ -425,17 +454,32 @@ def _run_on_ray(jobs: list, workers: int, address: str | None, weights, use: boo
                     res = error_result(job, data, f"internal error: {type(exc).__name__}: {_first_line(exc)}",
                                        time.monotonic() - started)
                 done(job, res)
+            now = time.monotonic()
             if hard is not None:
-                now = time.monotonic()
                 for task, (job, attempt, actor, started, data) in list(inflight.items()):
                     if now - started > hard:
                         ray.kill(actor)
                         del inflight[task]
-                        idle.append(spawn())
+                        spawn()
                         done(job, error_result(job, data, f"timeout: still running after {hard:g} s; its "
                                                           f"worker was stopped (BatchConfig.mesh_seconds)",
                                                now - started))
+            if queue and not idle and not inflight:   # nothing runs: is any worker coming?
+                stalled_since = stalled_since or now
+                if now - stalled_since > batch.start_timeout:
+                    while queue:
+                        job, _ = queue.popleft()
+                        data, _ = _read_inputs(job)
+                        done(job, error_result(job, data, f"worker lost: no worker could be started for "
+                                                          f"{batch.start_timeout:g} s"))
+            else:
+                stalled_since = None
     finally:
         ray.shutdown()
+        for k, v in saved_env.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
         if scratch is not None:
             shutil.rmtree(scratch, ignore_errors=True)

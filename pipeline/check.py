@@ -107,6 +107,9 @@ def _check(mesh_path: Path, ref_path: Path | None, rel: str, det_cfg: DetectConf
     if nm:
         warnings.append(f"{nm} non-manifold edges (checked anyway)")
     det = detect(mesh, ref, det_cfg)
+    if det.strided_views:
+        warnings.append(f"mesh and reference disagree over much of the surface: candidates sampled in "
+                        f"{det.strided_views} of {det_cfg.N_v} views (is this the mesh's reference?)")
     groups = extract_regions(det.mesh_unit, det.clusters, reg_cfg)
     clusters = [{"size": int(c.size), "center": det.transform.invert(c.center).tolist(), "source": c.source}
                 for c in det.clusters]

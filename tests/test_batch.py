@@ -765,3 +765,48 @@ def test_a_killed_ray_worker_loses_no_mesh(tmp_path):
     a = json.loads((tmp_path / "ray" / "stats.json").read_text())["stats"]
     b = json.loads((tmp_path / "local" / "stats.json").read_text())["stats"]
     assert {k: v for k, v in a.items() if k != "seconds"} == {k: v for k, v in b.items() if k != "seconds"}
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not __import__("bench.cluster").cluster.can_hide(),
+                    reason="needs unshare and root for a private mount namespace")
+def test_a_two_node_cluster_that_shares_no_files_repairs_everything_and_survives_losing_a_node(tmp_path):
+    """A head (`ray start --head`) and a worker node (`ray start --address`) on 127.0.0.1, the
+    worker node in its own mount namespace where the data folder is an empty tmpfs: meshes are
+    repaired on both nodes, outputs byte-identical to an in-process run; then the worker node's
+    raylet is killed mid-batch and no mesh is lost."""
+    from bench.cluster import LocalCluster
+
+    data = tmp_path / "data"
+    meshes, refs = data / "in", data / "refs"
+    for k in range(3):
+        shutil.copytree(SAMPLES / "meshes", meshes / f"c{k}")
+        shutil.copytree(SAMPLES / "refs", refs / f"c{k}")
+    run_cli(meshes, "--ref-dir", refs, "--out", data / "local", "--workers", "0", *FAST)
+    with LocalCluster(nodes=2, hidden=[data]) as cluster:
+        node_sees = subprocess.run(["nsenter", "-t", str(cluster.raylets(1)[0]), "-m", "ls", str(data)],
+                                   capture_output=True, text=True)
+        assert node_sees.returncode == 0 and node_sees.stdout.strip() == ""      # the inputs are not there
+
+        def batch(out, kill=False):
+            cmd = [sys.executable, "-m", "pipeline.cli", "repair", str(meshes), "--ref-dir", str(refs), "--out",
+                   str(out), "--address", cluster.address, *FAST]
+            proc = subprocess.Popen(cmd, cwd=ROOT, env=dict(cluster.env, PYTHONPATH=str(ROOT)),
+                                    stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            killed = None
+            while kill and killed is None and proc.poll() is None:
+                if len(list((out / "records").rglob("*.json"))) >= 2:
+                    killed = cluster.kill_node(1)
+                time.sleep(0.05)
+            _, err = proc.communicate(timeout=900)
+            assert proc.returncode == 0 and "Traceback" not in err, err
+            return killed
+
+        batch(data / "cluster")
+        assert outputs(data / "cluster") == outputs(data / "local")
+        nodes = {json.loads(p.read_text())["node"] for p in (data / "cluster" / "records").rglob("*.json")}
+        assert len(nodes) == 2                                      # both nodes repaired meshes
+        assert batch(data / "lost", kill=True) is not None
+        assert outputs(data / "lost") == outputs(data / "local")    # the lost node's meshes done again
+        stats = json.loads((data / "lost" / "stats.json").read_text())
+        assert len(stats["meshes"]) == 9 and stats["stats"]["errors"] == 0

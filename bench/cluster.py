@@ -1,0 +1,117 @@
+"""A real Ray cluster on this one machine, as `ray start` makes one: a head and worker nodes
+on 127.0.0.1, each with its own ports and temp folder, the worker nodes each in a mount
+namespace of its own (`unshare -m`, root only) where the folders of `hidden` are empty tmpfs,
+so they see none of the inputs, references and outputs: a cluster that shares no files.
+
+    with LocalCluster(nodes=2, hidden=[data]) as c:
+        subprocess.run(["meshfim", "repair", ..., "--address", c.address], env=c.env)
+
+Used by the multi-node test and `bench/cluster_bench.py`.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _cmdline(pid: int) -> str:
+    try:
+        with open(f"/proc/{pid}/cmdline", "rb") as fh:
+            return fh.read().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
+def can_hide() -> bool:
+    """Whether worker nodes can get a private mount namespace here."""
+    return shutil.which("unshare") is not None and os.geteuid() == 0
+
+
+class LocalCluster:
+    def __init__(self, nodes: int = 2, cpus: int = 1, hidden: list[Path] = ()):
+        """A head and `nodes - 1` worker nodes of `cpus` CPUs each."""
+        self.nodes, self.cpus, self.hidden = nodes, cpus, [Path(h) for h in hidden]
+        self.root = Path(tempfile.mkdtemp(prefix="meshfim-cluster-"))
+        self.ray = str(Path(sys.executable).with_name("ray"))
+        token = self.root / "auth_token"
+        token.write_text(os.urandom(16).hex())
+        # a multi-node cluster must not set RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER (it refuses other
+        # nodes); --node-ip-address keeps every node on loopback
+        self.env = {k: v for k, v in os.environ.items() if k != "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"}
+        self.env.update(RAY_AUTH_TOKEN_PATH=str(token), RAY_USAGE_STATS_ENABLED="0")
+        self.port = _free_port()
+        self.address = f"127.0.0.1:{self.port}"
+        self.node_dirs: list[Path] = []
+
+    def _start(self, *args, temp: Path, hide: bool = False):
+        cmd = [self.ray, "start", *args, "--temp-dir", str(temp), "--node-ip-address", "127.0.0.1",
+               "--num-cpus", str(self.cpus), "--disable-usage-stats"]
+        if hide and self.hidden:
+            mounts = " && ".join(f"mount -t tmpfs none {h}" for h in self.hidden)
+            cmd = ["unshare", "-m", "--propagation", "private", "sh", "-c",
+                   f"{mounts} && exec " + " ".join(cmd)]
+        p = subprocess.run(cmd, env=self.env, capture_output=True, text=True, timeout=180)
+        if p.returncode != 0:
+            raise RuntimeError(f"ray start failed: {p.stderr.strip().splitlines()[-1:]}")
+
+    def __enter__(self) -> "LocalCluster":
+        try:
+            self._start("--head", "--port", str(self.port), "--include-dashboard", "false",
+                        temp=self.root / "head")
+            for k in range(1, self.nodes):
+                d = self.root / f"node{k}"
+                self.node_dirs.append(d)
+                self._start("--address", self.address, temp=d, hide=True)
+            self._wait_for_nodes()
+        except BaseException:
+            self.__exit__()
+            raise
+        return self
+
+    def _wait_for_nodes(self, timeout: float = 120.0):
+        probe = ("import ray, sys; ray.init(address=sys.argv[1], log_to_driver=False); "
+                 "print(sum(1 for n in ray.nodes() if n['Alive']))")
+        deadline = time.time() + timeout
+        while time.time() < deadline:
+            p = subprocess.run([sys.executable, "-c", probe, self.address], env=self.env, capture_output=True,
+                               text=True, timeout=120)
+            if p.returncode == 0 and p.stdout.strip().splitlines()[-1:] == [str(self.nodes)]:
+                return
+            time.sleep(1.0)
+        raise RuntimeError(f"the cluster did not reach {self.nodes} nodes")
+
+    def raylets(self, node: int) -> list[int]:
+        """The raylet process ids of worker node `node` (1-based)."""
+        d = str(self.node_dirs[node - 1])
+        return [p for p in map(int, filter(str.isdigit, os.listdir("/proc")))
+                if _cmdline(p).split(" ")[0].endswith("raylet") and d in _cmdline(p)]
+
+    def kill_node(self, node: int) -> int:
+        """SIGKILL the raylet of worker node `node`; its process id."""
+        pid = self.raylets(node)[0]
+        os.kill(pid, signal.SIGKILL)
+        return pid
+
+    def __exit__(self, *exc):
+        # every process of this cluster names its temp folder (never `ray stop`: it would stop
+        # every Ray on the machine)
+        for pid in map(int, filter(str.isdigit, os.listdir("/proc"))):
+            if str(self.root) in _cmdline(pid):
+                try:
+                    os.kill(pid, signal.SIGKILL)
+                except OSError:
+                    pass
+        shutil.rmtree(self.root, ignore_errors=True)

@@ -11,6 +11,7 @@ Used by the multi-node test and `bench/cluster_bench.py`.
 from __future__ import annotations
 
 import os
+import shlex
 import shutil
 import signal
 import socket
@@ -35,6 +36,10 @@ def _cmdline(pid: int) -> str:
         return ""
 
 
+KEEP_LOOPBACK = ("import sys, ray._private.services as s; s.resolve_ip_for_localhost = lambda h: h; "
+                 "from ray.scripts.scripts import main; sys.argv[0] = 'ray'; main()")
+
+
 def can_hide() -> bool:
     """Whether worker nodes can get a private mount namespace here."""
     return shutil.which("unshare") is not None and os.geteuid() == 0
@@ -57,13 +62,19 @@ class LocalCluster:
         self.node_dirs: list[Path] = []
 
     def _start(self, *args, temp: Path, hide: bool = False):
-        cmd = [self.ray, "start", *args, "--temp-dir", str(temp), "--node-ip-address", "127.0.0.1",
+        # Ray turns --node-ip-address 127.0.0.1 into the machine's outward address unless
+        # RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0, which in turn refuses worker nodes; on 127.0.0.1
+        # its servers listen on loopback only.  So the head starts with it set, and a worker
+        # node through `ray start` with that one conversion turned off (KEEP_LOOPBACK).
+        start = [sys.executable, "-c", KEEP_LOOPBACK, "start"]
+        cmd = [*start, *args, "--temp-dir", str(temp), "--node-ip-address", "127.0.0.1",
                "--num-cpus", str(self.cpus), "--disable-usage-stats"]
         if hide and self.hidden:
             mounts = " && ".join(f"mount -t tmpfs none {h}" for h in self.hidden)
             cmd = ["unshare", "-m", "--propagation", "private", "sh", "-c",
-                   f"{mounts} && exec " + " ".join(cmd)]
-        p = subprocess.run(cmd, env=self.env, capture_output=True, text=True, timeout=180)
+                   f"{mounts} && exec " + shlex.join(cmd)]
+        env = dict(self.env, RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0") if "--head" in args else self.env
+        p = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=180)
         if p.returncode != 0:
             raise RuntimeError(f"ray start failed: {p.stderr.strip().splitlines()[-1:]}")
 
@@ -86,8 +97,8 @@ class LocalCluster:
                  "print(sum(1 for n in ray.nodes() if n['Alive']))")
         deadline = time.time() + timeout
         while time.time() < deadline:
-            p = subprocess.run([sys.executable, "-c", probe, self.address], env=self.env, capture_output=True,
-                               text=True, timeout=120)
+            p = subprocess.run([sys.executable, "-c", probe, self.address], capture_output=True, text=True,
+                               env=dict(self.env, RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0"), timeout=120)
             if p.returncode == 0 and p.stdout.strip().splitlines()[-1:] == [str(self.nodes)]:
                 return
             time.sleep(1.0)
@@ -105,13 +116,28 @@ class LocalCluster:
         os.kill(pid, signal.SIGKILL)
         return pid
 
-    def __exit__(self, *exc):
-        # every process of this cluster names its temp folder (never `ray stop`: it would stop
-        # every Ray on the machine)
+    def processes(self) -> list[int]:
+        """Every process of this cluster: each names its temp folder on its command line or
+        holds a file open in it (its logs).  Never `ray stop`: it stops every Ray on the machine."""
+        root = str(self.root)
+        out = []
         for pid in map(int, filter(str.isdigit, os.listdir("/proc"))):
-            if str(self.root) in _cmdline(pid):
-                try:
-                    os.kill(pid, signal.SIGKILL)
-                except OSError:
-                    pass
+            if pid == os.getpid():
+                continue
+            if root in _cmdline(pid):
+                out.append(pid)
+                continue
+            try:
+                if any(os.readlink(f"/proc/{pid}/fd/{fd}").startswith(root) for fd in os.listdir(f"/proc/{pid}/fd")):
+                    out.append(pid)
+            except OSError:
+                pass
+        return out
+
+    def __exit__(self, *exc):
+        for pid in self.processes():
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except OSError:
+                pass
         shutil.rmtree(self.root, ignore_errors=True)

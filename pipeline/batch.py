@@ -230,10 +230,15 @@ def write_result(out: Path, res: dict) -> None:
 
 
 def _ray_start(workers: int, address: str | None):
-    """An embedded local Ray on loopback only (files in a scratch folder), or join `address`."""
+    """An embedded local Ray on loopback only (files in a scratch folder), or join `address`.
+    Ray reads RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER when it is first imported: set before that."""
+    scratch = None
+    if not address or address.rsplit(":", 1)[0] in ("127.0.0.1", "localhost"):
+        # on loopback only (a cluster on this machine's loopback: find our node there, not on
+        # the machine's outward address)
+        os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
     import ray
 
-    scratch = None
     if address:
         try:
             ray.init(address=address, log_to_driver=False)
@@ -241,7 +246,6 @@ def _ray_start(workers: int, address: str | None):
             raise ValueError(f"cannot join the Ray cluster at {address}: "
                              f"{_first_line(exc) or type(exc).__name__}") from None
     else:
-        os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"
         clean_stale()
         scratch = make_scratch()
         token = scratch / "auth_token"

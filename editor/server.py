@@ -34,7 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-from polymesh import PolyMesh, load, save
+from polymesh import PolyMesh, load
+from polymesh.io import atomic_write_bytes
 
 from . import selection as sel
 
@@ -63,7 +64,8 @@ class Session:
     def __init__(self, mesh_path: Path, ref_path: Path, weights: str | None = None):
         self.path = Path(mesh_path).resolve()
         self.ref_path = Path(ref_path).resolve()
-        self.mesh = load(self.path).validate()
+        self.source = self.path.read_bytes()     # the input file, whose attributes a save carries
+        self.mesh = self.original = load(self.path).validate()
         self.ref = load(self.ref_path).validate()
         self.weights = weights
         self.selection = np.zeros(0, np.int64)
@@ -149,7 +151,8 @@ class Session:
         target = self.path.with_name(self.path.stem + ".edited" + self.path.suffix)
         if target.resolve() in (self.path, self.ref_path):
             raise BadRequest(f"{target} is the input or the reference: not written")
-        save(self.mesh, target)
+        from polymesh.attributes import carry
+        atomic_write_bytes(target, carry(self.source, target.suffix, self.original, self.mesh).data)
         return {"saved": str(target)}
 
 

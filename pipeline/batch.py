@@ -147,7 +147,11 @@ def repair_one(job: dict, mesh_data: bytes, ref_data: bytes | None, meshfim=None
                 raise MeshError(f"reference {display_name(Path(job['ref']).name)}: {exc}") from None
             res = repair_mesh(mesh, ref, det_cfg, reg_cfg, gate_cfg, cfg, meshfim=meshfim)
             changed = res.faces_changed > 0 or res.faces_added > 0
-            files[_output_rel(rel)] = mesh_bytes(res.mesh, ext) if changed else mesh_data
+            if changed:
+                files[_output_rel(rel)], notes = write_back(mesh_data, ext, mesh, res.mesh)
+                rec.update(notes)
+            else:
+                files[_output_rel(rel)] = mesh_data
             rec.update(status=res.status, fixed_round=res.fixed_round, rounds=res.rounds,
                        faces_changed=res.faces_changed, faces_added=res.faces_added,
                        seconds=res.seconds, output=_output_rel(rel))
@@ -165,6 +169,18 @@ def repair_one(job: dict, mesh_data: bytes, ref_data: bytes | None, meshfim=None
     rec.setdefault("seconds", {})["wall"] = round(time.perf_counter() - t0, 3)
     rec["made_with"] = job["made_with"]
     return {"record": rec, "files": files}
+
+
+def write_back(data: bytes, ext: str, before, after) -> tuple[bytes, dict]:
+    """The repaired mesh in the input's file (`polymesh.attributes.carry`), and what the record
+    should say of it: new faces left without UVs, or attributes that could not be carried."""
+    from polymesh.attributes import carry
+
+    try:
+        c = carry(data, ext, before, after)
+    except MeshError as exc:
+        return mesh_bytes(after, ext), {"attributes": f"not carried: {exc}"}
+    return c.data, ({"no_uv_faces": c.no_uv, "no_uv_why": c.why} if c.no_uv else {})
 
 
 def error_result(job: dict, mesh_data: bytes | None, error: str, seconds: float = 0.0) -> dict:

@@ -227,7 +227,12 @@ def cmd_infill(args) -> int:
         check_target(mesh, faces)           # before the model loads: a bad target fails fast
         rep = MeshFIMRepairer(args.weights)
         result, best = infill(mesh, faces, ref, rep, k=args.samples, seed=args.seed)
-        save(result, out)
+        if out.suffix.lower() == Path(args.mesh).suffix.lower():     # the input's file, its attributes kept
+            from polymesh.attributes import carry
+            from polymesh.io import atomic_write_bytes
+            atomic_write_bytes(out, carry(Path(args.mesh).read_bytes(), out.suffix, mesh, result).data)
+        else:
+            save(result, out)
     except (InfillError, FileNotFoundError, MeshError, WeightsError, ValueError) as exc:
         print(f"meshfim infill: {exc}", file=sys.stderr)
         return 2

@@ -1,0 +1,320 @@
+"""What a mesh file carries beside its geometry, written back after a repair.
+
+A repair's output mesh keeps the input's faces that no region touched, in their file order and
+with the same vertex ids, and appends the new faces (and new vertices) after them
+(`pipeline.rounds`).  This module writes that mesh back *in the input's file*, changed only
+where the repair changed it:
+
+OBJ: every line of the input is written as it was (comments, `mtllib`, `usemtl`, `g`/`o`/`s`,
+every `v`/`vt`/`vn`, and each untouched face's line with its `v/vt/vn` corners), except the
+lines of the faces the repair removed.  After them come the new vertices, and the new faces
+grouped by material, each group under the `usemtl` (and `s`) that the faces around its rim
+carry (the majority where they differ).  A new face that is a removed face again (a flip-back
+reverses one) keeps that face's corners, reversed with it.  Other new faces get UVs by a
+harmonic map (cotangent weights) of their patch pinned to the rim's own UVs, when every rim
+vertex has one UV among the kept faces around it (the rim lies in one chart); otherwise they
+get none, and `carry` says which and why.  Where the input has normals, each new face gets
+its own (flat) normal.
+
+Other formats: PLY, STL, OFF, GLB and GLTF are written as `io.mesh_bytes` writes them (the
+geometry; see the README for what each keeps).
+"""
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .mesh import MeshError, PolyMesh
+
+
+@dataclass
+class ObjFace:
+    line: int                    # index of its line in ObjDocument.lines
+    vt: list[int]                # 0-based texture coordinate per corner, -1 where none
+    vn: list[int]                # 0-based normal per corner, -1 where none
+    material: str | None         # the `usemtl` in effect
+    smooth: str | None           # the `s` in effect
+
+
+@dataclass
+class ObjDocument:
+    lines: list[str]
+    faces: list[ObjFace]
+    n_vertices: int
+    uv: np.ndarray               # (T, 2) texture coordinates, file order
+    n_normals: int
+
+    @classmethod
+    def parse(cls, text: str) -> "ObjDocument":
+        lines = text.splitlines(keepends=True)
+        faces: list[ObjFace] = []
+        nv = nvn = 0
+        uv: list[list[float]] = []
+        material = smooth = None
+        for i, line in enumerate(lines):
+            parts = line.split()
+            if not parts:
+                continue
+            tag = parts[0]
+            if tag == "v":
+                nv += 1
+            elif tag == "vt":
+                try:
+                    uv.append([float(parts[1]), float(parts[2]) if len(parts) > 2 else 0.0])
+                except (IndexError, ValueError):
+                    raise MeshError(f"bad texture coordinate on line {i + 1}") from None
+            elif tag == "vn":
+                nvn += 1
+            elif tag == "usemtl":
+                material = line.strip()[len("usemtl"):].strip() or None
+            elif tag == "s":
+                smooth = parts[1] if len(parts) > 1 else None
+            elif tag == "f":
+                vt, vn = [], []
+                for tok in parts[1:]:
+                    sub = tok.split("/")
+                    vt.append(_index(sub[1], len(uv)) if len(sub) > 1 and sub[1] else -1)
+                    vn.append(_index(sub[2], nvn) if len(sub) > 2 and sub[2] else -1)
+                faces.append(ObjFace(i, vt, vn, material, smooth))
+        return cls(lines, faces, nv, np.array(uv, dtype=np.float64).reshape(-1, 2), nvn)
+
+
+def _index(tok: str, count: int) -> int:
+    i = int(tok)
+    return i - 1 if i > 0 else count + i
+
+
+@dataclass
+class Carried:
+    data: bytes
+    no_uv: list[int] = field(default_factory=list)   # new faces (output ids) left without UVs
+    why: str = ""
+
+
+def kept_faces(before: PolyMesh, after: PolyMesh) -> np.ndarray:
+    """(n_kept,) the input face of each of the output's leading kept faces: the output's faces
+    start with a subsequence of the input's, in order (a repair only removes and appends)."""
+    b = [tuple(r[r >= 0]) for r in before.faces]
+    out = []
+    j = 0
+    for i, row in enumerate(after.faces):
+        f = tuple(row[row >= 0])
+        while j < len(b) and b[j] != f:
+            j += 1
+        if j == len(b):
+            break
+        out.append(j)
+        j += 1
+    return np.array(out, dtype=np.int64)
+
+
+def carry(data: bytes, ext: str, before: PolyMesh, after: PolyMesh) -> Carried:
+    """The file of `after` in the format of `ext`, carrying what the input file `data` (whose
+    mesh is `before`) holds beside the geometry, where the format allows it."""
+    from .io import mesh_bytes
+
+    if ext.lower() != ".obj":
+        return Carried(mesh_bytes(after, ext))
+    return _carry_obj(ObjDocument.parse(data.decode("utf-8", errors="surrogateescape")), before, after)
+
+
+def _cycle_key(f) -> tuple:
+    f = list(f)
+    k = int(np.argmin(f))
+    return tuple(f[k:] + f[:k])
+
+
+def _carry_obj(doc: ObjDocument, before: PolyMesh, after: PolyMesh) -> Carried:
+    if len(doc.faces) != before.n_faces or doc.n_vertices != before.n_vertices:
+        raise MeshError("the OBJ file does not match its mesh")
+    kept = kept_faces(before, after)
+    n_kept = len(kept)
+    removed = np.setdiff1d(np.arange(before.n_faces), kept)
+    dropped = {doc.faces[i].line for i in removed}
+    new_rows = [r[r >= 0].tolist() for r in after.faces[n_kept:]]
+
+    # a new face that is a removed face again, the same way round or reversed (a flip-back)
+    by_cycle = {}
+    for i in removed:
+        r = before.faces[i]
+        by_cycle[_cycle_key(r[r >= 0].tolist())] = (int(i), False)
+        by_cycle.setdefault(_cycle_key(r[r >= 0].tolist()[::-1]), (int(i), True))
+    corners_vt: list[list[int] | None] = []
+    corners_vn: list[list[int] | None] = []
+    origin: list[int | None] = []
+    for row in new_rows:
+        hit = by_cycle.get(_cycle_key(row))
+        if hit is None:
+            corners_vt.append(None)
+            corners_vn.append(None)
+            origin.append(None)
+            continue
+        i, rev = hit
+        src = before.faces[i][before.faces[i] >= 0].tolist()
+        pos = {v: k for k, v in enumerate(src)}
+        f = doc.faces[i]
+        corners_vt.append([f.vt[pos[v]] for v in row])
+        corners_vn.append([f.vn[pos[v]] for v in row] if not rev else [-1] * len(row))
+        origin.append(i)
+
+    # material and smoothing of each new face: its own where it is a removed face again,
+    # else the majority around its patch's rim (faces kept that share a vertex with it)
+    # the faces whose attributes are known: the kept ones and the removed ones made again
+    known = [(before.faces[i][before.faces[i] >= 0].tolist(), int(i), doc.faces[i].vt) for i in kept]
+    known += [(new_rows[n], origin[n], corners_vt[n]) for n in range(len(new_rows)) if origin[n] is not None]
+    vert_faces: dict[int, list[int]] = {}
+    for row, i, _ in known:
+        for v in row:
+            vert_faces.setdefault(v, []).append(i)
+    patches = _patches(new_rows)
+    material: list[str | None] = [None] * len(new_rows)
+    smooth: list[str | None] = [None] * len(new_rows)
+    for patch in patches:
+        around = [i for n in patch for v in new_rows[n] for i in vert_faces.get(v, [])]
+        mats = Counter(doc.faces[i].material for i in around)
+        sms = Counter(doc.faces[i].smooth for i in around)
+        m = mats.most_common(1)[0][0] if mats else (doc.faces[-1].material if doc.faces else None)
+        s = sms.most_common(1)[0][0] if sms else None
+        for n in patch:
+            if origin[n] is not None:
+                material[n], smooth[n] = doc.faces[origin[n]].material, doc.faces[origin[n]].smooth
+            else:
+                material[n], smooth[n] = m, s
+
+    # UVs of the other new faces: a harmonic map pinned to the rim's UVs, where one chart
+    new_uv = np.zeros((0, 2))
+    no_uv: list[int] = []
+    why = ""
+    has_uv = len(doc.uv) > 0 and any(t >= 0 for f in doc.faces for t in f.vt)
+    if has_uv:
+        vert_uv: dict[int, set[int]] = {}
+        for row, _, vts in known:
+            for v, t in zip(row, vts):
+                if t >= 0:
+                    vert_uv.setdefault(v, set()).add(t)
+        pending = [n for n in range(len(new_rows)) if corners_vt[n] is None]
+        uv_rows: list[list[float]] = []
+        for patch in _patches([new_rows[n] for n in pending]):
+            faces_p = [pending[n] for n in patch]
+            verts = sorted({v for n in faces_p for v in new_rows[n]})
+            pinned = {v: vert_uv[v] for v in verts if v in vert_uv}
+            if not pinned or any(len(t) > 1 for t in pinned.values()):
+                no_uv += faces_p
+                why = ("the rim spans a UV seam (a rim vertex has two UVs)" if pinned
+                       else "no kept face with UVs touches the patch")
+                continue
+            fixed = {v: doc.uv[next(iter(t))] for v, t in pinned.items()}
+            solved = harmonic_uv(after.vertices, [new_rows[n] for n in faces_p], fixed)
+            base = len(doc.uv) + len(uv_rows)
+            free = [v for v in verts if v not in pinned]
+            uv_rows += [solved[v].tolist() for v in free]
+            slot = {v: base + k for k, v in enumerate(free)}
+            index = {v: (next(iter(pinned[v])) if v in pinned else slot[v]) for v in verts}
+            for n in faces_p:
+                corners_vt[n] = [index[v] for v in new_rows[n]]
+        new_uv = np.array(uv_rows, dtype=np.float64).reshape(-1, 2)
+
+    # normals: a flat one per new face that has none, where the input uses normals
+    has_vn = doc.n_normals > 0
+    normals = []
+    if has_vn:
+        fn = PolyMesh(after.vertices, after.faces[n_kept:]).face_normals()
+        for n in range(len(new_rows)):
+            if corners_vn[n] is None or any(t < 0 for t in corners_vn[n]):
+                corners_vn[n] = [doc.n_normals + len(normals)] * len(new_rows[n])
+                normals.append(fn[n])
+
+    out = [line for i, line in enumerate(doc.lines) if i not in dropped]
+    if out and not out[-1].endswith("\n"):
+        out[-1] += "\n"
+    extra_v = after.vertices[before.n_vertices:]
+    if len(extra_v) or len(new_uv) or normals or new_rows:
+        out.append("# meshfim: the repair's new vertices and faces\n")
+    out += [f"v {x!r} {y!r} {z!r}\n" for x, y, z in extra_v.tolist()]
+    out += [f"vt {u!r} {v!r}\n" for u, v in new_uv.tolist()]
+    out += [f"vn {x!r} {y!r} {z!r}\n" for x, y, z in np.asarray(normals).reshape(-1, 3).tolist()]
+    state = (object(), object())
+    for n in sorted(range(len(new_rows)), key=lambda n: (str(material[n]), str(smooth[n]), n)):
+        if (material[n], smooth[n]) != state:
+            if material[n] is not None:
+                out.append(f"usemtl {material[n]}\n")
+            out.append(f"s {smooth[n] if smooth[n] is not None else 'off'}\n")
+            state = (material[n], smooth[n])
+        out.append("f " + " ".join(_corner(v, corners_vt[n][k] if corners_vt[n] else -1,
+                                            corners_vn[n][k] if corners_vn[n] else -1)
+                                   for k, v in enumerate(new_rows[n])) + "\n")
+    no_uv_ids = sorted(n_kept + n for n in no_uv)
+    return Carried("".join(out).encode("utf-8", errors="surrogateescape"), no_uv_ids, why)
+
+
+def _corner(v: int, t: int, n: int) -> str:
+    if t < 0 and n < 0:
+        return str(v + 1)
+    if n < 0:
+        return f"{v + 1}/{t + 1}"
+    return f"{v + 1}/{t + 1 if t >= 0 else ''}/{n + 1}"
+
+
+def _patches(rows: list[list[int]]) -> list[list[int]]:
+    """The rows grouped into edge-connected patches (indices into `rows`)."""
+    parent = list(range(len(rows)))
+
+    def find(a):
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    owner: dict[tuple, int] = {}
+    for n, r in enumerate(rows):
+        for a, b in zip(r, r[1:] + r[:1]):
+            e = (min(a, b), max(a, b))
+            if e in owner:
+                parent[find(n)] = find(owner[e])
+            else:
+                owner[e] = n
+    groups: dict[int, list[int]] = {}
+    for n in range(len(rows)):
+        groups.setdefault(find(n), []).append(n)
+    return list(groups.values())
+
+
+def harmonic_uv(vertices: np.ndarray, faces: list[list[int]], fixed: dict) -> dict:
+    """UVs of the faces' free vertices: the harmonic map (cotangent weights on the faces' fan
+    triangles) with the vertices of `fixed` pinned to their UVs.  It reproduces any map that
+    is linear on a flat patch exactly."""
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import spsolve
+
+    verts = sorted({v for f in faces for v in f})
+    free = [v for v in verts if v not in fixed]
+    if not free:
+        return {}
+    col = {v: k for k, v in enumerate(free)}
+    rows, cols, vals = [], [], []
+    rhs = np.zeros((len(free), 2))
+    diag = np.zeros(len(free))
+    for f in faces:
+        for j in range(1, len(f) - 1):
+            tri = (f[0], f[j], f[j + 1])
+            for k in range(3):
+                i, a, b = tri[k], tri[(k + 1) % 3], tri[(k + 2) % 3]
+                # the angle at i weighs the edge (a, b)
+                u, w = vertices[a] - vertices[i], vertices[b] - vertices[i]
+                cot = float(np.dot(u, w) / max(np.linalg.norm(np.cross(u, w)), 1e-300)) / 2
+                for p, q in ((a, b), (b, a)):
+                    if p not in col:
+                        continue
+                    diag[col[p]] += cot
+                    if q in col:
+                        rows.append(col[p])
+                        cols.append(col[q])
+                        vals.append(-cot)
+                    else:
+                        rhs[col[p]] += cot * np.asarray(fixed[q], dtype=np.float64)
+    A = sp.csr_matrix((vals + diag.tolist(), (rows + list(range(len(free))), cols + list(range(len(free))))),
+                      shape=(len(free), len(free)))
+    sol = np.column_stack([spsolve(A.tocsc(), rhs[:, 0]), spsolve(A.tocsc(), rhs[:, 1])])
+    return {v: sol[col[v]] for v in free}

@@ -16,8 +16,13 @@ vertex has one UV among the kept faces around it (the rim lies in one chart); ot
 get none, and `carry` says which and why.  Where the input has normals, each new face gets
 its own (flat) normal.
 
-Other formats: PLY, STL, OFF, GLB and GLTF are written as `io.mesh_bytes` writes them (the
-geometry; see the README for what each keeps).
+PLY: every element and every vertex and face property (colours, normals, custom) with its
+declared type, the kept vertices' and faces' values exactly; a new vertex takes the values of
+the nearest input vertex (its position its own), a new face those of the kept face it shares
+most vertices with.  Written as binary little-endian PLY.
+
+STL and OFF carry nothing more; GLB and GLTF are written as `io.mesh_bytes` writes them (the
+geometry only; their materials and textures are not carried yet).
 """
 from __future__ import annotations
 
@@ -115,6 +120,8 @@ def carry(data: bytes, ext: str, before: PolyMesh, after: PolyMesh) -> Carried:
     mesh is `before`) holds beside the geometry, where the format allows it."""
     from .io import mesh_bytes
 
+    if ext.lower() == ".ply":
+        return _carry_ply(data, before, after)
     if ext.lower() != ".obj":
         return Carried(mesh_bytes(after, ext))
     return _carry_obj(ObjDocument.parse(data.decode("utf-8", errors="surrogateescape")), before, after)
@@ -318,3 +325,184 @@ def harmonic_uv(vertices: np.ndarray, faces: list[list[int]], fixed: dict) -> di
                       shape=(len(free), len(free)))
     sol = np.column_stack([spsolve(A.tocsc(), rhs[:, 0]), spsolve(A.tocsc(), rhs[:, 1])])
     return {v: sol[col[v]] for v in free}
+
+
+# --- PLY: every element and property as the input had them -----------------------------------
+
+@dataclass
+class PlyElement:
+    name: str
+    props: list                  # (name, type) or (name, "list", count type, item type)
+    columns: dict                # name -> (count,) array, or a list of (k,) arrays for a list property
+
+    @property
+    def count(self) -> int:
+        c = next(iter(self.columns.values()), [])
+        return len(c)
+
+
+def read_ply_elements(data: bytes) -> list[PlyElement]:
+    """Every element of a PLY file with every property (ASCII or binary)."""
+    from .io import _PLY_TYPES
+
+    end = data.find(b"end_header")
+    if not data.startswith(b"ply") or end < 0:
+        raise MeshError("not a PLY file")
+    body = data.index(b"\n", end) + 1
+    fmt, elements = None, []
+    for line in data[:end].decode("ascii", errors="replace").splitlines():
+        p = line.split()
+        if not p:
+            continue
+        if p[0] == "format":
+            fmt = p[1]
+        elif p[0] == "element":
+            elements.append((p[1], int(p[2]), []))
+        elif p[0] == "property" and elements:
+            if p[1] == "list":
+                elements[-1][2].append((p[4], "list", _PLY_TYPES[p[2]], _PLY_TYPES[p[3]]))
+            else:
+                elements[-1][2].append((p[2], _PLY_TYPES[p[1]]))
+    out = []
+    if fmt == "ascii":
+        tokens = data[body:].split()
+        pos = 0
+        for name, count, props in elements:
+            cols = {pr[0]: [] for pr in props}
+            for _ in range(count):
+                for pr in props:
+                    if len(pr) == 2:
+                        cols[pr[0]].append(float(tokens[pos]))
+                        pos += 1
+                    else:
+                        k = int(tokens[pos])
+                        cols[pr[0]].append(np.array(tokens[pos + 1:pos + 1 + k], dtype=np.dtype(pr[3])))
+                        pos += 1 + k
+            out.append(PlyElement(name, props, {pr[0]: (np.array(cols[pr[0]], dtype=np.dtype(pr[1]))
+                                                        if len(pr) == 2 else cols[pr[0]]) for pr in props}))
+        return out
+    if fmt not in ("binary_little_endian", "binary_big_endian"):
+        raise MeshError(f"unsupported PLY format {fmt!r}")
+    e = "<" if fmt == "binary_little_endian" else ">"
+    buf = memoryview(data)[body:]
+    off = 0
+    for name, count, props in elements:
+        if all(len(pr) == 2 for pr in props):
+            dt = np.dtype([(pr[0], e + pr[1]) for pr in props])
+            arr = np.frombuffer(buf, dtype=dt, count=count, offset=off)
+            off += dt.itemsize * count
+            out.append(PlyElement(name, props, {pr[0]: arr[pr[0]].astype(np.dtype(pr[1])) for pr in props}))
+            continue
+        cols = {pr[0]: [] for pr in props}
+        for _ in range(count):
+            for pr in props:
+                if len(pr) == 2:
+                    dt = np.dtype(e + pr[1])
+                    cols[pr[0]].append(np.frombuffer(buf, dtype=dt, count=1, offset=off)[0])
+                    off += dt.itemsize
+                else:
+                    cdt, idt = np.dtype(e + pr[2]), np.dtype(e + pr[3])
+                    k = int(np.frombuffer(buf, dtype=cdt, count=1, offset=off)[0])
+                    off += cdt.itemsize
+                    cols[pr[0]].append(np.frombuffer(buf, dtype=idt, count=k, offset=off).astype(np.dtype(pr[3])))
+                    off += idt.itemsize * k
+        out.append(PlyElement(name, props, {pr[0]: (np.array(cols[pr[0]], dtype=np.dtype(pr[1])) if len(pr) == 2
+                                                    else cols[pr[0]]) for pr in props}))
+    return out
+
+
+_PLY_NAMES = {"i1": "char", "u1": "uchar", "i2": "short", "u2": "ushort", "i4": "int", "u4": "uint",
+              "f4": "float", "f8": "double"}
+
+
+def write_ply_elements(elements: list[PlyElement], comment: str = "written by meshfim") -> bytes:
+    """Binary little-endian PLY of the elements, every property with its declared type."""
+    head = ["ply", "format binary_little_endian 1.0", f"comment {comment}"]
+    for el in elements:
+        head.append(f"element {el.name} {el.count}")
+        for pr in el.props:
+            if len(pr) == 2:
+                head.append(f"property {_PLY_NAMES[pr[1]]} {pr[0]}")
+            else:
+                head.append(f"property list {_PLY_NAMES[pr[2]]} {_PLY_NAMES[pr[3]]} {pr[0]}")
+    parts = [("\n".join(head) + "\nend_header\n").encode("ascii")]
+    for el in elements:
+        if all(len(pr) == 2 for pr in el.props):
+            dt = np.dtype([(pr[0], "<" + pr[1]) for pr in el.props])
+            arr = np.zeros(el.count, dtype=dt)
+            for pr in el.props:
+                arr[pr[0]] = el.columns[pr[0]]
+            parts.append(arr.tobytes())
+            continue
+        for r in range(el.count):
+            for pr in el.props:
+                if len(pr) == 2:
+                    parts.append(np.asarray(el.columns[pr[0]][r], dtype="<" + pr[1]).tobytes())
+                else:
+                    items = np.asarray(el.columns[pr[0]][r])
+                    parts.append(np.asarray(len(items), dtype="<" + pr[2]).tobytes())
+                    parts.append(items.astype("<" + pr[3]).tobytes())
+    return b"".join(parts)
+
+
+def _face_values(el: PlyElement, i: int) -> list:
+    """A face's values of every property but its vertex list."""
+    return [el.columns[pr[0]][i] if len(pr) == 2 else tuple(el.columns[pr[0]][i]) for pr in el.props
+            if pr[0] not in ("vertex_indices", "vertex_index")]
+
+
+def _carry_ply(data: bytes, before: PolyMesh, after: PolyMesh) -> Carried:
+    """Every vertex and face property of the input, for the vertices and faces kept exactly;
+    a new vertex takes the properties of the nearest input vertex (its own position), a new
+    face those of the kept face it shares most vertices with."""
+    from scipy.spatial import cKDTree
+
+    elements = read_ply_elements(data)
+    names = [el.name for el in elements]
+    if "vertex" not in names or "face" not in names:
+        raise MeshError("a PLY without vertex and face elements")
+    vx, fx = elements[names.index("vertex")], elements[names.index("face")]
+    if vx.count != before.n_vertices or fx.count != before.n_faces:
+        raise MeshError("the PLY file does not match its mesh")
+    kept = kept_faces(before, after)
+    n_new_v = after.n_vertices - before.n_vertices
+    near = cKDTree(before.vertices).query(after.vertices[before.n_vertices:])[1] if n_new_v else np.zeros(0, int)
+    cols = {}
+    for pr in vx.props:
+        c = vx.columns[pr[0]]
+        if pr[0] in ("x", "y", "z"):
+            cols[pr[0]] = after.vertices[:, "xyz".index(pr[0])].astype(np.dtype(pr[1]))
+            cols[pr[0]][:before.n_vertices] = c              # the input's own values, its own type
+        elif len(pr) == 2:
+            cols[pr[0]] = np.concatenate([c, c[near]])
+        else:
+            cols[pr[0]] = list(c) + [c[i] for i in near]
+    vx2 = PlyElement("vertex", vx.props, cols)
+    new_rows = [r[r >= 0] for r in after.faces[len(kept):]]
+    by_vertex: dict[int, list[int]] = {}
+    for i in kept:
+        for v in before.faces[i][before.faces[i] >= 0].tolist():
+            by_vertex.setdefault(v, []).append(int(i))
+    donor = [0] * len(new_rows)
+    for patch in _patches([r.tolist() for r in new_rows]):     # one donor per patch: its rim's majority
+        rim = sorted({i for n in patch for v in new_rows[n].tolist() for i in by_vertex.get(v, [])})
+        d = int(kept[0]) if len(kept) else 0
+        if rim:          # the first rim face whose values are the most common among the rim's faces
+            values = [tuple(_face_values(fx, i)) for i in rim]
+            common = Counter(values).most_common(1)[0][0]
+            d = rim[values.index(common)]
+        for n in patch:
+            donor[n] = d
+    index_prop = next(pr[0] for pr in fx.props if pr[0] in ("vertex_indices", "vertex_index"))
+    fcols = {}
+    for pr in fx.props:
+        c = fx.columns[pr[0]]
+        if pr[0] == index_prop:
+            fcols[pr[0]] = [c[i] for i in kept] + [r.astype(np.dtype(pr[3])) for r in new_rows]
+        elif len(pr) == 2:
+            fcols[pr[0]] = np.concatenate([c[kept], c[np.array(donor, dtype=np.int64)]]) if len(donor) else c[kept]
+        else:
+            fcols[pr[0]] = [c[i] for i in kept] + [c[i] for i in donor]
+    fx2 = PlyElement("face", fx.props, fcols)
+    out = [vx2 if el.name == "vertex" else fx2 if el.name == "face" else el for el in elements]
+    return Carried(write_ply_elements(out))

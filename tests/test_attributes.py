@@ -153,3 +153,45 @@ def test_the_editors_save_carries_the_input_files_attributes(tmp_path):
     _untouched(text, out, {ObjDocument.parse(text).faces[i].line for i in (7, 8)})
     doc = ObjDocument.parse(out)
     assert all(min(f.vt) >= 0 for f in doc.faces) and (tmp_path / "g.obj").read_text() == text
+
+
+@pytest.mark.parametrize("ascii", [False, True])
+def test_a_repaired_ply_keeps_every_vertex_and_face_property(tmp_path, ascii):
+    from polymesh.attributes import PlyElement, read_ply_elements, write_ply_elements
+
+    text = textured_grid()
+    (tmp_path / "g.obj").write_text(text)
+    grid = load(tmp_path / "g.obj")
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (grid.n_vertices, 3)).astype("u1")
+    mat = (grid.face_centroids()[:, 0] > 3).astype("i4") + 7
+    props_v = [("x", "f4"), ("y", "f4"), ("z", "f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"),
+               ("quality", "f8")]
+    vcols = {"x": grid.vertices[:, 0].astype("f4"), "y": grid.vertices[:, 1].astype("f4"),
+             "z": grid.vertices[:, 2].astype("f4"), "red": rgb[:, 0], "green": rgb[:, 1], "blue": rgb[:, 2],
+             "quality": rng.random(grid.n_vertices)}
+    faces = [r[r >= 0].astype("i4") for r in grid.faces]
+    data = write_ply_elements([PlyElement("vertex", props_v, vcols),
+                               PlyElement("face", [("vertex_indices", "list", "u1", "i4"), ("material", "i4")],
+                                          {"vertex_indices": faces, "material": mat})])
+    if ascii:                                    # the same file as ASCII
+        head, body = data.split(b"end_header\n")
+        lines = [" ".join(repr(float(vcols[p][i])) if p in ("x", "y", "z", "quality") else str(vcols[p][i])
+                          for p, _ in props_v) for i in range(grid.n_vertices)]
+        lines += [f"{len(f)} " + " ".join(map(str, f)) + f" {mat[k]}" for k, f in enumerate(faces)]
+        data = head.replace(b"binary_little_endian", b"ascii") + b"end_header\n" + "\n".join(lines).encode() + b"\n"
+    (tmp_path / "g.ply").write_bytes(data)
+    before = load(tmp_path / "g.ply")
+    after = fill_hole(before, [7, 8])
+    out = carry(data, ".ply", before, after)
+    v, f = read_ply_elements(out.data)
+    keep = [i for i in range(before.n_faces) if i not in (7, 8)]
+    for name, _ in props_v:
+        np.testing.assert_array_equal(v.columns[name][:grid.n_vertices], vcols[name].astype(v.columns[name].dtype))
+    assert v.count == after.n_vertices and v.columns["red"].dtype == np.uint8
+    np.testing.assert_array_equal(f.columns["material"][:len(keep)], mat[keep])          # kept faces exactly
+    assert set(f.columns["material"][len(keep):].tolist()) == {7}                       # the rim's (left half)
+    (tmp_path / "o.ply").write_bytes(out.data)
+    got = load(tmp_path / "o.ply")
+    assert np.array_equal(got.faces, after.faces)
+    np.testing.assert_allclose(got.vertices, after.vertices, atol=1e-6)

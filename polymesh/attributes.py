@@ -21,8 +21,8 @@ declared type, the kept vertices' and faces' values exactly; a new vertex takes 
 the nearest input vertex (its position its own), a new face those of the kept face it shares
 most vertices with.  Written as binary little-endian PLY.
 
-STL and OFF carry nothing more; GLB and GLTF are written as `io.mesh_bytes` writes them (the
-geometry only; their materials and textures are not carried yet).
+GLB and GLTF (`_carry_gltf`): the whole document is kept and only the mesh primitive's
+accessors are new.  STL and OFF carry nothing more than their triangles.
 """
 from __future__ import annotations
 
@@ -122,6 +122,8 @@ def carry(data: bytes, ext: str, before: PolyMesh, after: PolyMesh) -> Carried:
 
     if ext.lower() == ".ply":
         return _carry_ply(data, before, after)
+    if ext.lower() in (".glb", ".gltf"):
+        return _carry_gltf(data, ext.lower(), before, after)
     if ext.lower() != ".obj":
         return Carried(mesh_bytes(after, ext))
     return _carry_obj(ObjDocument.parse(data.decode("utf-8", errors="surrogateescape")), before, after)
@@ -506,3 +508,219 @@ def _carry_ply(data: bytes, before: PolyMesh, after: PolyMesh) -> Carried:
     fx2 = PlyElement("face", fx.props, fcols)
     out = [vx2 if el.name == "vertex" else fx2 if el.name == "face" else el for el in elements]
     return Carried(write_ply_elements(out))
+
+
+# --- GLB / GLTF: the document kept, the mesh's primitive rebuilt ---------------------------
+
+_COMPONENT = {5120: "i1", 5121: "u1", 5122: "i2", 5123: "u2", 5125: "u4", 5126: "f4"}
+_WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}
+
+
+def _split_glb(data: bytes) -> tuple[dict, bytes]:
+    import json
+    import struct
+
+    magic, version, length = struct.unpack_from("<4sII", data, 0)
+    if magic != b"glTF" or version != 2:
+        raise MeshError("not a glTF 2 binary")
+    doc, binary, off = None, b"", 12
+    while off < length:
+        n, kind = struct.unpack_from("<I4s", data, off)
+        chunk = data[off + 8:off + 8 + n]
+        if kind == b"JSON":
+            doc = json.loads(chunk)
+        elif kind == b"BIN\x00":
+            binary = bytes(chunk)
+        off += 8 + n
+    if doc is None:
+        raise MeshError("a GLB without its JSON chunk")
+    return doc, binary
+
+
+def _join_glb(doc: dict, binary: bytes) -> bytes:
+    import json
+    import struct
+
+    js = json.dumps(doc, separators=(",", ":")).encode()
+    js += b" " * (-len(js) % 4)
+    binary += b"\x00" * (-len(binary) % 4)
+    body = struct.pack("<I4s", len(js), b"JSON") + js + struct.pack("<I4s", len(binary), b"BIN\x00") + binary
+    return struct.pack("<4sII", b"glTF", 2, 12 + len(body)) + body
+
+
+def _accessor(doc: dict, buffers: list[bytes], i: int) -> np.ndarray:
+    a = doc["accessors"][i]
+    if "bufferView" not in a or a.get("sparse"):
+        raise MeshError("a sparse or empty glTF accessor")
+    bv = doc["bufferViews"][a["bufferView"]]
+    dt = np.dtype("<" + _COMPONENT[a["componentType"]])
+    k = _WIDTH[a["type"]]
+    stride = bv.get("byteStride") or dt.itemsize * k
+    start = bv.get("byteOffset", 0) + a.get("byteOffset", 0)
+    raw = np.frombuffer(buffers[bv["buffer"]], dtype=np.uint8)
+    rows = np.lib.stride_tricks.as_strided(raw[start:], shape=(a["count"], dt.itemsize * k), strides=(stride, 1))
+    return np.ascontiguousarray(rows).view(dt).reshape(a["count"], k)
+
+
+def _node_matrix(node: dict) -> np.ndarray:
+    if "matrix" in node:
+        return np.array(node["matrix"], dtype=np.float64).reshape(4, 4).T
+    t = np.array(node.get("translation", [0, 0, 0]), dtype=np.float64)
+    x, y, z, w = node.get("rotation", [0, 0, 0, 1])
+    r = np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                  [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                  [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+    m = np.eye(4)
+    m[:3, :3] = r * np.array(node.get("scale", [1, 1, 1]), dtype=np.float64)
+    m[:3, 3] = t
+    return m
+
+
+def _world_matrix(doc: dict, mesh_index: int) -> np.ndarray:
+    nodes = doc.get("nodes", [])
+    users = [k for k, n in enumerate(nodes) if n.get("mesh") == mesh_index]
+    if len(users) != 1:
+        raise MeshError(f"the glTF mesh is used by {len(users)} nodes")
+    parent = {c: k for k, n in enumerate(nodes) for c in n.get("children", [])}
+    m, k = np.eye(4), users[0]
+    while k is not None:
+        m = _node_matrix(nodes[k]) @ m
+        k = parent.get(k)
+    return m
+
+
+def _carry_gltf(data: bytes, ext: str, before: PolyMesh, after: PolyMesh) -> Carried:
+    """The input's glTF document kept whole (nodes, materials, textures, images, samplers,
+    extensions), its one mesh primitive given new accessors: the kept triangles exactly as they
+    were (their vertices and every vertex attribute), the new ones appended; a new vertex takes
+    each attribute from its nearest input vertex, except its position, its TEXCOORD_0 (the
+    harmonic map pinned to the rim's UVs, as for OBJ) and its NORMAL (its faces')."""
+    import base64
+    import json
+
+    from scipy.spatial import cKDTree
+
+    from .triangulate import triangulate
+
+    if ext == ".glb":
+        doc, binary = _split_glb(data)
+        buffers = [binary]
+    else:
+        doc = json.loads(data)
+        buffers = []
+        for b in doc.get("buffers", []):
+            uri = b.get("uri", "")
+            if not uri.startswith("data:"):
+                raise MeshError("a GLTF whose buffers are separate files")
+            buffers.append(base64.b64decode(uri.split(",", 1)[1]))
+    meshes = doc.get("meshes", [])
+    if len(meshes) != 1 or len(meshes[0].get("primitives", [])) != 1:
+        raise MeshError("a glTF with more than one mesh or primitive")
+    prim = meshes[0]["primitives"][0]
+    if prim.get("mode", 4) != 4 or "indices" not in prim or "targets" in prim:
+        raise MeshError("a glTF primitive that is not indexed triangles (or has morph targets)")
+    tris = _accessor(doc, buffers, prim["indices"]).reshape(-1, 3).astype(np.int64)
+    attrs = {name: _accessor(doc, buffers, i) for name, i in prim["attributes"].items()}
+    if len(tris) != before.n_faces or before.faces.shape[1] != 3:
+        raise MeshError("the glTF file does not match its mesh")
+    to_before = np.full(len(attrs["POSITION"]), -1, np.int64)
+    to_before[tris.reshape(-1)] = before.faces.reshape(-1)
+    world = _world_matrix(doc, 0)
+    inv = np.linalg.inv(world)
+
+    kept = kept_faces(before, after)
+    n_kept = len(kept)
+    new_rows = [r[r >= 0].tolist() for r in after.faces[n_kept:]]
+    # each input vertex of `before` as one glTF vertex (the first that welded into it)
+    first = {}
+    for g in range(len(to_before) - 1, -1, -1):
+        if to_before[g] >= 0:
+            first[int(to_before[g])] = g
+    n_old = len(attrs["POSITION"])
+    new_v = list(range(before.n_vertices, after.n_vertices))
+    gl_of = {v: first[v] for v in first}
+    gl_of.update({v: n_old + k for k, v in enumerate(new_v)})
+    # vertices of the new faces that are input vertices but in no glTF face any more (rare): new too
+    for r in new_rows:
+        for v in r:
+            if v not in gl_of:
+                gl_of[v] = n_old + len(new_v)
+                new_v.append(v)
+    pos_new = after.vertices[new_v] if new_v else np.zeros((0, 3))
+    local = (np.c_[pos_new, np.ones(len(pos_new))] @ inv.T)[:, :3]
+    near = cKDTree(before.vertices).query(pos_new)[1] if len(new_v) else np.zeros(0, np.int64)
+    near_gl = np.array([first.get(int(v), 0) for v in near], dtype=np.int64)
+    out_attrs = {}
+    no_uv: list[int] = []
+    why = ""
+    for name, arr in attrs.items():
+        if name == "POSITION":
+            extra = local.astype(arr.dtype)
+        elif name == "NORMAL" and len(new_v):
+            fn = PolyMesh(after.vertices, after.faces[n_kept:]).face_normals()
+            acc = np.zeros((len(new_v), 3))
+            slot = {v: k for k, v in enumerate(new_v)}
+            for n, r in enumerate(new_rows):
+                for v in r:
+                    if v in slot:
+                        acc[slot[v]] += fn[n]
+            acc = acc @ world[:3, :3]          # normals back to the node's frame: M^T n
+            ln = np.linalg.norm(acc, axis=1, keepdims=True)
+            extra = (acc / np.where(ln > 0, ln, 1)).astype(arr.dtype)
+        elif name == "TEXCOORD_0" and len(new_v):
+            extra = arr[near_gl].copy()
+            uv_of: dict[int, set] = {}
+            for g, v in enumerate(to_before.tolist()):
+                if v >= 0:
+                    uv_of.setdefault(v, set()).add(tuple(arr[g].tolist()))
+            for patch in _patches(new_rows):
+                verts = sorted({v for n in patch for v in new_rows[n]})
+                pinned = {v: uv_of[v] for v in verts if v in uv_of and v not in set(new_v)}
+                if not pinned or any(len(t) > 1 for t in pinned.values()):
+                    no_uv += [n_kept + n for n in patch]
+                    why = ("the rim spans a UV seam (a rim vertex has two UVs)" if pinned
+                           else "no kept face with UVs touches the patch")
+                    continue
+                solved = harmonic_uv(after.vertices, [new_rows[n] for n in patch],
+                                     {v: np.array(next(iter(t))) for v, t in pinned.items()})
+                for v, uv in solved.items():
+                    if gl_of[v] >= n_old:
+                        extra[gl_of[v] - n_old] = uv
+        else:
+            extra = arr[near_gl]
+        out_attrs[name] = np.concatenate([arr, extra.reshape(-1, arr.shape[1]).astype(arr.dtype)])
+    new_tris = triangulate(PolyMesh(after.vertices, after.faces[n_kept:]))[0] if new_rows else np.zeros((0, 3), int)
+    faces = np.concatenate([tris[kept], np.vectorize(gl_of.get, otypes=[np.int64])(new_tris)
+                            if len(new_tris) else np.zeros((0, 3), np.int64)]).astype(np.uint32)
+
+    # new accessors appended to buffer 0; the old ones stay as they were, unused by the primitive
+    blob = bytearray(buffers[0] if buffers else b"")
+    views, accessors = doc.setdefault("bufferViews", []), doc.setdefault("accessors", [])
+
+    def add(arr: np.ndarray, like: dict | None, target: int, bounds: bool = False) -> int:
+        blob.extend(b"\x00" * (-len(blob) % 4))
+        views.append({"buffer": 0, "byteOffset": len(blob), "byteLength": arr.nbytes, "target": target})
+        blob.extend(np.ascontiguousarray(arr).tobytes())
+        kind = {1: "SCALAR", 2: "VEC2", 3: "VEC3", 4: "VEC4"}[arr.shape[1] if arr.ndim > 1 else 1]
+        comp = {v: k for k, v in _COMPONENT.items()}[arr.dtype.str.lstrip("<|")]
+        acc = {"bufferView": len(views) - 1, "componentType": comp, "count": int(len(arr)), "type": kind}
+        if like and like.get("normalized"):
+            acc["normalized"] = True
+        if bounds or (like is not None and "min" in like):       # POSITION must say its bounds
+            acc["min"], acc["max"] = arr.min(0).tolist(), arr.max(0).tolist()
+        accessors.append(acc)
+        return len(accessors) - 1
+
+    for name in list(prim["attributes"]):
+        prim["attributes"][name] = add(out_attrs[name], doc["accessors"][prim["attributes"][name]], 34962,
+                                       bounds=name == "POSITION")
+    prim["indices"] = add(faces.reshape(-1, 1), None, 34963)
+    if ext == ".glb":
+        if not doc.get("buffers"):
+            doc["buffers"] = [{}]
+        doc["buffers"][0]["byteLength"] = len(blob)
+        doc["buffers"][0].pop("uri", None)
+        return Carried(_join_glb(doc, bytes(blob)), no_uv, why)
+    doc["buffers"][0] = {"byteLength": len(blob),
+                         "uri": "data:application/octet-stream;base64," + base64.b64encode(bytes(blob)).decode()}
+    return Carried(json.dumps(doc).encode(), no_uv, why)

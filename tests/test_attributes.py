@@ -195,3 +195,99 @@ def test_a_repaired_ply_keeps_every_vertex_and_face_property(tmp_path, ascii):
     got = load(tmp_path / "o.ply")
     assert np.array_equal(got.faces, after.faces)
     np.testing.assert_allclose(got.vertices, after.vertices, atol=1e-6)
+
+
+def textured_glb(n: int = 6) -> bytes:
+    """A glTF binary of the grid (triangles), UV = (x, y) / n, normals, under a node that moves
+    and scales it, with a material whose base colour is a PNG texture embedded in the buffer."""
+    from pipeline.report import png_bytes
+    from polymesh.attributes import _join_glb
+
+    xs, ys = np.meshgrid(np.arange(n + 1.0), np.arange(n + 1.0))
+    pos = np.c_[xs.ravel(), ys.ravel(), np.zeros(xs.size)].astype("f4")
+    uv = (pos[:, :2] / n).astype("f4")
+    nrm = np.tile([0, 0, 1], (len(pos), 1)).astype("f4")
+    vid = lambda i, j: i * (n + 1) + j
+    tris = np.array([t for i in range(n) for j in range(n) for t in
+                     ([vid(i, j), vid(i, j + 1), vid(i + 1, j + 1)], [vid(i, j), vid(i + 1, j + 1), vid(i + 1, j)])],
+                    dtype="u4")
+    png = png_bytes(np.full((4, 4, 3), 200, np.uint8))
+    blob, views = b"", []
+    for arr in (pos, nrm, uv, tris.ravel(), np.frombuffer(png, np.uint8)):
+        blob += b"\x00" * (-len(blob) % 4)
+        views.append({"buffer": 0, "byteOffset": len(blob), "byteLength": arr.nbytes})
+        blob += arr.tobytes()
+    doc = {"asset": {"version": "2.0"}, "scene": 0, "scenes": [{"nodes": [0]}],
+           "nodes": [{"mesh": 0, "translation": [1.0, 2.0, 3.0], "scale": [2.0, 2.0, 2.0], "name": "grid"}],
+           "meshes": [{"primitives": [{"attributes": {"POSITION": 0, "NORMAL": 1, "TEXCOORD_0": 2}, "indices": 3,
+                                       "material": 0}]}],
+           "materials": [{"name": "painted", "pbrMetallicRoughness": {"baseColorTexture": {"index": 0},
+                                                                      "metallicFactor": 0.0}}],
+           "textures": [{"source": 0, "sampler": 0}], "samplers": [{"magFilter": 9729}],
+           "images": [{"bufferView": 4, "mimeType": "image/png"}],
+           "accessors": [{"bufferView": 0, "componentType": 5126, "count": len(pos), "type": "VEC3",
+                          "min": pos.min(0).tolist(), "max": pos.max(0).tolist()},
+                         {"bufferView": 1, "componentType": 5126, "count": len(pos), "type": "VEC3"},
+                         {"bufferView": 2, "componentType": 5126, "count": len(pos), "type": "VEC2"},
+                         {"bufferView": 3, "componentType": 5125, "count": tris.size, "type": "SCALAR"}],
+           "buffers": [{"byteLength": len(blob)}], "bufferViews": views}
+    return _join_glb(doc, blob)
+
+
+def _as_gltf(glb: bytes) -> bytes:
+    """The same document as a .gltf with its buffer embedded as a data URI."""
+    import base64
+    import json
+
+    from polymesh.attributes import _split_glb
+    doc, blob = _split_glb(glb)
+    doc["buffers"][0]["uri"] = "data:application/octet-stream;base64," + base64.b64encode(blob).decode()
+    return json.dumps(doc).encode()
+
+
+def _parts(data: bytes, ext: str):
+    import base64
+    import json
+
+    from polymesh.attributes import _split_glb
+    if ext == ".glb":
+        return _split_glb(data)
+    doc = json.loads(data)
+    return doc, base64.b64decode(doc["buffers"][0]["uri"].split(",", 1)[1])
+
+
+@pytest.mark.parametrize("ext", [".glb", ".gltf"])
+def test_a_repaired_gltf_keeps_its_document_texture_and_untouched_triangles(tmp_path, ext):
+    from polymesh.attributes import _accessor
+
+    data = textured_glb() if ext == ".glb" else _as_gltf(textured_glb())
+    (tmp_path / f"g{ext}").write_bytes(data)
+    before = load(tmp_path / f"g{ext}")
+    after = fill_hole(before, [14, 15])                     # the two triangles of one quad
+    out = carry(data, ext, before, after)
+    assert out.no_uv == []
+    doc0, bin0 = _parts(data, ext)
+    doc1, bin1 = _parts(out.data, ext)
+    for key in ("materials", "textures", "samplers", "images", "nodes", "scenes", "asset"):
+        assert doc1[key] == doc0[key], key
+    iv = doc0["bufferViews"][doc0["images"][0]["bufferView"]]
+    view = lambda b: b[iv["byteOffset"]:iv["byteOffset"] + iv["byteLength"]]
+    assert view(bin1) == view(bin0)                          # the texture, byte for byte
+    prim0, prim1 = doc0["meshes"][0]["primitives"][0], doc1["meshes"][0]["primitives"][0]
+    get = lambda doc, b, i: _accessor(doc, [b], i)
+    t0 = get(doc0, bin0, prim0["indices"]).reshape(-1, 3)
+    t1 = get(doc1, bin1, prim1["indices"]).reshape(-1, 3)
+    keep = [i for i in range(len(t0)) if i not in (14, 15)]
+    for name in ("POSITION", "NORMAL", "TEXCOORD_0"):        # kept triangles: every attribute exact
+        a0, a1 = get(doc0, bin0, prim0["attributes"][name]), get(doc1, bin1, prim1["attributes"][name])
+        np.testing.assert_array_equal(a1[t1[:len(keep)]], a0[t0[keep]])
+    pos = get(doc1, bin1, prim1["attributes"]["POSITION"])
+    uv = get(doc1, bin1, prim1["attributes"]["TEXCOORD_0"])
+    new = t1[len(keep):].ravel()
+    np.testing.assert_allclose(uv[new], pos[new, :2] / 6, atol=1e-6)   # the known map, in the node's frame
+    nrm = get(doc1, bin1, prim1["attributes"]["NORMAL"])
+    np.testing.assert_allclose(np.abs(nrm[new, 2]), 1, atol=1e-6)
+    (tmp_path / f"o{ext}").write_bytes(out.data)
+    got = load(tmp_path / f"o{ext}")
+    assert got.n_faces == after.n_faces
+    np.testing.assert_allclose(np.sort(got.vertices, 0), np.sort(after.vertices, 0), atol=1e-5)

@@ -2,6 +2,7 @@
 new faces get the rim's material and UVs."""
 from __future__ import annotations
 
+import json
 import shutil
 
 import numpy as np
@@ -197,7 +198,7 @@ def test_a_repaired_ply_keeps_every_vertex_and_face_property(tmp_path, ascii):
     np.testing.assert_allclose(got.vertices, after.vertices, atol=1e-6)
 
 
-def textured_glb(n: int = 6) -> bytes:
+def textured_glb(n: int = 6, drop: tuple = ()) -> bytes:
     """A glTF binary of the grid (triangles), UV = (x, y) / n, normals, under a node that moves
     and scales it, with a material whose base colour is a PNG texture embedded in the buffer."""
     from pipeline.report import png_bytes
@@ -211,6 +212,7 @@ def textured_glb(n: int = 6) -> bytes:
     tris = np.array([t for i in range(n) for j in range(n) for t in
                      ([vid(i, j), vid(i, j + 1), vid(i + 1, j + 1)], [vid(i, j), vid(i + 1, j + 1), vid(i + 1, j)])],
                     dtype="u4")
+    tris = np.delete(tris, list(drop), axis=0)
     png = png_bytes(np.full((4, 4, 3), 200, np.uint8))
     blob, views = b"", []
     for arr in (pos, nrm, uv, tris.ravel(), np.frombuffer(png, np.uint8)):
@@ -291,3 +293,41 @@ def test_a_repaired_gltf_keeps_its_document_texture_and_untouched_triangles(tmp_
     got = load(tmp_path / f"o{ext}")
     assert got.n_faces == after.n_faces
     np.testing.assert_allclose(np.sort(got.vertices, 0), np.sort(after.vertices, 0), atol=1e-5)
+
+
+def test_the_batch_repairs_a_hole_in_a_textured_glb_and_keeps_its_texture(tmp_path):
+    from configs import RoundsConfig
+    from pipeline.batch import repair_batch
+    from polymesh import save
+    from polymesh.attributes import _accessor, _split_glb
+
+    (tmp_path / "in").mkdir()
+    (tmp_path / "refs").mkdir()
+    damaged = textured_glb(n=8, drop=(36, 37, 38, 39))
+    (tmp_path / "in" / "g.glb").write_bytes(damaged)
+    (tmp_path / "full.glb").write_bytes(textured_glb(n=8))
+    save(load(tmp_path / "full.glb"), tmp_path / "refs" / "g.ply")
+    stats = repair_batch(tmp_path / "in", tmp_path / "refs", tmp_path / "out", workers=0, progress=False,
+                         rounds=RoundsConfig(repairers=("flip", "graft", "liepa")))
+    assert stats["repaired"] == 1, stats
+    out = (tmp_path / "out" / "meshes" / "g.glb").read_bytes()
+    doc0, bin0 = _split_glb(damaged)
+    doc1, bin1 = _split_glb(out)
+    assert doc1["materials"] == doc0["materials"] and doc1["images"] == doc0["images"]
+    iv = doc0["bufferViews"][doc0["images"][0]["bufferView"]]
+    assert bin1[iv["byteOffset"]:iv["byteOffset"] + iv["byteLength"]] == bin0[iv["byteOffset"]:iv["byteOffset"] + iv["byteLength"]]
+    p0, p1 = doc0["meshes"][0]["primitives"][0], doc1["meshes"][0]["primitives"][0]
+    t0 = _accessor(doc0, [bin0], p0["indices"]).reshape(-1, 3)
+    t1 = _accessor(doc1, [bin1], p1["indices"]).reshape(-1, 3)
+    uv0 = _accessor(doc0, [bin0], p0["attributes"]["TEXCOORD_0"])
+    uv1 = _accessor(doc1, [bin1], p1["attributes"]["TEXCOORD_0"])
+    pos1 = _accessor(doc1, [bin1], p1["attributes"]["POSITION"])
+    pos0 = _accessor(doc0, [bin0], p0["attributes"]["POSITION"])
+    rec = json.loads((tmp_path / "out" / "records" / "g.glb.json").read_text())
+    n_kept = len(t0) - rec["faces_changed"]
+    corners = lambda pos, uv, tris: [tuple(np.c_[pos[t], uv[t]].ravel().tolist()) for t in tris]
+    old, kept = corners(pos0, uv0, t0), corners(pos1, uv1, t1[:n_kept])
+    it = iter(old)
+    assert all(any(k == o for o in it) for k in kept)       # the untouched triangles, in order, exact
+    new = t1[n_kept:].ravel()
+    np.testing.assert_allclose(uv1[new], pos1[new, :2] / 8, atol=1e-6)        # the grid's own map

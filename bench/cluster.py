@@ -28,7 +28,8 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _cmdline(pid: int) -> str:
+def cmdline(pid: int) -> str:
+    """A process's command line, arguments joined by spaces ('' when it is gone)."""
     try:
         with open(f"/proc/{pid}/cmdline", "rb") as fh:
             return fh.read().replace(b"\0", b" ").decode(errors="replace")
@@ -108,7 +109,7 @@ class LocalCluster:
         """The raylet process ids of worker node `node` (1-based)."""
         d = str(self.node_dirs[node - 1])
         return [p for p in map(int, filter(str.isdigit, os.listdir("/proc")))
-                if _cmdline(p).split(" ")[0].endswith("raylet") and d in _cmdline(p)]
+                if cmdline(p).split(" ")[0].endswith("raylet") and d in cmdline(p)]
 
     def kill_node(self, node: int) -> int:
         """SIGKILL the raylet of worker node `node`; its process id."""
@@ -124,7 +125,7 @@ class LocalCluster:
         for pid in map(int, filter(str.isdigit, os.listdir("/proc"))):
             if pid == os.getpid():
                 continue
-            if root in _cmdline(pid):
+            if root in cmdline(pid):
                 out.append(pid)
                 continue
             try:

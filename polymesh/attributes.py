@@ -345,26 +345,10 @@ class PlyElement:
 
 def read_ply_elements(data: bytes) -> list[PlyElement]:
     """Every element of a PLY file with every property (ASCII or binary)."""
-    from .io import _PLY_TYPES
+    from .io import ply_header
 
-    end = data.find(b"end_header")
-    if not data.startswith(b"ply") or end < 0:
-        raise MeshError("not a PLY file")
-    body = data.index(b"\n", end) + 1
-    fmt, elements = None, []
-    for line in data[:end].decode("ascii", errors="replace").splitlines():
-        p = line.split()
-        if not p:
-            continue
-        if p[0] == "format":
-            fmt = p[1]
-        elif p[0] == "element":
-            elements.append((p[1], int(p[2]), []))
-        elif p[0] == "property" and elements:
-            if p[1] == "list":
-                elements[-1][2].append((p[4], "list", _PLY_TYPES[p[2]], _PLY_TYPES[p[3]]))
-            else:
-                elements[-1][2].append((p[2], _PLY_TYPES[p[1]]))
+    fmt, header, body = ply_header(data)
+    elements = [(el["name"], el["count"], el["props"]) for el in header]
     out = []
     if fmt == "ascii":
         tokens = data[body:].split()

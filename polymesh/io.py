@@ -75,16 +75,16 @@ _PLY_TYPES = {
 }
 
 
-def _read_ply(path: Path) -> PolyMesh:
-    data = path.read_bytes()
+def ply_header(data: bytes) -> tuple[str | None, list[dict], int]:
+    """A PLY file's format, its elements ({name, count, props: (name, type) or (name, "list",
+    count type, item type)}, numpy type codes) and where its body starts."""
     end = data.find(b"end_header")
     if not data.startswith(b"ply") or end < 0:
         raise MeshError("not a PLY file (no 'ply' magic or no end_header)")
     body_start = data.index(b"\n", end) + 1
-    header = data[:end].decode("ascii", errors="replace").splitlines()
     fmt = None
     elements: list[dict] = []
-    for line in header:
+    for line in data[:end].decode("ascii", errors="replace").splitlines():
         p = line.split()
         if not p:
             continue
@@ -97,6 +97,12 @@ def _read_ply(path: Path) -> PolyMesh:
                 elements[-1]["props"].append((p[4], "list", _PLY_TYPES[p[2]], _PLY_TYPES[p[3]]))
             else:
                 elements[-1]["props"].append((p[2], _PLY_TYPES[p[1]]))
+    return fmt, elements, body_start
+
+
+def _read_ply(path: Path) -> PolyMesh:
+    data = path.read_bytes()
+    fmt, elements, body_start = ply_header(data)
     if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
         raise MeshError(f"unsupported PLY format {fmt!r}")
     verts = np.zeros((0, 3))

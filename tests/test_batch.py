@@ -741,7 +741,7 @@ def _descendants(pid: int) -> list[int]:
 def test_a_killed_ray_worker_loses_no_mesh(tmp_path):
     """repair --workers 2 on Ray, one worker process killed with SIGKILL while it repairs: its
     mesh runs again on a fresh worker; outputs and stats are the in-process run's."""
-    from test_check import _cmdline
+    from bench.cluster import cmdline
 
     meshes, refs = tmp_path / "in", tmp_path / "refs"
     for k in range(3):
@@ -754,7 +754,7 @@ def test_a_killed_ray_worker_loses_no_mesh(tmp_path):
     victim = None
     deadline = time.time() + 300
     while victim is None and time.time() < deadline and proc.poll() is None:
-        busy = [p for p in _descendants(proc.pid) if _cmdline(p).startswith("ray::Worker.run")]
+        busy = [p for p in _descendants(proc.pid) if cmdline(p).startswith("ray::Worker.run")]
         if busy:
             victim = busy[0]
             os.kill(victim, signal.SIGKILL)

@@ -13,6 +13,7 @@ import pytest
 
 from polymesh import PolyMesh, save
 
+from bench.cluster import cmdline
 from conftest import ROOT, SAMPLES
 
 TRUTH = json.loads((SAMPLES / "truth.json").read_text())
@@ -182,14 +183,6 @@ def _descendants(pid: int) -> list[int]:
     return out
 
 
-def _cmdline(pid: int) -> str:
-    try:
-        with open(f"/proc/{pid}/cmdline", "rb") as fh:
-            return fh.read().replace(b"\0", b" ").decode(errors="replace")
-    except OSError:
-        return ""
-
-
 def test_a_killed_worker_process_loses_no_mesh(tmp_path):
     """check --workers 2, one worker process killed with SIGKILL while it checks a mesh: its mesh
     is checked again on a fresh process, and the report is the serial run's."""
@@ -204,7 +197,7 @@ def test_a_killed_worker_process_loses_no_mesh(tmp_path):
     victim = None
     deadline = time.time() + 120
     while victim is None and time.time() < deadline and proc.poll() is None:
-        workers = [p for p in _descendants(proc.pid) if "spawn_main" in _cmdline(p)]
+        workers = [p for p in _descendants(proc.pid) if "spawn_main" in cmdline(p)]
         if len(workers) == 2:
             time.sleep(1.0)              # each worker holds a mesh from the moment it starts
             victim = workers[0]

@@ -42,8 +42,13 @@ KEEP_LOOPBACK = ("import sys, ray._private.services as s; s.resolve_ip_for_local
 
 
 def can_hide() -> bool:
-    """Whether worker nodes can get a private mount namespace here."""
-    return shutil.which("unshare") is not None and os.geteuid() == 0
+    """Whether worker nodes can get a private mount namespace with a tmpfs here (tried)."""
+    if shutil.which("unshare") is None or shutil.which("nsenter") is None or os.geteuid() != 0:
+        return False
+    with tempfile.TemporaryDirectory() as d:
+        p = subprocess.run(["unshare", "-m", "--propagation", "private", "sh", "-c",
+                            f"mount -t tmpfs none {d} && touch {d}/x"], capture_output=True, timeout=30)
+        return p.returncode == 0 and not os.path.exists(os.path.join(d, "x"))
 
 
 class LocalCluster:

@@ -43,8 +43,8 @@ def cmd_check(args) -> int:
     if not meshes.exists():
         print(f"meshfim check: no such file or folder: {meshes}", file=sys.stderr)
         return 2
-    if args.workers < 1:
-        print("meshfim check: --workers must be at least 1", file=sys.stderr)
+    if args.workers < 0:
+        print("meshfim check: --workers must be 0 or more (0 and 1: in this process)", file=sys.stderr)
         return 2
     detect_items = [i for i in args.set or [] if not i.startswith("batch.")]
     batch_items = [i[len("batch."):] for i in args.set or [] if i.startswith("batch.")]

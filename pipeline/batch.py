@@ -346,14 +346,16 @@ def repair_batch(meshes: Path, ref_dir: Path | None, out: Path, workers: int = 0
     if bar and records:
         bar.update(len(records), note=f"{len(records)} already done")
 
+    tally = Counter(r["status"] for r in records.values())     # kept as meshes finish: flat per update
+
     def note():
-        fixed = sum(1 for r in records.values() if r["status"] == "repaired")
-        dam = sum(1 for r in records.values() if r["status"] in ("repaired", "broken"))
-        return f"repaired {fixed}/{dam} damaged" if dam else ""
+        dam = tally["repaired"] + tally["broken"]
+        return f"repaired {tally['repaired']}/{dam} damaged" if dam else ""
 
     def finish(res: dict):
         write_result(out, res)
         records[res["record"]["name"]] = res["record"]
+        tally[res["record"]["status"]] += 1
         if bar:
             bar.update(1, note=note())
 

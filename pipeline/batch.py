@@ -39,7 +39,9 @@ import numpy as np
 
 from configs import BatchConfig, DetectConfig, GateConfig, RegionConfig, RoundsConfig, SamplingConfig
 from polymesh import MeshError
-from polymesh.io import atomic_write_bytes, load_bytes, mesh_bytes
+from polymesh.attributes import carry
+from polymesh.io import atomic_write_bytes, load_bytes
+from polymesh.mesh import first_line
 
 from .check import display_name, find_meshes, reference_for
 from .limits import MeshMemory, MeshTimeout, mesh_limits
@@ -113,11 +115,6 @@ def _output_rel(rel: str) -> str:
     return "meshes/" + rel
 
 
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else ""
-
-
 def repair_one(job: dict, mesh_data: bytes, ref_data: bytes | None, meshfim=None,
                warning: str | None = None) -> dict:
     """Repair one mesh from its file's bytes: {"record": ..., "files": {path under OUT: bytes}}.
@@ -147,9 +144,10 @@ def repair_one(job: dict, mesh_data: bytes, ref_data: bytes | None, meshfim=None
                 raise MeshError(f"reference {display_name(Path(job['ref']).name)}: {exc}") from None
             res = repair_mesh(mesh, ref, det_cfg, reg_cfg, gate_cfg, cfg, meshfim=meshfim)
             changed = res.faces_changed > 0 or res.faces_added > 0
-            if changed:
-                files[_output_rel(rel)], notes = write_back(mesh_data, ext, mesh, res.mesh)
-                rec.update(notes)
+            if changed:      # in the input's file, what it carries beside the geometry kept
+                carried = carry(mesh_data, ext, mesh, res.mesh)
+                files[_output_rel(rel)] = carried.data
+                rec.update(carried.notes())
             else:
                 files[_output_rel(rel)] = mesh_data
             rec.update(status=res.status, fixed_round=res.fixed_round, rounds=res.rounds,
@@ -163,24 +161,12 @@ def repair_one(job: dict, mesh_data: bytes, ref_data: bytes | None, meshfim=None
     except (MeshError, MeshTimeout, MeshMemory) as exc:
         rec["error"] = str(exc)
     except Exception as exc:  # one mesh must never stop the batch
-        rec["error"] = f"internal error: {type(exc).__name__}: {_first_line(exc)}"
+        rec["error"] = f"internal error: {type(exc).__name__}: {first_line(exc)}"
     if rec["status"] == "error":
         return error_result(job, mesh_data, rec["error"], time.perf_counter() - t0)
     rec.setdefault("seconds", {})["wall"] = round(time.perf_counter() - t0, 3)
     rec["made_with"] = job["made_with"]
     return {"record": rec, "files": files}
-
-
-def write_back(data: bytes, ext: str, before, after) -> tuple[bytes, dict]:
-    """The repaired mesh in the input's file (`polymesh.attributes.carry`), and what the record
-    should say of it: new faces left without UVs, or attributes that could not be carried."""
-    from polymesh.attributes import carry
-
-    try:
-        c = carry(data, ext, before, after)
-    except MeshError as exc:
-        return mesh_bytes(after, ext), {"attributes": f"not carried: {exc}"}
-    return c.data, ({"no_uv_faces": c.no_uv, "no_uv_why": c.why} if c.no_uv else {})
 
 
 def error_result(job: dict, mesh_data: bytes | None, error: str, seconds: float = 0.0) -> dict:
@@ -260,13 +246,13 @@ def _ray_start(workers: int, address: str | None):
             ray.init(address=address, log_to_driver=False)
         except Exception as exc:   # auth, network: one line, not a traceback
             raise ValueError(f"cannot join the Ray cluster at {address}: "
-                             f"{_first_line(exc) or type(exc).__name__}") from None
+                             f"{first_line(exc) or type(exc).__name__}") from None
     else:
         clean_stale()
         scratch = make_scratch()
         token = scratch / "auth_token"
         token.write_text(hashlib.blake2b(os.urandom(32)).hexdigest())
-        os.environ["RAY_AUTH_TOKEN_PATH"] = str(token)    # this run's own; put back after (_ray_stop)
+        os.environ["RAY_AUTH_TOKEN_PATH"] = str(token)    # this run's own; _run_on_ray puts it back
         ray.init(num_cpus=workers, include_dashboard=False, _temp_dir=str(scratch), log_to_driver=False,
                  _node_ip_address="127.0.0.1", configure_logging=False)
     return ray, scratch
@@ -417,7 +403,7 @@ def _run_on_ray(jobs: list, workers: int, address: str | None, weights, use: boo
 
         Actor = ray.remote(num_cpus=1, max_restarts=0, max_task_retries=0)(Worker)
         n = workers if not address else max(1, int(ray.cluster_resources().get("CPU", 1)))
-        starting: dict = {}                           # first call -> (actor, when asked)
+        starting: dict = {}                           # an actor's first call -> the actor
         idle: list = []
         inflight: dict = {}                           # task -> (job, attempt, actor, started, mesh bytes)
         queue = deque((job, 0) for job in jobs)
@@ -428,7 +414,7 @@ def _run_on_ray(jobs: list, workers: int, address: str | None, weights, use: boo
 
         def spawn():
             actor = Actor.remote(weights, use, sampling=sampling)
-            starting[actor.pid.remote()] = (actor, time.monotonic())
+            starting[actor.pid.remote()] = actor
 
         def done(job, res):
             left[job["ref"]] -= 1
@@ -453,7 +439,7 @@ def _run_on_ray(jobs: list, workers: int, address: str | None, weights, use: boo
             ready, _ = ray.wait(list(inflight) + list(starting), num_returns=1, timeout=1.0)
             for ref in ready:
                 if ref in starting:
-                    actor, _ = starting.pop(ref)
+                    actor = starting.pop(ref)
                     try:
                         ray.get(ref)
                         idle.append(actor)
@@ -473,7 +459,7 @@ def _run_on_ray(jobs: list, workers: int, address: str | None, weights, use: boo
                                                   f"{attempt + 1} tries", time.monotonic() - started)
                 except RayError as exc:
                     idle.append(actor)
-                    res = error_result(job, data, f"internal error: {type(exc).__name__}: {_first_line(exc)}",
+                    res = error_result(job, data, f"internal error: {type(exc).__name__}: {first_line(exc)}",
                                        time.monotonic() - started)
                 done(job, res)
             now = time.monotonic()

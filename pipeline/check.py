@@ -18,6 +18,7 @@ from detection.detect import detect
 from detection.regions import extract_regions
 from polymesh import MeshError, SUPPORTED, load
 from polymesh import graph
+from polymesh.mesh import first_line
 from polymesh.io import atomic_write_bytes
 
 from .limits import MeshMemory, MeshTimeout, mesh_limits
@@ -86,7 +87,7 @@ def check_one(mesh_path: Path, ref_path: Path | None, rel: str,
     except (MeshError, MeshTimeout, MeshMemory) as exc:
         return CheckResult(rel, "error", str(exc), seconds=time.perf_counter() - t0)
     except Exception as exc:  # an unexpected failure on one mesh must not stop the batch
-        msg = f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}".strip()
+        msg = f"{type(exc).__name__}: {first_line(exc)}".strip()
         return CheckResult(rel, "error", f"internal error: {msg}", seconds=time.perf_counter() - t0)
 
 

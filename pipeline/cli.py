@@ -27,6 +27,22 @@ def parse_settings(items: list[str]) -> dict:
     return out
 
 
+def grouped_settings(items: list[str], groups: tuple, bare: str | None = None) -> dict:
+    """--set GROUP.NAME=VALUE items as {group: {NAME: value}} for each of `groups`; a NAME with
+    no group goes to `bare` (when given).  ValueError names an item that fits no group."""
+    out = {g: {} for g in groups}
+    for item in items or []:
+        key, eq, val = item.partition("=")
+        group, _, name = key.partition(".")
+        if not name and bare is not None:
+            group, name = bare, key
+        if not eq or group not in out or not name:
+            expect = ", ".join(f"{g}.NAME=V" for g in groups) + (" or NAME=V" if bare else "")
+            raise ValueError(f"--set expects {expect}, got {item!r}")
+        out[group].update(parse_settings([f"{name}={val}"]))
+    return out
+
+
 def cmd_check(args) -> int:
     from configs import BatchConfig, DetectConfig, RegionConfig
     from .check import display_name, exit_code, junit_xml, run_check, summary, write_report
@@ -46,11 +62,10 @@ def cmd_check(args) -> int:
     if args.workers < 0:
         print("meshfim check: --workers must be 0 or more (0 and 1: in this process)", file=sys.stderr)
         return 2
-    detect_items = [i for i in args.set or [] if not i.startswith("batch.")]
-    batch_items = [i[len("batch."):] for i in args.set or [] if i.startswith("batch.")]
     try:
-        det_cfg = DetectConfig().override(**parse_settings(detect_items))
-        batch = BatchConfig().override(**parse_settings(batch_items))
+        groups = grouped_settings(args.set, ("detect", "batch"), bare="detect")
+        det_cfg = DetectConfig().override(**groups["detect"])
+        batch = BatchConfig().override(**groups["batch"])
         for path in [args.report] + ([args.junit] if args.junit else []):
             check_writable(Path(path), folder=False)
     except KeyError as exc:
@@ -79,15 +94,12 @@ def cmd_check(args) -> int:
 def cmd_train(args) -> int:
     from repair.fim.train import train
 
-    overrides = {}
-    for item in args.set or []:
-        key, _, _ = item.partition("=")
-        group, _, name = key.partition(".")
-        if not name or group not in ("model", "data", "tokenizer", "train"):
-            print(f"meshfim train: --set expects GROUP.NAME=VALUE (GROUP model/data/tokenizer/train), got {item!r}",
-                  file=sys.stderr)
-            return 2
-        overrides.setdefault(group, {}).update(parse_settings([f"{name}={item.split('=', 1)[1]}"]))
+    try:
+        overrides = {g: kv for g, kv in grouped_settings(args.set, ("model", "data", "tokenizer", "train")).items()
+                     if kv}
+    except ValueError as exc:
+        print(f"meshfim train: {exc}", file=sys.stderr)
+        return 2
     if not Path(args.data).exists():
         print(f"meshfim train: no such folder or manifest: {args.data}", file=sys.stderr)
         return 2
@@ -131,15 +143,11 @@ def cmd_repair(args) -> int:
     if args.ref_dir is None and args.ref is None:
         print("meshfim repair: give --ref-dir REFS (or --ref FILE for one mesh)", file=sys.stderr)
         return 2
-    groups = {"detect": {}, "region": {}, "gate": {}, "rounds": {}, "sampling": {}, "batch": {}}
-    for item in args.set or []:
-        key, _, val = item.partition("=")
-        group, _, name = key.partition(".")
-        if group not in groups or not name:
-            print(f"meshfim repair: --set expects detect.NAME=V, region.NAME=V, gate.NAME=V, rounds.NAME=V, "
-                  f"sampling.NAME=V or batch.NAME=V, got {item!r}", file=sys.stderr)
-            return 2
-        groups[group].update(parse_settings([f"{name}={val}"]))
+    try:
+        groups = grouped_settings(args.set, ("detect", "region", "gate", "rounds", "sampling", "batch"))
+    except ValueError as exc:
+        print(f"meshfim repair: {exc}", file=sys.stderr)
+        return 2
     try:
         det_cfg = DetectConfig().override(**groups["detect"])
         reg_cfg = RegionConfig().override(**groups["region"])
@@ -368,8 +376,8 @@ def main(argv=None) -> int:
     except Exception as exc:
         if os.environ.get("MESHFIM_TRACEBACK"):
             raise
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        print(f"meshfim {args.command}: internal error: {type(exc).__name__}: {first} "
+        from polymesh.mesh import first_line
+        print(f"meshfim {args.command}: internal error: {type(exc).__name__}: {first_line(exc)} "
               f"(MESHFIM_TRACEBACK=1 shows where)", file=sys.stderr)
         return 2
 

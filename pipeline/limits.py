@@ -24,6 +24,8 @@ import resource
 import signal
 import threading
 
+from polymesh.mesh import first_line
+
 
 class MeshTimeout(BaseException):
     """The mesh ran past its time limit."""
@@ -88,7 +90,7 @@ def mesh_limits(seconds: float | None, memory_bytes: int | None):
                          f"{(memory_bytes or 0) / 2 ** 30:.3g} GiB)") from None
     except RuntimeError as exc:
         if "can't allocate memory" in str(exc):   # torch's CPU allocator says it so
-            raise MeshMemory(f"memory: an allocation was refused: {str(exc).splitlines()[0]}") from None
+            raise MeshMemory(f"memory: an allocation was refused: {first_line(exc)}") from None
         raise
     finally:
         armed[0] = False

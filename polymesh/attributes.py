@@ -18,8 +18,8 @@ its own (flat) normal.
 
 PLY: every element and every vertex and face property (colours, normals, custom) with its
 declared type, the kept vertices' and faces' values exactly; a new vertex takes the values of
-the nearest input vertex (its position its own), a new face those of the kept face it shares
-most vertices with.  Written as binary little-endian PLY.
+the nearest input vertex (its position its own), the faces of a new patch those of its rim's
+most common face.  Written as binary little-endian PLY.
 
 GLB and GLTF (`_carry_gltf`): the whole document is kept and only the mesh primitive's
 accessors are new.  STL and OFF carry nothing more than their triangles.
@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .mesh import MeshError, PolyMesh
+from .mesh import MeshError, PolyMesh, first_line
 
 
 @dataclass
@@ -96,6 +96,13 @@ class Carried:
     data: bytes
     no_uv: list[int] = field(default_factory=list)   # new faces (output ids) left without UVs
     why: str = ""
+    not_carried: str = ""        # why the file holds the geometry only, when it does
+
+    def notes(self) -> dict:
+        """What a record says of it."""
+        if self.not_carried:
+            return {"attributes": f"not carried: {self.not_carried}"}
+        return {"no_uv_faces": self.no_uv, "no_uv_why": self.why} if self.no_uv else {}
 
 
 def kept_faces(before: PolyMesh, after: PolyMesh) -> np.ndarray:
@@ -117,16 +124,22 @@ def kept_faces(before: PolyMesh, after: PolyMesh) -> np.ndarray:
 
 def carry(data: bytes, ext: str, before: PolyMesh, after: PolyMesh) -> Carried:
     """The file of `after` in the format of `ext`, carrying what the input file `data` (whose
-    mesh is `before`) holds beside the geometry, where the format allows it."""
+    mesh is `before`) holds beside the geometry, where the format allows it.  Never loses the
+    repair: a file whose attributes cannot be carried (a glTF of several meshes, a malformed
+    `vt` index, ...) is written as geometry only, and `not_carried` says why."""
     from .io import mesh_bytes
 
-    if ext.lower() == ".ply":
-        return _carry_ply(data, before, after)
-    if ext.lower() in (".glb", ".gltf"):
-        return _carry_gltf(data, ext.lower(), before, after)
-    if ext.lower() != ".obj":
-        return Carried(mesh_bytes(after, ext))
-    return _carry_obj(ObjDocument.parse(data.decode("utf-8", errors="surrogateescape")), before, after)
+    ext = ext.lower()
+    try:
+        if ext == ".ply":
+            return _carry_ply(data, before, after)
+        if ext in (".glb", ".gltf"):
+            return _carry_gltf(data, ext, before, after)
+        if ext == ".obj":
+            return _carry_obj(ObjDocument.parse(data.decode("utf-8", errors="surrogateescape")), before, after)
+    except Exception as exc:      # attributes are carried where they can be; the geometry always is
+        return Carried(mesh_bytes(after, ext), not_carried=first_line(exc) or type(exc).__name__)
+    return Carried(mesh_bytes(after, ext))
 
 
 def _cycle_key(f) -> tuple:
@@ -439,8 +452,8 @@ def _face_values(el: PlyElement, i: int) -> list:
 
 def _carry_ply(data: bytes, before: PolyMesh, after: PolyMesh) -> Carried:
     """Every vertex and face property of the input, for the vertices and faces kept exactly;
-    a new vertex takes the properties of the nearest input vertex (its own position), a new
-    face those of the kept face it shares most vertices with."""
+    a new vertex takes the properties of the nearest input vertex (its own position), the
+    faces of a new patch those of its rim's most common face."""
     from scipy.spatial import cKDTree
 
     elements = read_ply_elements(data)

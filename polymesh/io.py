@@ -37,15 +37,16 @@ def _read_obj(path: Path) -> PolyMesh:
     face_lines: list[int] = []         # the line of each face, to name it when an index is past the end
     with open(path, "r", encoding="utf-8", errors="replace") as fh:
         for lineno, line in enumerate(fh, 1):
-            if line.startswith("v "):
-                parts = line.split()
+            parts = line.split()          # a statement's tag is its first word (attributes.ObjDocument's rule too)
+            tag = parts[0] if parts else ""
+            if tag == "v":
                 try:
                     verts.append([float(parts[1]), float(parts[2]), float(parts[3])])
                 except (IndexError, ValueError):
                     raise MeshError(f"bad vertex on line {lineno}") from None
-            elif line.startswith("f "):
+            elif tag == "f":
                 idx = []
-                for tok in line.split()[1:]:
+                for tok in parts[1:]:
                     try:
                         i = int(tok.split("/", 1)[0])
                     except ValueError:

@@ -21,6 +21,12 @@ class MeshError(ValueError):
     """An input mesh that cannot be used; the message is one line, fit for a report."""
 
 
+def first_line(exc: BaseException) -> str:
+    """An exception's message as one line for a report ('' when it has none)."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else ""
+
+
 @dataclass
 class PolyMesh:
     vertices: np.ndarray

@@ -331,3 +331,30 @@ def test_the_batch_repairs_a_hole_in_a_textured_glb_and_keeps_its_texture(tmp_pa
     assert all(any(k == o for o in it) for k in kept)       # the untouched triangles, in order, exact
     new = t1[n_kept:].ravel()
     np.testing.assert_allclose(uv1[new], pos1[new, :2] / 8, atol=1e-6)        # the grid's own map
+
+
+def test_attributes_that_cannot_be_carried_never_cost_the_repair(tmp_path):
+    """A malformed `vt` index, or a glTF of two meshes: the repaired geometry is written all
+    the same, and `not_carried` says why."""
+    import json as _json
+
+    from polymesh.attributes import _split_glb, _join_glb
+
+    text = textured_grid().replace("/8/1 ", "/x/1 ", 1)
+    (tmp_path / "g.obj").write_text(text.replace("/x/1 ", "/8/1 ", 1))
+    before = load(tmp_path / "g.obj")
+    after = fill_hole(before, [7, 8])
+    out = carry(text.encode(), ".obj", before, after)
+    assert out.not_carried and "not carried" in out.notes()["attributes"]
+    (tmp_path / "o.obj").write_bytes(out.data)
+    assert np.array_equal(load(tmp_path / "o.obj").faces, after.faces)
+    doc, blob = _split_glb(textured_glb())
+    doc["meshes"].append(_json.loads(_json.dumps(doc["meshes"][0])))
+    two = _join_glb(doc, blob)
+    (tmp_path / "g.glb").write_bytes(textured_glb())
+    before = load(tmp_path / "g.glb")
+    after = fill_hole(before, [14, 15])
+    out = carry(two, ".glb", before, after)
+    assert "more than one mesh" in out.not_carried
+    (tmp_path / "o.glb").write_bytes(out.data)
+    assert load(tmp_path / "o.glb").n_faces == after.n_faces

@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from configs import DataConfig, ModelConfig, TokenizerConfig, TrainConfig, load_preset
+from polymesh.mesh import first_line
 
 from .data import StepDataset, mesh_paths
 from .model import MeshFIM
@@ -98,8 +99,8 @@ def load_checkpoint(path, device="cpu") -> tuple[MeshFIM, dict, dict]:
         model = MeshFIM(cfgs["model"]).to(device)
         model.load_state_dict(ck["model"])
     except Exception as exc:
-        first = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
-        raise WeightsError(f"not a MeshFIM checkpoint: {path}: {type(exc).__name__}: {first}") from None
+        raise WeightsError(f"not a MeshFIM checkpoint: {path}: {type(exc).__name__}: "
+                           f"{first_line(exc)[:200]}") from None
     return model, cfgs, ck
 
 

@@ -37,9 +37,11 @@ from polymesh.transform import Similarity
 from polymesh.triangulate import triangulate
 
 
-def build(paths, folder: Path, first: int = 0):
+def build(paths, folder: Path, first: int = 0, refs: Path | None = None):
     """The set of `paths`, the dev meshes from index `first` on (each mesh's damage and seed
-    come from its index in the dev list)."""
+    come from its index in the dev list).  References: the clean mesh subdivided, or with
+    `refs` the file of the same name there (made by `../shared/tools/dense_refs.py`; a mesh
+    without one is left out)."""
     from bench.inject import jitter, make_damaged, subdivide_reference, visible_faces
 
     (folder / "in").mkdir(parents=True, exist_ok=True)
@@ -49,7 +51,9 @@ def build(paths, folder: Path, first: int = 0):
         rng = np.random.default_rng(5000 + i)
         clean = load(p)
         name = Path(p).stem
-        ref = subdivide_reference(clean)
+        if refs is not None and not (refs / Path(p).name).exists():
+            continue
+        ref = subdivide_reference(clean) if refs is None else load(refs / Path(p).name)
         kind = "flip" if i % 2 == 0 else "hole"
         n = int(rng.integers(1, 11 if kind == "flip" else 31))
         made = make_damaged(clean, kind, n, rng, visible_faces(clean), 1e-3)
@@ -130,6 +134,9 @@ def main(argv=None):
     ap.add_argument("--meshes", type=int, default=40)
     ap.add_argument("--start", type=int, default=0,
                     help="skip the first START dev meshes (a set held out from the first ones)")
+    ap.add_argument("--refs", type=Path, default=None,
+                    help="dense references, one per dev mesh of the same file name (made by "
+                         "../shared/tools/dense_refs.py from the dev meshes; default: each clean mesh subdivided)")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--repairers", default="meshfim,flip,graft,liepa,regraft,refill,drop")
     ap.add_argument("--out", default="bench_out/repair")
@@ -143,7 +150,7 @@ def main(argv=None):
     root = Path(args.out)
     paths = dev_meshes(Path(args.data), args.start + args.meshes)[args.start:]
     if not (root / "set" / "truth.json").exists():
-        build(paths, root / "set", first=args.start)
+        build(paths, root / "set", first=args.start, refs=args.refs)
     truth = json.loads((root / "set" / "truth.json").read_text())
     t0 = time.time()
     stats = repair_batch(root / "set" / "in", root / "set" / "refs", root / "out", workers=args.workers,

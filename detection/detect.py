@@ -204,15 +204,24 @@ def supported(c: Cluster, cfg: DetectConfig) -> bool:
 
 
 def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig(),
-           reference_surface: ReferenceSurface | None = None, measure_all: bool = False) -> Detection:
+           reference_cache: dict | None = None, measure_all: bool = False) -> Detection:
     """Run Alg. 1 on `mesh` against `reference` (both in input coordinates).  With
     `measure_all`, every cluster's local support is computed, not only where the filter
-    needs it (benchmarks)."""
+    needs it (benchmarks).  `reference_cache`: a dict kept across the calls on one reference
+    (the rounds of a repair), holding its unit-sphere copy and Embree scene per frame, so a
+    dense reference's BVH is built once, not once per round."""
     t0 = time.perf_counter()
     transform = Similarity.unit_sphere(np.concatenate([used_vertices(reference), used_vertices(mesh)]))
     mesh_u = transform.apply_mesh(mesh)
-    ref_u = transform.apply_mesh(reference)
-    ref_surface = reference_surface or ReferenceSurface(ref_u)
+    key = (transform.center.tobytes(), transform.scale)
+    if reference_cache is not None and key in reference_cache:
+        ref_u, ref_surface = reference_cache[key]
+    else:
+        ref_u = transform.apply_mesh(reference)
+        ref_surface = ReferenceSurface(ref_u)
+        if reference_cache is not None:
+            reference_cache.clear()              # one frame kept: the rounds' frame rarely moves
+            reference_cache[key] = ref_u, ref_surface
     rast = rasterizer(cfg.H)
     rast.upload_mesh("mesh", mesh_u)
     mesh_normals = triangle_normals(mesh_u)

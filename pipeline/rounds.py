@@ -61,6 +61,7 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
     frame = Similarity.unit_sphere(np.concatenate([used_vertices(reference), used_vertices(mesh)]))
     ref_u = frame.apply_mesh(reference)
     ref_normals = gate_mod.ReferenceNormals(ref_u)
+    reference_cache: dict = {}      # detection's copy of the reference, built once per frame
     cur = mesh                      # input coordinates
     n_input = mesh.n_faces
     origin = np.arange(mesh.n_faces)   # input face index of each current face, -1 if new
@@ -71,7 +72,7 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
     last_prints = set()
     for r in range(1, cfg.T + 2):
         t = time.perf_counter()
-        det = detect(cur, reference, det_cfg)
+        det = detect(cur, reference, det_cfg, reference_cache)
         secs["detect"] += time.perf_counter() - t
         n_points = int(sum(c.size for c in det.clusters))
         rec = {"round": r, "broken_points": n_points, "clusters": len(det.clusters),
@@ -98,7 +99,7 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
                 for t_, w_ in undo[3]:
                     alone = _merge(cur, origin, before_u, frame, [(t_, w_)])[0]
                     t0 = time.perf_counter()
-                    worse = sum(c.size for c in detect(alone, reference, det_cfg).clusters) > undo[2]
+                    worse = sum(c.size for c in detect(alone, reference, det_cfg, reference_cache).clusters) > undo[2]
                     secs["detect"] += time.perf_counter() - t0
                     if worse:
                         bad.add(_fingerprint(t_, w_))
@@ -129,9 +130,10 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
                 t = time.perf_counter()
                 patches = _propose(name, cur_u, target, context, ref_u, ref_normals, gate_cfg, cfg,
                                    meshfim, _round_seed(cfg.seed, r, gi), seen, closed)
-                secs["generate"] += time.perf_counter() - t
+                made = time.perf_counter() - t
+                secs["generate"] += made
                 if patches is None:
-                    entry["tried"].append({"repairer": name, "result": "not applicable"})
+                    entry["tried"].append({"repairer": name, "result": "not applicable", "seconds": round(made, 3)})
                     continue
                 t = time.perf_counter()
                 verdicts = []
@@ -149,7 +151,8 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
                         break
                 secs["gate"] += time.perf_counter() - t
                 best = next((v for v in verdicts if v.ok), verdicts[0] if verdicts else None)
-                entry["tried"].append({"repairer": name, "candidates": len(patches),
+                entry["tried"].append({"repairer": name, "candidates": len(patches), "seconds": round(made, 3),
+                                       "gate_seconds": round(time.perf_counter() - t, 3),
                                        "result": "accepted" if best is not None and best.ok else
                                        (best.reason if best is not None else "no candidate"),
                                        "gate": best.to_json() if best is not None else None,

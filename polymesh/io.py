@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -31,7 +32,43 @@ def _pack(face_lists: list[list[int]]) -> np.ndarray:
     return out
 
 
+def _read_obj_fast(data: bytes) -> PolyMesh | None:
+    """The common OBJ of a dense mesh (`v x y z` lines, faces all of one corner count with
+    plain positive indices, single spaces, any other statement not v or f) read with numpy, or
+    None: then the line-by-line reader decides (and names the line of any error)."""
+    lines = data.splitlines()
+    vl = [ln for ln in lines if ln[:2] == b"v "]
+    fl = [ln for ln in lines if ln[:2] == b"f "]
+    if len(vl) + len(fl) < 1000 or not fl:
+        return None
+    if any(ln.split(None, 1)[:1] in ([b"v"], [b"f"]) for ln in lines if ln[:2] not in (b"v ", b"f ")):
+        return None                      # a v or f statement written otherwise
+    spaces = {ln.count(b" ") for ln in vl} | {ln.count(b" ") + 10 for ln in fl}
+    k = max(spaces) - 10
+    if spaces != {3, k + 10} or k < 3:
+        return None                      # not one corner count, or not single-spaced
+    vb, fb = b" ".join(vl), b" ".join(fl)
+    if b"\t" in vb or b"\t" in fb or b"/" in fb:
+        return None
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")   # a token that is not a number: the slow reader's error
+        try:
+            v = np.fromstring(vb.replace(b"v", b" "), dtype=np.float64, sep=" ")
+            f = np.fromstring(fb.replace(b"f", b" "), dtype=np.int64, sep=" ")
+        except (ValueError, DeprecationWarning):
+            return None
+    if len(v) != 3 * len(vl) or len(f) != k * len(fl):
+        return None
+    f = f.reshape(-1, k) - 1
+    if f.min() < 0 or f.max() >= len(vl):
+        return None
+    return PolyMesh(v.reshape(-1, 3), f)
+
+
 def _read_obj(path: Path) -> PolyMesh:
+    fast = _read_obj_fast(path.read_bytes())
+    if fast is not None:
+        return fast
     verts: list[list[float]] = []
     faces: list[list[int]] = []
     face_lines: list[int] = []         # the line of each face, to name it when an index is past the end

@@ -293,3 +293,172 @@ def distance_near(points: np.ndarray, locator: TriangleLocator, vertices: np.nda
     if far.any():
         d[far] = distance_to_triangles(points[far], vertices, tris)
     return d
+
+
+class TriangleIndex:
+    """Exact nearest-triangle queries on one fixed triangle set, built once and asked many times
+    (a dense reference of 10^6 triangles: each query costs the triangles near the point, never
+    all of them).  The triangles are cut by longest-edge bisection into pieces of radius at most
+    R (corners from centroid), and a KD-tree holds the pieces' centroids: a triangle within d of
+    a point has a piece whose centroid is within d + R of it.  Distances are always measured to
+    the whole triangles, as `closest_on_triangles` does, and ties go to the lowest triangle id,
+    so the answers are the brute-force ones."""
+
+    def __init__(self, vertices: np.ndarray, tris: np.ndarray, normals: np.ndarray | None = None,
+                 piece_radius: float | None = None, max_pieces: int = 4_000_000):
+        """`normals` (T, 3): the triangles' normals, for the facing queries.  `piece_radius`:
+        R, where the queries ask within a known small distance of large triangles (a low-poly
+        mesh's); by default twice the median triangle's radius."""
+        from scipy.spatial import cKDTree
+
+        self.tv = np.asarray(vertices, dtype=np.float64)[tris]                # (T, 3, 3)
+        self.normals = normals
+        if len(self.tv) == 0:
+            self.R, self.owner, self.tree = 0.0, np.zeros(0, np.int64), None
+            return
+        centre = self.tv.mean(1)
+        radius = np.linalg.norm(self.tv - centre[:, None], axis=2).max(1)
+        # pieces about the size of a typical triangle, and never so many that the index
+        # outgrows the reference: a few large triangles among small ones are cut, the rest stay
+        area = 0.5 * np.linalg.norm(np.cross(self.tv[:, 1] - self.tv[:, 0], self.tv[:, 2] - self.tv[:, 0]), axis=1)
+        wanted = 2.0 * float(np.median(radius)) if piece_radius is None else piece_radius
+        limit = max(wanted, float(np.sqrt(area.sum() / (max_pieces / 4))), 1e-12)
+        pieces, self.owner = bisect_triangles(self.tv, limit, max_pieces)
+        pc = pieces.mean(1)
+        self.R = float(np.linalg.norm(pieces - pc[:, None], axis=2).max())
+        self.tree = cKDTree(pc)
+        self.middle, self.half = (pc.max(0) + pc.min(0)) / 2, (pc.max(0) - pc.min(0)) / 2
+
+    def __len__(self) -> int:
+        return len(self.tv)
+
+    def _pairs(self, points: np.ndarray, radius: np.ndarray, chunk: int):
+        """Chunks of (point, triangle) pairs of the triangles with a piece's centroid within
+        radius[i] of point i (a pair may come more than once)."""
+        n = len(points)
+        sizes = self.tree.query_ball_point(points, radius, return_length=True)
+        start = 0
+        while start < n:
+            stop = start + 1
+            total = int(sizes[start])
+            while stop < n and total + sizes[stop] <= chunk:
+                total += int(sizes[stop])
+                stop += 1
+            balls = self.tree.query_ball_point(points[start:stop], radius[start:stop], return_sorted=False)
+            pi = np.repeat(np.arange(start, stop), sizes[start:stop])
+            ti = self.owner[np.fromiter(itertools.chain.from_iterable(balls), np.int64, len(pi))]
+            if len(pi):
+                yield pi, ti
+            start = stop
+
+    def _distances(self, pi: np.ndarray, ti: np.ndarray, points: np.ndarray):
+        t = self.tv[ti]
+        cp = closest_points_on_triangles(points[pi], t[:, 0], t[:, 1], t[:, 2])
+        return np.linalg.norm(cp - points[pi], axis=1), cp
+
+    def closest(self, points: np.ndarray, max_dist: float = np.inf, facing: np.ndarray | None = None,
+                chunk: int = 2_000_000):
+        """(distance (n,), closest point (n, 3), triangle (n,)) of each point's nearest
+        triangle, as `closest_on_triangles`: a point with none within `max_dist` gets inf, NaN
+        and -1.  `facing` (n, 3) or (3,): only triangles whose normal has a positive dot
+        product with the point's count."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        n = len(points)
+        dist, near, tri = np.full(n, np.inf), np.full((n, 3), np.nan), np.full(n, -1, np.int64)
+        if n == 0 or self.tree is None:
+            return dist, near, tri
+        if facing is not None:
+            facing = np.broadcast_to(np.asarray(facing, dtype=np.float64), (n, 3))
+        # a point's nearest triangle is no farther than the nearest piece centroid
+        c0, _ = self.tree.query(points, k=1)
+        reach = np.minimum(c0, max_dist)
+        todo = np.arange(n)
+        while len(todo):
+            radius = reach[todo] + self.R
+            best = np.full(len(todo), np.inf)
+            for pi, ti in self._pairs(points[todo], radius, chunk):
+                if facing is not None:
+                    keep = np.einsum("ij,ij->i", facing[todo[pi]], self.normals[ti]) > 0
+                    pi, ti = pi[keep], ti[keep]
+                    if not len(pi):
+                        continue
+                d, cp = self._distances(pi, ti, points[todo])
+                d = np.where(d <= max_dist, d, np.inf)
+                order = np.lexsort((ti, d, pi))           # per point: nearest first, then lowest id
+                first = order[np.r_[True, pi[order][1:] != pi[order][:-1]]]
+                p = pi[first]
+                better = d[first] < best[p]
+                p, first = p[better], first[better]
+                best[p] = d[first]
+                dist[todo[p]], near[todo[p]], tri[todo[p]] = d[first], cp[first], ti[first]
+            # facing only: the nearest facing triangle may lie past the ball; widen it to that
+            # distance, or, where none faced, to twice the ball (up to max_dist)
+            if facing is None:
+                break
+            grown = np.minimum(np.maximum(2 * reach[todo], reach[todo] + self.R), max_dist)
+            need = np.where(np.isfinite(best), best, grown)
+            # a ball past every centroid already held every triangle
+            every = np.linalg.norm(np.abs(points[todo] - self.middle) + self.half, axis=1) <= reach[todo]
+            again = (need > reach[todo]) & ~every
+            reach[todo[again]] = need[again]
+            todo = todo[again]
+        return dist, near, tri
+
+    def distance(self, points: np.ndarray, max_dist: float = np.inf) -> np.ndarray:
+        """Distance to the nearest triangle (inf past `max_dist`)."""
+        return self.closest(points, max_dist)[0]
+
+    def pairs_within(self, points: np.ndarray, eps: float, chunk: int = 2_000_000):
+        """Chunks of every (point, triangle) pair closer than eps (a pair may come more than once)."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        if len(points) == 0 or self.tree is None:
+            return
+        radius = np.full(len(points), eps + self.R)
+        for pi, ti in self._pairs(points, radius, chunk):
+            d, _ = self._distances(pi, ti, points)
+            hit = d <= eps
+            yield pi[hit], ti[hit]
+
+    def within(self, points: np.ndarray, eps: float, facing: np.ndarray | None = None) -> np.ndarray:
+        """Whether each point lies within eps of a triangle (facing its way, with `facing`)."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        n = len(points)
+        out = np.zeros(n, bool)
+        if n == 0 or self.tree is None:
+            return out
+        if facing is not None:
+            facing = np.broadcast_to(np.asarray(facing, dtype=np.float64), (n, 3))
+
+        def hits(pi, ti):
+            ok = self._distances(pi, ti, points)[0] <= eps
+            if facing is not None:
+                ok &= np.einsum("ij,ij->i", facing[pi], self.normals[ti]) > 0
+            return pi[ok]
+
+        # most points that are near are near one of their nearest pieces' triangles: those
+        # first, then the whole ball only for the others
+        k = min(4, len(self.owner))
+        d, j = self.tree.query(points, k=k, distance_upper_bound=eps + self.R)
+        d, j = d.reshape(n, k), j.reshape(n, k)
+        pi, slot = np.nonzero(np.isfinite(d))
+        out[hits(pi, self.owner[j[pi, slot]])] = True
+        rest = np.flatnonzero(~out & np.isfinite(d[:, 0]))
+        for pi, ti in self._pairs(points[rest], np.full(len(rest), eps + self.R), 2_000_000):
+            out[hits(rest[pi], ti)] = True
+        return out
+
+    def labels_within(self, points: np.ndarray, eps: float, labels: np.ndarray) -> np.ndarray:
+        """How many distinct `labels` (one per triangle) the triangles within eps of each point carry."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        found = [np.stack([pi, labels[ti]], 1) for pi, ti in self.pairs_within(points, eps)]
+        pairs = np.unique(np.concatenate(found), axis=0) if found else np.zeros((0, 2), np.int64)
+        return np.bincount(pairs[:, 0], minlength=len(points)) if len(points) else np.zeros(0, np.int64)
+
+
+def mesh_index(mesh, piece_radius: float | None = None) -> TriangleIndex:
+    """The `TriangleIndex` of a PolyMesh's render triangles (with their normals, for the facing
+    queries), built once per mesh object and piece radius."""
+    from .triangulate import triangle_normals, triangulate
+
+    return mesh.cached(("triangle_index", piece_radius),
+                       lambda: TriangleIndex(mesh.vertices, triangulate(mesh)[0], triangle_normals(mesh), piece_radius))

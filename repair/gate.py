@@ -27,8 +27,7 @@ from polymesh import PolyMesh
 from polymesh.graph import (boundary_edges, edge_island, key_lookup, misoriented_edges, nonmanifold_edges,
                             open_half_edges, region_boundary_vertices)
 from polymesh.facing import inverted_faces
-from polymesh.proximity import (closest_on_triangles, distance_to_triangles, labels_within, segments_along,
-                                within_distance)
+from polymesh.proximity import TriangleIndex, closest_on_triangles, mesh_index, segments_along, within_distance
 from polymesh.sampling import sample_surface
 from polymesh.rays import RayScene
 from polymesh.triangulate import triangle_normals, triangulate
@@ -64,14 +63,18 @@ class GateResult:
 
 class ReferenceNormals(RayScene):
     """The reference (unit-sphere frame) for the facing and on-reference tests: an Embree BVH
-    and exact distances."""
+    for rays and a `TriangleIndex` for exact distances, each built once per mesh."""
+
+    @property
+    def index(self) -> TriangleIndex:
+        return mesh_index(self.mesh)
 
     def distance(self, points: np.ndarray, max_dist: float) -> np.ndarray:
-        return distance_to_triangles(points, self.mesh.vertices, self.tris, max_dist=max_dist)
+        return self.index.distance(points, max_dist)
 
     def within(self, points: np.ndarray, eps: float) -> np.ndarray:
         """Whether each point lies within eps of the reference (exact)."""
-        return within_distance(points, self.mesh.vertices, self.tris, eps)
+        return self.index.within(points, eps)
 
     def parts_within(self, points: np.ndarray, eps: float) -> np.ndarray:
         """How many of the reference's parts have a triangle within eps of each point (exact).
@@ -86,7 +89,7 @@ class ReferenceNormals(RayScene):
             return connected_components(adj, directed=False)[1][t[:, 0]]
 
         labels = self.mesh.cached("triangle_parts", parts)
-        return labels_within(points, self.mesh.vertices, self.tris, labels, eps)
+        return self.index.labels_within(points, eps, labels)
 
 
 def _edge_set(edges: np.ndarray) -> set:

@@ -36,8 +36,8 @@ from configs import GateConfig
 from polymesh import PolyMesh
 from polymesh.facing import inverted_faces
 from polymesh.graph import face_adjacency, open_half_edges, rim_cycles
-from polymesh.proximity import distance_to_triangles, segment_distance, segments_along, within_distance
-from polymesh.triangulate import triangle_normals, triangulate
+from polymesh.proximity import TriangleIndex, distance_to_triangles, mesh_index, segment_distance, segments_along
+from polymesh.triangulate import triangulate
 
 from .gate import Patch
 from .liepa import FIT_TOLERANCE, _loose_piece, _runs, _target_loops, fill_new_openings, project_onto, refine, triangulate_loop
@@ -444,6 +444,23 @@ def _segments(P: np.ndarray, closed: bool):
     return e[:, 0], e[:, 1]
 
 
+def _bare(cover: PolyMesh, reference, W: np.ndarray, T: np.ndarray, near: np.ndarray, gap: float) -> np.ndarray:
+    """Which reference triangles `near` (ids into the welded reference W[T]) no surface of
+    `cover` facing the same way covers (a thin part's other side is no cover): neither their
+    centre within gap / 2 of it nor any of their inner points within gap / 4.  Each triangle is
+    judged once per cover mesh, however many candidates ask."""
+    memo = cover.cached(("bare_reference", id(reference), gap), lambda: np.full(len(T), -1, np.int8))
+    todo = near[memo[near] < 0]
+    if len(todo):
+        index = mesh_index(cover, gap)            # asked within gap / 2 of low-poly faces
+        rn = reference.normals[todo]
+        bare = ~index.within(W[T[todo]].mean(1), gap / 2, facing=rn)
+        inner = _inner_points(W[T[todo[bare]]], gap / 4).reshape(-1, 3)
+        bare[bare] = ~index.within(inner, gap / 4, facing=np.repeat(rn[bare], 3, 0)).reshape(-1, 3).any(1)
+        memo[todo] = bare
+    return memo[near] == 1
+
+
 def _graft(mesh, target, reference, cover, welded_ref, Vx, chains, keys, rebuild, flat_deg, gap, seams=None,
            more=()):
     """Cut the piece along the chains (ids into Vx, closed or not), then stitch it (both
@@ -452,14 +469,12 @@ def _graft(mesh, target, reference, cover, welded_ref, Vx, chains, keys, rebuild
     chains it may be stitched to, those within reach of the chains."""
     W, T, rim_keys = welded_ref
     cen = W[T].mean(1)
-    ctris, _ = triangulate(cover)
     segs = [_segments(Vx[ids], c) for ids, c in chains]
     A_all = np.concatenate([a for a, _ in segs])
     B_all = np.concatenate([b for _, b in segs])
     edge = float(np.mean(np.linalg.norm(A_all - B_all, axis=1)))
     c = A_all.mean(0)
     reach = float(np.linalg.norm(A_all - c, axis=1).max()) * 4 + 5 * gap
-    cn = triangle_normals(cover)
     # the piece is cut from the reference triangles within `reach` of the chains; at a border,
     # where it runs on to that ball's edge (a sheet or an open part lost all but a face or
     # two), the ball is doubled, up to the whole unit sphere
@@ -467,12 +482,7 @@ def _graft(mesh, target, reference, cover, welded_ref, Vx, chains, keys, rebuild
         near = np.flatnonzero(np.linalg.norm(cen - c, axis=1) < reach)
         if not len(near):
             return "no reference near the loops"
-        inner = _inner_points(W[T[near]], gap / 4).reshape(-1, 3)
-        # covered by mesh surface facing the same way only: a thin part's other side is no cover
-        rn = reference.normals[near]
-        on_c = within_distance(cen[near], cover.vertices, ctris, gap / 2, facing=(rn, cn))
-        on_i = within_distance(inner, cover.vertices, ctris, gap / 4, facing=(np.repeat(rn, 3, 0), cn))
-        bare = ~on_c & ~on_i.reshape(-1, 3).any(1)
+        bare = _bare(cover, reference, W, T, near, gap)
         if not bare.any():
             return "the mesh covers the reference near the loops"
         adj = face_adjacency(PolyMesh(W, T[near]))          # the near triangles across shared edges
@@ -523,8 +533,8 @@ def _graft(mesh, target, reference, cover, welded_ref, Vx, chains, keys, rebuild
     corner[used] = segment_distance(W[used], A_all, B_all) <= gap / 2
     inside = chosen & ~corner[T[near]].any(1)
     # the strips' distance from the reference, over its triangles near the loops only
-    near_tris = reference.tris[near]
-    distance = lambda q: distance_to_triangles(q, reference.mesh.vertices, near_tris, max_dist=0.05)  # noqa: E731
+    near_index = TriangleIndex(reference.mesh.vertices, reference.tris[near])
+    distance = lambda q: near_index.distance(q, 0.05)  # noqa: E731
     out, why = [], None
     for piece in ([inside, chosen] if inside.any() and inside.sum() < chosen.sum() else [chosen]):
         p = _stitch(mesh, target, reference, T[near[piece]], W, Vx, chains, keys, rebuild, flat_deg, gap,

@@ -22,7 +22,7 @@ from configs import GateConfig
 from polymesh import PolyMesh
 from polymesh.graph import edge_groups, face_adjacency, open_half_edges, rim_cycles
 from polymesh.facing import inverted_faces
-from polymesh.proximity import closest_on_triangles, distance_to_triangles
+from polymesh.proximity import distance_to_triangles
 from polymesh.sampling import sample_surface
 from polymesh.triangulate import triangulate
 
@@ -272,12 +272,7 @@ def project_onto(reference, points: np.ndarray, normal: np.ndarray, max_dist: fl
     side (normal . n > 0; `normal` one for all (3,) or one per point (n, 3)), within
     max_dist; points with none that near stay.  Facing triangles only: a thin shell's far
     side is never chosen over its near one."""
-    if normal.ndim == 1:
-        facing = reference.normals @ normal > 0
-        d, near = closest_on_triangles(points, reference.mesh.vertices, reference.tris[facing], max_dist)
-    else:
-        d, near = closest_on_triangles(points, reference.mesh.vertices, reference.tris, max_dist,
-                                       facing=(normal, reference.normals))
+    d, near, _ = reference.index.closest(points, max_dist, facing=normal)
     ok = d <= max_dist
     out = points.copy()
     out[ok] = near[ok]

@@ -259,6 +259,84 @@ def test_within_distance_is_the_exact_distance_test():
         np.testing.assert_array_equal(within_distance(p, v, t, eps, facing=(pn, tn)), exact)
 
 
+def test_triangle_index_answers_as_brute_force():
+    """The index built once gives the brute force's distances, closest points and (lowest id
+    on ties) triangles, with and without max_dist and the facing rule, on a sphere with a big
+    triangle across it and a fan of slivers (pieces of very different sizes); within and
+    labels_within agree with the exact distances."""
+    import trimesh
+
+    from polymesh.proximity import TriangleIndex, closest_on_triangles, labels_within
+
+    s = trimesh.creation.icosphere(3)
+    n = 300
+    a = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    fan_v = np.concatenate([[[0.0, 0, 1.3]], np.stack([np.cos(a), np.sin(a), 1.3 + 0 * a], 1)])
+    fan_t = np.stack([np.zeros(n, int), 1 + np.arange(n), 1 + (np.arange(n) + 1) % n], 1)
+    v = np.concatenate([np.asarray(s.vertices), [[-1.0, -1.0, 0.0], [1.0, -1.0, 0.0], [0.0, 1.5, 0.0]], fan_v])
+    k = len(s.vertices)
+    t = np.concatenate([np.asarray(s.faces), [[k, k + 1, k + 2]], fan_t + k + 3])
+    tn = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
+    index = TriangleIndex(v, t, tn)
+    rng = np.random.default_rng(7)
+    p = rng.normal(size=(3000, 3))
+    p = p / np.linalg.norm(p, axis=1, keepdims=True) * rng.uniform(0.5, 1.6, (3000, 1))
+    p = np.concatenate([p, v[t[:50]].mean(1), v[:50]])       # centroids and corners: ties between triangles
+    pn = rng.normal(size=p.shape)
+    for facing in (None, pn):
+        brute_d, brute_q = closest_on_triangles(p, v, t, facing=None if facing is None else (facing, tn))
+        d, q, tri = index.closest(p, facing=facing)
+        np.testing.assert_array_equal(d, brute_d)
+        np.testing.assert_array_equal(q, brute_q)
+        assert (tri >= 0).all()
+        for max_dist in (0.01, 0.1):
+            dm, qm, tm = index.closest(p, max_dist, facing=facing)
+            near = brute_d <= max_dist
+            assert 0 < near.sum() < len(p)
+            np.testing.assert_array_equal(dm[near], brute_d[near])
+            np.testing.assert_array_equal(qm[near], brute_q[near])
+            assert np.isinf(dm[~near]).all() and (tm[~near] == -1).all()
+    brute_d = closest_on_triangles(p, v, t)[0]
+    labels = np.r_[np.zeros(len(s.faces), int), 1, np.full(n, 2)]
+    for eps in (1e-3, 0.05, 0.4):
+        np.testing.assert_array_equal(index.within(p, eps), brute_d <= eps)
+        np.testing.assert_array_equal(index.labels_within(p, eps, labels), labels_within(p, v, t, labels, eps))
+    assert index.R < 0.2                          # the big triangle and the long slivers were cut
+    # no triangle faces the points' way anywhere: every one is looked at, and none is the answer
+    sq = TriangleIndex(v[:3], np.array([[0, 1, 2]]), np.array([[0.0, 0, 1]]))
+    d, q, tri = sq.closest(p[:20], facing=np.array([0.0, 0, -1]))
+    assert np.isinf(d).all() and np.isnan(q).all() and (tri == -1).all()
+
+
+@pytest.mark.parametrize("corners", [3, 4])
+def test_dense_obj_is_read_with_numpy_as_line_by_line(tmp_path, monkeypatch, corners):
+    """A dense mesh's OBJ (one corner count, plain indices) goes through the numpy reader and
+    reads exactly as the line-by-line reader does; anything else falls back to it, errors and
+    their line numbers included."""
+    import polymesh.io as io
+
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=(1500, 3)) * 10.0 ** rng.integers(-5, 5, (1500, 1))
+    f = rng.integers(0, len(v), (1200, corners))
+    text = "# dense\nmtllib x.mtl\n" + "".join(f"v {a!r} {b!r} {c!r}\n" for a, b, c in v.tolist()) + \
+        "vn 0 0 1\n" + "".join("f " + " ".join(str(i + 1) for i in row) + "\n" for row in f)
+    path = tmp_path / "dense.obj"
+    path.write_text(text)
+    assert io._read_obj_fast(path.read_bytes()) is not None
+    fast = load(path)
+    monkeypatch.setattr(io, "_read_obj_fast", lambda data: None)
+    slow = load(path)
+    np.testing.assert_array_equal(fast.vertices, slow.vertices)
+    np.testing.assert_array_equal(fast.faces, slow.faces)
+    monkeypatch.undo()
+    for other in (text + "f 1 2 3 4 5\n", text + " v 1 2 3\n", text.replace("f 1", "f 1/1", 1),
+                  text + f"f 1 2 {len(v) + 7}\n", text + "v 1 2 nan3\n"):
+        assert io._read_obj_fast(other.encode()) is None
+    path.write_text(text + f"f 1 2 {len(v) + 7}\n")
+    with pytest.raises(MeshError, match=f"line {text.count(chr(10)) + 1} has vertex index {len(v) + 7}"):
+        load(path)
+
+
 def test_bisection_covers_each_triangle_exactly_with_small_pieces():
     from polymesh.proximity import bisect_triangles
     from polymesh.triangulate import triangle_areas

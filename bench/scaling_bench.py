@@ -1,0 +1,128 @@
+"""Cost against the reference's size: the repair bench's dev meshes and damages (holes and
+flips, every fourth mesh also a clean copy) against references from ~10^3 to ~10^6 triangles,
+printing per stage (reading the reference, one detection, the repair and its detection,
+generation by each repairer and gate) the seconds and each mesh's peak memory.
+
+Rows: `subdivided` (each clean mesh subdivided, as in the other benches) and each
+`--refs NAME=DIR`: references of the dev meshes by file name, made with
+`../shared/tools/dense_refs.py` (its own venv is fine), e.g. for the first 10 dev meshes:
+
+    mkdir dev10 && for p in $(.venv/bin/python -m bench.scaling_bench --list --meshes 10); do ln -s "$PWD/$p" dev10/; done
+    python ../shared/tools/dense_refs.py dev10 refs/remesh --kind remesh
+    python ../shared/tools/dense_refs.py dev10 refs/mc256 --kind mc
+    python ../shared/tools/dense_refs.py dev10 refs/mc512 --kind mc --res 512 --mc-cap 1000000
+    .venv/bin/python -m bench.scaling_bench --meshes 10 --refs remesh=refs/remesh \\
+        --refs mc256=refs/mc256 --refs mc512=refs/mc512
+
+A mesh runs in a fresh process, so its peak memory is its own; the meshes run one after another.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def one(mesh_path: str, ref_path: str) -> dict:
+    """Read, detect and repair one mesh against one reference file; the figures as a dict."""
+    from configs import DetectConfig
+    from detection.detect import detect
+    from pipeline.rounds import repair_mesh
+    from polymesh import load
+
+    mesh = load(mesh_path)
+    t = time.perf_counter()
+    ref = load(ref_path)
+    read = time.perf_counter() - t
+    t = time.perf_counter()
+    detect(mesh, ref, DetectConfig())
+    check = time.perf_counter() - t
+    res = repair_mesh(mesh, ref)
+    by = {}
+    for r in res.rounds:
+        for e in r["regions"]:
+            for tr in e["tried"]:
+                by[tr["repairer"]] = by.get(tr["repairer"], 0.0) + tr.get("seconds", 0.0)
+    return {"ref_faces": int(ref.n_faces), "read": read, "check": check, "status": res.status,
+            "faces_added": res.faces_added, "seconds": res.seconds, "by_repairer": by,
+            "peak_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20}
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--data", default="../shared/data")
+    ap.add_argument("--meshes", type=int, default=10)
+    ap.add_argument("--refs", action="append", default=[], metavar="NAME=DIR",
+                    help="a row of dense references (repeatable)")
+    ap.add_argument("--out", default="bench_out/scaling")
+    ap.add_argument("--list", action="store_true", help="print the dev meshes' paths and stop")
+    ap.add_argument("--one", nargs=2, metavar=("MESH", "REF"), help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.one:
+        print(json.dumps(one(*args.one)))
+        return
+    from bench.detection_bench import dev_meshes
+    from bench.repair_bench import build
+
+    paths = dev_meshes(Path(args.data), args.meshes)
+    if args.list:
+        print("\n".join(paths))
+        return
+    rows = [("subdivided", None)] + [tuple(r.split("=", 1)) for r in args.refs]
+    root = Path(args.out)
+    results = {}
+    for name, folder in rows:
+        rows_dir = root / name
+        if not (rows_dir / "truth.json").exists():
+            build(paths, rows_dir, refs=None if folder is None else Path(folder))
+        truth = json.loads((rows_dir / "truth.json").read_text())
+        for m in sorted(truth):
+            stem = Path(m).stem
+            ref = (rows_dir / "refs" / f"{stem}.ply") if folder is None else \
+                Path(folder) / (Path(truth[m]["clean"]).name)
+            out = subprocess.run([sys.executable, "-m", "bench.scaling_bench", "--one", str(rows_dir / "in" / m), str(ref)],
+                                 capture_output=True, text=True)
+            if out.returncode != 0:
+                print(f"{name} {m}: failed: {out.stderr.strip().splitlines()[-1:]}", flush=True)
+                continue
+            r = json.loads(out.stdout.strip().splitlines()[-1])
+            results.setdefault(name, {})[m] = r
+            print(f"{name:>10} {m[:48]:48} ref {r['ref_faces']:>8} tris  read {r['read']:5.1f} s  check "
+                  f"{r['check']:5.1f} s  repair {r['seconds']['total']:6.1f} s  peak {r['peak_gb']:.2f} GB  {r['status']}",
+                  flush=True)
+    (root / "results.json").write_text(json.dumps(results, indent=1))
+    base = results.get("subdivided", {})
+    print("\n| reference | meshes | triangles (median) | read s | check s | repair s (mean) | ratio to subdivided "
+          "| detect s | generate s | gate s | peak GB (max) | repaired |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for name, _ in rows:
+        rs = results.get(name, {})
+        if not rs:
+            continue
+        v = list(rs.values())
+        same = [m for m in rs if m in base]
+        ratio = (np.mean([rs[m]["seconds"]["total"] for m in same]) /
+                 max(np.mean([base[m]["seconds"]["total"] for m in same]), 1e-9)) if same else float("nan")
+        mean = lambda k: float(np.mean([x["seconds"].get(k, 0.0) for x in v]))  # noqa: E731
+        print(f"| {name} | {len(v)} | {int(np.median([x['ref_faces'] for x in v]))} | "
+              f"{np.mean([x['read'] for x in v]):.2f} | {np.mean([x['check'] for x in v]):.2f} | {mean('total'):.1f} | "
+              f"{ratio:.2f} | {mean('detect'):.1f} | {mean('generate'):.1f} | {mean('gate'):.1f} | "
+              f"{max(x['peak_gb'] for x in v):.2f} | {sum(x['status'] != 'broken' for x in v)}/{len(v)} |")
+    reps = sorted({k for r in results.values() for x in r.values() for k in x["by_repairer"]})
+    print("\ngeneration seconds by repairer (mean per mesh)\n\n| reference | " + " | ".join(reps) + " |")
+    print("|---|" + "---|" * len(reps))
+    for name, _ in rows:
+        v = list(results.get(name, {}).values())
+        if v:
+            print(f"| {name} | " + " | ".join(f"{np.mean([x['by_repairer'].get(k, 0.0) for x in v]):.1f}"
+                                             for k in reps) + " |")
+
+
+if __name__ == "__main__":
+    main()

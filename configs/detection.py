@@ -22,9 +22,9 @@ class DetectConfig(Overridable):
     # the paper's test.
     back_facing: float = 0.05
     # A confirmed reference hit must face the camera by at least this much
-    # (n_ref . d < -ref_facing).  eps_dot is the paper's choice; see the README's benchmark.
+    # (n_ref . d < -ref_facing).  eps_dot is the paper's choice; see docs/benchmarks.md.
     ref_facing: float = 0.2
-    # Sheet guards (ours; 0 disables, see the README benchmark): no confirmation where the
+    # Sheet guards (ours; 0 disables, see docs/algorithms.md): no confirmation where the
     # reference has a surface facing away less than sheet_gap behind its first hit, or where
     # the mesh has a camera-facing surface less than mesh_sheet_gap behind the back face seen.
     sheet_gap: float = 0.01
@@ -104,5 +104,5 @@ class RegionConfig(Overridable):
     # Ours, off (0 = the paper): a hole cluster also seeds the faces whose open edge passes
     # within rim_gap of its points (the hole's rim), not only the nearest faces.  0.05 gave
     # +0.4 points of detection recall, but in the repair benchmark a region it added got a
-    # MeshFIM patch that passed the gate and made the mesh worse (README).
+    # MeshFIM patch that passed the gate and made the mesh worse (docs/changelog.md).
     rim_gap: float = 0.0

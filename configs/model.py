@@ -15,7 +15,7 @@ from ._base import Overridable
 
 @dataclass(frozen=True)
 class TokenizerConfig(Overridable):
-    bits: int = 8            # coordinate quantization (ours: chosen by bench/tokenizer_bench.py, README)
+    bits: int = 8            # coordinate quantization (ours: chosen by bench/tokenizer_bench.py, docs/benchmarks.md)
     frame: str = "region"    # "region": the region's own bounding cube; "mesh": the whole mesh's unit sphere (paper)
     frame_margin: float = 0.05  # region frame: cube half-side = (1 + margin) * half the largest extent
 
@@ -74,7 +74,7 @@ class TrainConfig(Overridable):
     betas: tuple = (0.9, 0.95)
     grad_clip: float = 1.0
     bf16: str = "auto"           # autocast: "auto" = on CUDA only (this EPYC has no native bf16:
-                                 # measured 25x slower than fp32 on CPU), "true", "false"
+                                 # a step 17x slower than fp32 on CPU, 51 s vs 3.0 s), "true", "false"
     eval_every: int = 500
     eval_batches: int = 8
     ckpt_every: int = 200

@@ -9,6 +9,10 @@ and clustering, with the coverage test on and off (the off figures recluster the
 points of the same run, which is exactly what coverage=False computes).
 
     python -m bench.detection_bench --data ../shared/data --limit 180 --workers 2 --out bench_out/detection.jsonl
+    python -m bench.detection_bench --limit 40 --refs REFS/remesh --out bench_out/detection-remesh.jsonl
+
+With `--refs`, the references are dense ones made from the dev meshes by
+`../shared/tools/dense_refs.py` (`--kind remesh` or `mc`), as a generator's would be.
 """
 from __future__ import annotations
 
@@ -44,14 +48,16 @@ def _init_worker(core: int | None):
             pass
 
 
-def variants(index: int, path: str, sigma: float):
-    """The reference and the five jittered copies of dev mesh `index` (deterministic)."""
+def variants(index: int, path: str, sigma: float, refs: str | None = None):
+    """The reference and the five jittered copies of dev mesh `index` (deterministic; the
+    copies do not depend on the reference).  The reference: the clean mesh subdivided, or with
+    `refs` the file of the mesh's name in that folder (`../shared/tools/dense_refs.py`)."""
     from bench.inject import jitter, make_damaged, subdivide_reference, visible_faces
     from polymesh import load
 
     rng = np.random.default_rng(1000 + index)
     clean = load(path)
-    ref = subdivide_reference(clean)
+    ref = subdivide_reference(clean) if refs is None else load(Path(refs) / Path(path).name)
     vis = visible_faces(clean)
     for kind, size in VARIANTS:
         if isinstance(size, str):
@@ -80,13 +86,13 @@ def hits(det, clusters, defect) -> list[bool]:
 
 
 def run_mesh(args):
-    index, path, sigma, configs = args
+    index, path, sigma, configs, refs = args
     from configs import DetectConfig
     from detection.cluster import cluster_points
     from detection.detect import BACKFACE, detect
 
     out = []
-    for kind, n, clean, ref, mesh, defect in variants(index, path, sigma):
+    for kind, n, clean, ref, mesh, defect in variants(index, path, sigma, refs):
         for name, overrides in configs.items():
             cfg = DetectConfig().override(**overrides)
             det = detect(mesh, ref, cfg, measure_all=True)
@@ -187,6 +193,9 @@ def main(argv=None):
     ap.add_argument("--sigma", type=float, default=1e-3, help="vertex jitter, fraction of the bounding radius")
     ap.add_argument("--config", action="append", default=[], metavar="NAME:k=v,k=v",
                     help="extra detection configurations to compare (default: the shipped defaults)")
+    ap.add_argument("--refs", default=None,
+                    help="dense references, one per dev mesh of the same file name (made by "
+                         "../shared/tools/dense_refs.py; meshes without one are left out; default: the clean mesh subdivided)")
     ap.add_argument("--out", default="bench_out/detection.jsonl")
     ap.add_argument("--from-jsonl", help="only print the tables of an earlier run's JSONL")
     args = ap.parse_args(argv)
@@ -200,7 +209,8 @@ def main(argv=None):
         configs[name] = {k: (v.lower() == "true" if v.lower() in ("true", "false") else float(v) if "." in v or "e" in v else int(v))
                          for k, v in (x.split("=") for x in kv.split(",") if x)}
     paths = dev_meshes(Path(args.data), args.limit)
-    jobs = [(i, p, args.sigma, configs) for i, p in enumerate(paths)]
+    jobs = [(i, p, args.sigma, configs, args.refs) for i, p in enumerate(paths)
+            if args.refs is None or (Path(args.refs) / Path(p).name).exists()]
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     from pipeline.progress import Progress  # bench may use the pipeline's progress bar
 
@@ -227,7 +237,7 @@ def main(argv=None):
                 rows.extend(res)
                 fh.write("".join(json.dumps(r) + "\n" for r in res))
                 bar.update(1)
-    print(f"{len(paths)} dev meshes, jitter sigma {args.sigma} of the bounding radius, "
+    print(f"{len(jobs)} dev meshes ({'references from ' + args.refs if args.refs else 'subdivided references'}), jitter sigma {args.sigma} of the bounding radius, "
           f"{time.time() - t0:.0f} s wall on {args.workers} worker(s), one core each")
     print(tables(rows))
 

@@ -719,15 +719,13 @@ def test_bad_weights_or_an_unwritable_out_are_one_line_before_any_work(tmp_path)
 @pytest.mark.slow
 def test_ctrl_c_stops_with_one_line_and_the_same_command_resumes(tmp_path):
     meshes, refs = _tree(tmp_path)
-    originals = sorted(meshes.glob("*.obj"))
-    for k in range(4):                  # work left when the first mesh is done, however busy the machine
-        for m in originals:
-            shutil.copy(m, meshes / f"{m.stem}__{k}.obj")
-            shutil.copy(refs / f"{m.stem}.ply", refs / f"{m.stem}__{k}.ply")
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "pipeline.cli", "repair", str(meshes), "--ref-dir", str(refs),
            "--out", str(out), "--workers", "0", *FAST]
-    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # SIGINT as a terminal delivers it, even where this test runs in the background (a shell
+    # starts background jobs with SIGINT ignored, and a child inherits that)
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 300
     while time.time() < deadline and not list((out / "records").glob("*.json")):
         time.sleep(0.05)

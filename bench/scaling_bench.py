@@ -61,6 +61,7 @@ def main(argv=None):
     ap.add_argument("--refs", action="append", default=[], metavar="NAME=DIR",
                     help="a row of dense references (repeatable)")
     ap.add_argument("--out", default="bench_out/scaling")
+    ap.add_argument("--timeout", type=float, default=1800, help="seconds per mesh before it counts as not finished")
     ap.add_argument("--list", action="store_true", help="print the dev meshes' paths and stop")
     ap.add_argument("--one", nargs=2, metavar=("MESH", "REF"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
@@ -86,8 +87,13 @@ def main(argv=None):
             stem = Path(m).stem
             ref = (rows_dir / "refs" / f"{stem}.ply") if folder is None else \
                 Path(folder) / (Path(truth[m]["clean"]).name)
-            out = subprocess.run([sys.executable, "-m", "bench.scaling_bench", "--one", str(rows_dir / "in" / m), str(ref)],
-                                 capture_output=True, text=True)
+            try:
+                out = subprocess.run([sys.executable, "-m", "bench.scaling_bench", "--one", str(rows_dir / "in" / m),
+                                      str(ref)], capture_output=True, text=True, timeout=args.timeout)
+            except subprocess.TimeoutExpired:
+                print(f"{name:>10} {m[:48]:48} not finished in {args.timeout:.0f} s", flush=True)
+                results.setdefault(name, {})[m] = None
+                continue
             if out.returncode != 0:
                 print(f"{name} {m}: failed: {out.stderr.strip().splitlines()[-1:]}", flush=True)
                 continue
@@ -97,12 +103,13 @@ def main(argv=None):
                   f"{r['check']:5.1f} s  repair {r['seconds']['total']:6.1f} s  peak {r['peak_gb']:.2f} GB  {r['status']}",
                   flush=True)
     (root / "results.json").write_text(json.dumps(results, indent=1))
-    base = results.get("subdivided", {})
+    base = {m: r for m, r in results.get("subdivided", {}).items() if r is not None}
     print("\n| reference | meshes | triangles (median) | read s | check s | repair s (mean) | ratio to subdivided "
           "| detect s | generate s | gate s | peak GB (max) | repaired |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name, _ in rows:
-        rs = results.get(name, {})
+        rs = {m: r for m, r in results.get(name, {}).items() if r is not None}
+        unfinished = sum(r is None for r in results.get(name, {}).values())
         if not rs:
             continue
         v = list(rs.values())
@@ -113,12 +120,13 @@ def main(argv=None):
         print(f"| {name} | {len(v)} | {int(np.median([x['ref_faces'] for x in v]))} | "
               f"{np.mean([x['read'] for x in v]):.2f} | {np.mean([x['check'] for x in v]):.2f} | {mean('total'):.1f} | "
               f"{ratio:.2f} | {mean('detect'):.1f} | {mean('generate'):.1f} | {mean('gate'):.1f} | "
-              f"{max(x['peak_gb'] for x in v):.2f} | {sum(x['status'] != 'broken' for x in v)}/{len(v)} |")
+              f"{max(x['peak_gb'] for x in v):.2f} | {sum(x['status'] != 'broken' for x in v)}/{len(v)} |"
+              + (f" ({unfinished} not finished)" if unfinished else ""))
     reps = sorted({k for r in results.values() for x in r.values() for k in x["by_repairer"]})
     print("\ngeneration seconds by repairer (mean per mesh)\n\n| reference | " + " | ".join(reps) + " |")
     print("|---|" + "---|" * len(reps))
     for name, _ in rows:
-        v = list(results.get(name, {}).values())
+        v = [x for x in results.get(name, {}).values() if x is not None]
         if v:
             print(f"| {name} | " + " | ".join(f"{np.mean([x['by_repairer'].get(k, 0.0) for x in v]):.1f}"
                                              for k in reps) + " |")

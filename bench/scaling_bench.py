@@ -43,6 +43,7 @@ def one(mesh_path: str, ref_path: str) -> dict:
     t = time.perf_counter()
     detect(mesh, ref, DetectConfig())
     check = time.perf_counter() - t
+    print(json.dumps({"ref_faces": int(ref.n_faces), "read": read, "check": check}), flush=True)  # if the repair times out
     res = repair_mesh(mesh, ref)
     by = {}
     for r in res.rounds:
@@ -52,6 +53,44 @@ def one(mesh_path: str, ref_path: str) -> dict:
     return {"ref_faces": int(ref.n_faces), "read": read, "check": check, "status": res.status,
             "faces_added": res.faces_added, "seconds": res.seconds, "by_repairer": by,
             "peak_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20}
+
+
+def print_tables(results: dict, rows: list[str]) -> None:
+    """The per-row table and the seconds by repairer; unfinished meshes count apart."""
+    base = {m: r for m, r in results.get("subdivided", {}).items() if not r.get("unfinished")}
+    print("\n| reference | meshes | triangles (median) | read s | check s | repair s (mean) | ratio to subdivided "
+          "| detect s | generate s | gate s | peak GB (max) | repaired |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for name in rows:
+        every = list(results.get(name, {}).values())
+        rs = {m: r for m, r in results.get(name, {}).items() if not r.get("unfinished")}
+        unfinished = len(every) - len(rs)
+        if not every:
+            continue
+        if not rs:
+            print(f"| {name} | {len(every)} | {int(np.median([x.get('ref_faces', 0) for x in every]))} | "
+                  f"{np.mean([x.get('read', 0.0) for x in every]):.2f} | "
+                  f"{np.mean([x.get('check', np.nan) for x in every]):.2f} | none finished | | | | | | ({unfinished} not finished) |")
+            continue
+        v = list(rs.values())
+        same = [m for m in rs if m in base]
+        ratio = (np.mean([rs[m]["seconds"]["total"] for m in same]) /
+                 max(np.mean([base[m]["seconds"]["total"] for m in same]), 1e-9)) if same else float("nan")
+        mean = lambda k: float(np.mean([x["seconds"].get(k, 0.0) for x in v]))  # noqa: E731
+        print(f"| {name} | {len(v)} | {int(np.median([x['ref_faces'] for x in v]))} | "
+              f"{np.mean([x['read'] for x in v]):.2f} | {np.mean([x['check'] for x in v]):.2f} | {mean('total'):.1f} | "
+              f"{ratio:.2f} | {mean('detect'):.1f} | {mean('generate'):.1f} | {mean('gate'):.1f} | "
+              f"{max(x['peak_gb'] for x in v):.2f} | {sum(x['status'] != 'broken' for x in v)}/{len(v)}"
+              + (f" ({unfinished} not finished)" if unfinished else "") + " |")
+    reps = sorted({k for r in results.values() for x in r.values() for k in x.get("by_repairer", {})})
+    print("\ngeneration seconds by repairer (mean per mesh)\n\n| reference | " + " | ".join(reps) + " |")
+    print("|---|" + "---|" * len(reps))
+    for name in rows:
+        v = [x for x in results.get(name, {}).values() if not x.get("unfinished")]
+        if v:
+            print(f"| {name} | " + " | ".join(f"{np.mean([x['by_repairer'].get(k, 0.0) for x in v]):.1f}"
+                                             for k in reps) + " |")
+
 
 
 def main(argv=None):
@@ -90,9 +129,12 @@ def main(argv=None):
             try:
                 out = subprocess.run([sys.executable, "-m", "bench.scaling_bench", "--one", str(rows_dir / "in" / m),
                                       str(ref)], capture_output=True, text=True, timeout=args.timeout)
-            except subprocess.TimeoutExpired:
-                print(f"{name:>10} {m[:48]:48} not finished in {args.timeout:.0f} s", flush=True)
-                results.setdefault(name, {})[m] = None
+            except subprocess.TimeoutExpired as exc:
+                partial = (exc.stdout.decode() if isinstance(exc.stdout, bytes) else exc.stdout or "").strip()
+                p = json.loads(partial.splitlines()[0]) if partial else {}
+                print(f"{name:>10} {m[:48]:48} ref {p.get('ref_faces', 0):>8} tris  read {p.get('read', 0):5.1f} s  check "
+                      f"{p.get('check', float('nan')):5.1f} s  repair not finished in {args.timeout:.0f} s", flush=True)
+                results.setdefault(name, {})[m] = dict(p, unfinished=True)
                 continue
             if out.returncode != 0:
                 print(f"{name} {m}: failed: {out.stderr.strip().splitlines()[-1:]}", flush=True)
@@ -103,34 +145,7 @@ def main(argv=None):
                   f"{r['check']:5.1f} s  repair {r['seconds']['total']:6.1f} s  peak {r['peak_gb']:.2f} GB  {r['status']}",
                   flush=True)
     (root / "results.json").write_text(json.dumps(results, indent=1))
-    base = {m: r for m, r in results.get("subdivided", {}).items() if r is not None}
-    print("\n| reference | meshes | triangles (median) | read s | check s | repair s (mean) | ratio to subdivided "
-          "| detect s | generate s | gate s | peak GB (max) | repaired |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for name, _ in rows:
-        rs = {m: r for m, r in results.get(name, {}).items() if r is not None}
-        unfinished = sum(r is None for r in results.get(name, {}).values())
-        if not rs:
-            continue
-        v = list(rs.values())
-        same = [m for m in rs if m in base]
-        ratio = (np.mean([rs[m]["seconds"]["total"] for m in same]) /
-                 max(np.mean([base[m]["seconds"]["total"] for m in same]), 1e-9)) if same else float("nan")
-        mean = lambda k: float(np.mean([x["seconds"].get(k, 0.0) for x in v]))  # noqa: E731
-        print(f"| {name} | {len(v)} | {int(np.median([x['ref_faces'] for x in v]))} | "
-              f"{np.mean([x['read'] for x in v]):.2f} | {np.mean([x['check'] for x in v]):.2f} | {mean('total'):.1f} | "
-              f"{ratio:.2f} | {mean('detect'):.1f} | {mean('generate'):.1f} | {mean('gate'):.1f} | "
-              f"{max(x['peak_gb'] for x in v):.2f} | {sum(x['status'] != 'broken' for x in v)}/{len(v)} |"
-              + (f" ({unfinished} not finished)" if unfinished else ""))
-    reps = sorted({k for r in results.values() for x in r.values() for k in x["by_repairer"]})
-    print("\ngeneration seconds by repairer (mean per mesh)\n\n| reference | " + " | ".join(reps) + " |")
-    print("|---|" + "---|" * len(reps))
-    for name, _ in rows:
-        v = [x for x in results.get(name, {}).values() if x is not None]
-        if v:
-            print(f"| {name} | " + " | ".join(f"{np.mean([x['by_repairer'].get(k, 0.0) for x in v]):.1f}"
-                                             for k in reps) + " |")
-
+    print_tables(results, [name for name, _ in rows])
 
 if __name__ == "__main__":
     main()

@@ -149,10 +149,11 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
                     if res.ok:
                         accepted.append((target, welded))
                         break
-                secs["gate"] += time.perf_counter() - t
+                gated = time.perf_counter() - t
+                secs["gate"] += gated
                 best = next((v for v in verdicts if v.ok), verdicts[0] if verdicts else None)
                 entry["tried"].append({"repairer": name, "candidates": len(patches), "seconds": round(made, 3),
-                                       "gate_seconds": round(time.perf_counter() - t, 3),
+                                       "gate_seconds": round(gated, 3),
                                        "result": "accepted" if best is not None and best.ok else
                                        (best.reason if best is not None else "no candidate"),
                                        "gate": best.to_json() if best is not None else None,

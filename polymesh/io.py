@@ -8,6 +8,7 @@ Writes are atomic: a temporary file beside the target, then a rename.
 """
 from __future__ import annotations
 
+import io
 import os
 import tempfile
 import warnings
@@ -66,13 +67,15 @@ def _read_obj_fast(data: bytes) -> PolyMesh | None:
 
 
 def _read_obj(path: Path) -> PolyMesh:
-    fast = _read_obj_fast(path.read_bytes())
+    data = path.read_bytes()
+    fast = _read_obj_fast(data)
     if fast is not None:
         return fast
     verts: list[list[float]] = []
     faces: list[list[int]] = []
     face_lines: list[int] = []         # the line of each face, to name it when an index is past the end
-    with open(path, "r", encoding="utf-8", errors="replace") as fh:
+    # the bytes already read, split into lines as a text-mode file is (universal newlines)
+    with io.StringIO(data.decode("utf-8", errors="replace"), newline=None) as fh:
         for lineno, line in enumerate(fh, 1):
             parts = line.split()          # a statement's tag is its first word (attributes.ObjDocument's rule too)
             tag = parts[0] if parts else ""

@@ -36,7 +36,7 @@ from configs import GateConfig
 from polymesh import PolyMesh
 from polymesh.facing import inverted_faces
 from polymesh.graph import face_adjacency, open_half_edges, rim_cycles
-from polymesh.proximity import TriangleIndex, distance_to_triangles, mesh_index, segment_distance, segments_along
+from polymesh.proximity import TriangleIndex, mesh_index, segment_distance, segments_along
 from polymesh.triangulate import triangulate
 
 from .gate import Patch
@@ -449,7 +449,8 @@ def _bare(cover: PolyMesh, reference, W: np.ndarray, T: np.ndarray, near: np.nda
     `cover` facing the same way covers (a thin part's other side is no cover): neither their
     centre within gap / 2 of it nor any of their inner points within gap / 4.  Each triangle is
     judged once per cover mesh, however many candidates ask."""
-    memo = cover.cached(("bare_reference", id(reference), gap), lambda: np.full(len(T), -1, np.int8))
+    # the entry holds the reference itself, so no later reference can take its id while it lives
+    _, memo = cover.cached(("bare_reference", id(reference), gap), lambda: (reference, np.full(len(T), -1, np.int8)))
     todo = near[memo[near] < 0]
     if len(todo):
         index = mesh_index(cover, gap)            # asked within gap / 2 of low-poly faces

@@ -67,21 +67,22 @@ def print_tables(results: dict, rows: list[str]) -> None:
         unfinished = len(every) - len(rs)
         if not every:
             continue
+        # meshes, triangles, read and check: known for every mesh, finished or not
+        known = lambda k: [x[k] for x in every if k in x] or [np.nan]  # noqa: E731 (a child that died early says nothing)
+        head = (f"| {name} | {len(every)} | {np.median(known('ref_faces')):.0f} | "
+                f"{np.mean(known('read')):.2f} | {np.mean(known('check')):.2f} | ")
+        tail = f" ({unfinished} not finished) |" if unfinished else " |"
         if not rs:
-            print(f"| {name} | {len(every)} | {int(np.median([x.get('ref_faces', 0) for x in every]))} | "
-                  f"{np.mean([x.get('read', 0.0) for x in every]):.2f} | "
-                  f"{np.mean([x.get('check', np.nan) for x in every]):.2f} | none finished | | | | | | ({unfinished} not finished) |")
+            print(head + "none finished | | | | | | " + tail.strip())
             continue
         v = list(rs.values())
         same = [m for m in rs if m in base]
         ratio = (np.mean([rs[m]["seconds"]["total"] for m in same]) /
                  max(np.mean([base[m]["seconds"]["total"] for m in same]), 1e-9)) if same else float("nan")
         mean = lambda k: float(np.mean([x["seconds"].get(k, 0.0) for x in v]))  # noqa: E731
-        print(f"| {name} | {len(v)} | {int(np.median([x['ref_faces'] for x in v]))} | "
-              f"{np.mean([x['read'] for x in v]):.2f} | {np.mean([x['check'] for x in v]):.2f} | {mean('total'):.1f} | "
-              f"{ratio:.2f} | {mean('detect'):.1f} | {mean('generate'):.1f} | {mean('gate'):.1f} | "
-              f"{max(x['peak_gb'] for x in v):.2f} | {sum(x['status'] != 'broken' for x in v)}/{len(v)}"
-              + (f" ({unfinished} not finished)" if unfinished else "") + " |")
+        print(head + f"{mean('total'):.1f} | {ratio:.2f} | {mean('detect'):.1f} | {mean('generate'):.1f} | "
+              f"{mean('gate'):.1f} | {max(x['peak_gb'] for x in v):.2f} | "
+              f"{sum(x['status'] != 'broken' for x in v)}/{len(v)}" + tail)
     reps = sorted({k for r in results.values() for x in r.values() for k in x.get("by_repairer", {})})
     print("\ngeneration seconds by repairer (mean per mesh)\n\n| reference | " + " | ".join(reps) + " |")
     print("|---|" + "---|" * len(reps))

@@ -45,7 +45,7 @@ from polymesh.triangulate import triangulate
 from repair.fim.data import context_of, sample_target
 from repair.butterfly import butterfly_patch
 from repair.fit import fit_patch, patch_locator
-from repair.liepa import fill_region
+from repair.fill import fill_region
 from repair.metrics import N_GT, aggregate, score_sample
 
 

@@ -32,8 +32,9 @@ from polymesh.transform import Similarity, used_vertices
 from repair import gate as gate_mod
 from repair.drop import drop_candidates
 from repair.flip import flip_candidates
+from repair.fill import fill_candidates, refill_candidates
 from repair.graft import graft_candidates
-from repair.liepa import fill_candidates, refill_candidates
+from repair.reference import ReferenceQueries
 from repair.seal import seal
 
 
@@ -60,7 +61,7 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
     secs = {"detect": 0.0, "generate": 0.0, "gate": 0.0}
     frame = Similarity.unit_sphere(np.concatenate([used_vertices(reference), used_vertices(mesh)]))
     ref_u = frame.apply_mesh(reference)
-    ref_normals = gate_mod.ReferenceNormals(ref_u)
+    ref_queries = ReferenceQueries(ref_u)
     reference_cache: dict = {}      # detection's copy of the reference, built once per frame
     cur = mesh                      # input coordinates
     n_input = mesh.n_faces
@@ -117,7 +118,7 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
         cur_u = frame.apply_mesh(cur)
         groups = extract_regions(cur_u, det.clusters, reg_cfg)
         seen = seen_inverted(cur_u, det.clusters, det_cfg.tau_bp)
-        holed = _hole_faces(cur_u, ref_normals, gate_cfg.reference_gap) if cfg.holes_first else None
+        holed = _hole_faces(cur_u, ref_queries, gate_cfg.reference_gap) if cfg.holes_first else None
         accepted = []
         for gi, grp in enumerate(groups):
             target, context = np.asarray(grp.target), np.asarray(grp.context)
@@ -128,7 +129,7 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
                 if name in ("liepa", "refill") and not cfg.liepa:
                     continue
                 t = time.perf_counter()
-                patches = _propose(name, cur_u, target, context, ref_u, ref_normals, gate_cfg, cfg,
+                patches = _propose(name, cur_u, target, context, ref_u, ref_queries, gate_cfg, cfg,
                                    meshfim, _round_seed(cfg.seed, r, gi), seen, closed)
                 made = time.perf_counter() - t
                 secs["generate"] += made
@@ -138,7 +139,7 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
                 t = time.perf_counter()
                 verdicts = []
                 for p in patches:
-                    res, welded = gate_mod.check(cur_u, target, context, p, ref_normals, gate_cfg,
+                    res, welded = gate_mod.check(cur_u, target, context, p, ref_queries, gate_cfg,
                                                  seed=_round_seed(cfg.seed, r, gi))
                     if res.ok and _fingerprint(target, welded) in banned:
                         res.ok, res.reason = False, "made the mesh worse in an earlier round (undone)"
@@ -197,12 +198,12 @@ def _defer_rebuilds(accepted: list, regions: list) -> list:
     return [(t, w) for t, w in accepted if w.repairer not in REBUILDS]
 
 
-def _hole_faces(mesh_u: PolyMesh, ref_normals, gap: float) -> np.ndarray:
+def _hole_faces(mesh_u: PolyMesh, ref_queries, gap: float) -> np.ndarray:
     """Per face: does it border a hole (an open edge the reference does not share)?"""
     he, fo = open_half_edges(mesh_u)
     out = np.zeros(mesh_u.n_faces, bool)
     if len(he):
-        out[fo[~ref_normals.rim_half_edges(mesh_u, gap)]] = True
+        out[fo[~ref_queries.rim_half_edges(mesh_u, gap)]] = True
     return out
 
 
@@ -261,7 +262,7 @@ def _clashes(mesh_u, accepted, target, welded) -> bool:
     return bool(key(nonmanifold_edges(both)) - key(nonmanifold_edges(mesh_u)))
 
 
-def _propose(name, mesh_u, target, context, ref_u, ref_normals, gate_cfg, cfg, meshfim, seed, seen=None,
+def _propose(name, mesh_u, target, context, ref_u, ref_queries, gate_cfg, cfg, meshfim, seed, seen=None,
              closed=None):
     """Candidate patches of one repairer, best first; None when it does not apply.  `seen`:
     faces the detector saw turned away (flip-back tries reversing them too, first);
@@ -274,15 +275,13 @@ def _propose(name, mesh_u, target, context, ref_u, ref_normals, gate_cfg, cfg, m
             cands += [p for p in (seal(mesh_u, target, c) for c in cands) if p is not None]
         return cands or None
     if name == "flip":
-        return flip_candidates(mesh_u, target, ref_normals, gate_cfg.facing_radius, seen) or None
+        return flip_candidates(mesh_u, target, ref_queries, gate_cfg.facing_radius, seen) or None
     if name == "liepa":
-        return fill_candidates(mesh_u, target, ref_normals, gate_cfg.reference_gap,
-                               gate_cfg.max_off_reference, gate_cfg.facing_radius, closed) or None
+        return fill_candidates(mesh_u, target, ref_queries, gate_cfg, closed) or None
     if name == "refill":
-        return refill_candidates(mesh_u, target, ref_normals, gate_cfg.reference_gap,
-                                 gate_cfg.max_off_reference, gate_cfg.facing_radius) or None
+        return refill_candidates(mesh_u, target, ref_queries, gate_cfg) or None
     if name in ("graft", "regraft"):
-        return graft_candidates(mesh_u, target, ref_normals, gate_cfg.reference_gap, rebuild=name == "regraft",
+        return graft_candidates(mesh_u, target, ref_queries, gate_cfg, rebuild=name == "regraft",
                                 closed=closed) or None
     if name == "drop":
         return drop_candidates(mesh_u, target) or None

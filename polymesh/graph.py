@@ -326,3 +326,41 @@ def edge_island(mesh: PolyMesh, faces) -> bool:
     """Does no edge of the `faces` belong to a face outside them (loose fragments, joined to
     the rest of the mesh at most by vertices)?"""
     return not _shared_edges(mesh, faces).any()
+
+
+def triangle_boundary(F: np.ndarray) -> np.ndarray:
+    """The half-edges (k, 2) of triangles F that no triangle of F runs the other way."""
+    he = np.stack([F, np.roll(F, -1, 1)], 2).reshape(-1, 2)
+    m = int(F.max()) + 1
+    return he[~np.isin(he[:, 0] * m + he[:, 1], he[:, 1] * m + he[:, 0])]
+
+
+def triangle_outlines(F: np.ndarray) -> list[np.ndarray] | None:
+    """The boundary cycles of triangles F (vertex ids, in face winding: the triangles on the
+    left), or None where the boundary pinches (a vertex on two of its runs)."""
+    bd = triangle_boundary(F)
+    if not len(bd):
+        return []
+    if len(np.unique(bd[:, 0])) != len(bd):
+        return None
+    nxt = dict(zip(bd[:, 0].tolist(), bd[:, 1].tolist()))
+    cycles, seen = [], set()
+    for a in nxt:
+        if a in seen:
+            continue
+        cyc, x = [a], nxt[a]
+        seen.add(a)
+        while x != a:
+            if x in seen or x not in nxt:
+                return None
+            cyc.append(x)
+            seen.add(x)
+            x = nxt[x]
+        cycles.append(np.array(cyc))
+    return cycles
+
+
+def triangle_pinches(F: np.ndarray) -> np.ndarray:
+    """Vertices that start more than one boundary half-edge of triangles F."""
+    u, c = np.unique(triangle_boundary(F)[:, 0], return_counts=True)
+    return u[c > 1]

@@ -1,4 +1,8 @@
-"""Fitting a patch's new vertices to the reference (ours; the paper's model does without).
+"""Fitting patches to the reference (ours; the paper's model does without).  Two kinds:
+
+- `fit_patch`: a MeshFIM or infill patch's new vertices, by least squares (below);
+- `fit_fill`, `fit_strip`, `project_onto`, `project_along`: the classical fills' and the
+  graft's new vertices, refined (red-green) and moved onto the reference.
 
 The model chooses a patch's faces and places each new vertex in a quantization cell on the
 reference surface; a face spanning two such vertices can still cut a chord through a curved or
@@ -21,6 +25,7 @@ import numpy as np
 from polymesh import PolyMesh
 from polymesh.proximity import TriangleLocator
 from polymesh.sampling import barycentric_lattice
+from polymesh.split import split_edges
 from polymesh.triangulate import triangulate
 
 
@@ -138,3 +143,143 @@ def fit_patch(vertices: np.ndarray, new_vertices: np.ndarray, faces: np.ndarray,
         if now < best:
             best_v, best = V[n0:].copy(), now
     return best_v, before, best
+
+
+# ---- Fills moved onto the reference (the Liepa fills and the graft's strips) ----------------
+
+# every interior edge of a fill whose midpoint lies farther than this from the reference is
+# split, its midpoint moved onto it (up to 3 times): a fill the detector cannot tell from the
+# reference (a chord across a curved shell reads as a hole at grazing views); also the step
+# in which Liepa's programme measures a chord's distance from the reference
+FIT_TOLERANCE = 0.0025
+
+
+def project_onto(reference, points: np.ndarray, normal: np.ndarray, max_dist: float) -> np.ndarray:
+    """Move each point to its closest point on the reference triangles that face the fill's
+    side (normal . n > 0; `normal` one for all (3,) or one per point (n, 3)), within
+    max_dist; points with none that near stay.  Facing triangles only: a thin shell's far
+    side is never chosen over its near one."""
+    d, near, _ = reference.index.closest(points, max_dist, facing=normal)
+    ok = d <= max_dist
+    out = points.copy()
+    out[ok] = near[ok]
+    return out
+
+
+def project_along(reference, points: np.ndarray, normal: np.ndarray, max_dist: float) -> np.ndarray:
+    """Move each point to the nearer reference hit along +-normal (Embree; `normal` (3,) or
+    (n, 3)), within max_dist; points with no hit that near stay."""
+    n = len(points)
+    normal = np.broadcast_to(normal, (n, 3))
+    both = np.concatenate([points, points])
+    hit, loc, _ = reference.first_hits(both, np.concatenate([normal, -normal]))
+    d = np.where(hit, np.linalg.norm(loc - both, axis=1), np.inf).reshape(2, n)
+    side = np.argmin(d, axis=0)
+    ok = d[side, np.arange(n)] <= max_dist
+    out = points.copy()
+    out[ok] = loc.reshape(2, n, 3)[side[ok], np.flatnonzero(ok)]
+    return out
+
+
+PROJECTIONS = ("closest", "normal", "none")
+
+
+def fit_fill(V: np.ndarray, tris: np.ndarray, loop: np.ndarray, reference, projection: str, factor: float,
+             turned=None, tol: float | None = None):
+    """One loop's fill refined to the rim's edge length and moved onto the reference (one
+    umbrella-smoothing pass in between).  `turned(new vertices, triangles)`, when given, says
+    which triangles face away from the reference (moving vertices onto a curved reference
+    can fold a small one over): their new vertices get up to 3 more smoothing passes.
+    Returns (new vertices, triangles, whether a triangle still faces away: None when not
+    judged, no `turned` given or no vertex added)."""
+    rim = np.stack([loop, np.roll(loop, -1)], 1)
+    edge = np.linalg.norm(V[rim[:, 0]] - V[rim[:, 1]], axis=1).mean()
+    a, b, c = V[tris[:, 0]], V[tris[:, 1]], V[tris[:, 2]]
+    nrm = np.cross(b - a, c - a).sum(0)             # the fill's area-weighted normal
+    new_v, fill = split_edges(V, tris, max_edge=factor * edge)
+    if not len(new_v) or np.linalg.norm(nrm) == 0:
+        return new_v, fill, None
+    nrm = nrm / np.linalg.norm(nrm)
+    reach = 3 * edge
+    project = project_onto if projection == "closest" else project_along
+
+    def normals_of(allv, fill, first):
+        """The fill's area-weighted normal at each of its vertices from `first` on (the
+        whole fill's where a vertex has none): a fill wrapped round a neck faces a different
+        way at each vertex, and each looks for the reference facing its own way."""
+        a, b, c = allv[fill[:, 0]], allv[fill[:, 1]], allv[fill[:, 2]]
+        fn = np.cross(b - a, c - a)
+        acc = np.zeros((len(allv) - first, 3))
+        for j in range(3):
+            sel = fill[:, j] >= first
+            np.add.at(acc, fill[sel, j] - first, fn[sel])
+        ln = np.linalg.norm(acc, axis=1, keepdims=True)
+        return np.where(ln > 0, acc / np.where(ln > 0, ln, 1), nrm)
+
+    vn = normals_of(np.concatenate([V, new_v]), fill, len(V))
+
+    def umbrella(fill, n_new):
+        """The fill's directed edges out of new vertices, and each new vertex's degree."""
+        e = np.stack([fill, np.roll(fill, -1, axis=1)], 2).reshape(-1, 2)
+        e = e[e[:, 0] >= len(V)]
+        return e, np.bincount(e[:, 0] - len(V), minlength=n_new)[:, None]
+
+    e, deg = umbrella(fill, len(new_v))
+
+    def smooth(P, which):
+        """Each new vertex of `which` to the mean of its neighbours, then onto the reference."""
+        allv = np.concatenate([V, P])
+        acc = np.zeros_like(P)
+        np.add.at(acc, e[:, 0] - len(V), allv[e[:, 1]])
+        Q = P.copy()
+        Q[which] = np.where(deg > 0, acc / np.maximum(deg, 1), P)[which]
+        return project(reference, Q, vn, reach)
+
+    new_v = project(reference, new_v, vn, reach)
+    new_v = smooth(new_v, np.arange(len(new_v)))
+    if tol is not None:
+        # where an interior edge still runs off the curved reference (its midpoint farther
+        # than tol), split it and move the midpoint onto the reference; up to 3 times
+        def off(P, e):
+            return ~reference.within(P[e].mean(1), tol)
+
+        for _ in range(3):
+            extra, fill2 = split_edges(np.concatenate([V, new_v]), fill, 0.0, levels=1, split_if=off)
+            if not len(extra):
+                break
+            vx = normals_of(np.concatenate([V, new_v, extra]), fill2, len(V) + len(new_v))
+            new_v = np.concatenate([new_v, project(reference, extra, vx, reach)])
+            vn = np.concatenate([vn, vx])
+            fill = fill2
+        e, deg = umbrella(fill, len(new_v))
+    if turned is None:
+        return new_v, fill, None
+    for _ in range(3):
+        bad = turned(new_v, fill)
+        vb = np.unique(fill[bad])
+        vb = vb[vb >= len(V)] - len(V)
+        if not len(vb):
+            return new_v, fill, bool(bad.any())
+        new_v = smooth(new_v, vb)
+    return new_v, fill, bool(turned(new_v, fill).any())
+
+
+def fit_strip(V: np.ndarray, tris: np.ndarray, reference, reach: float = 0.05):
+    """Every interior edge whose midpoint lies more than FIT_TOLERANCE off the reference
+    split (red-green, `polymesh.split.split_edges`: the loop is never split) and the midpoint
+    moved onto the reference facing the fill's way there, up to 3 times: a strip across a
+    hole wider than the reference's triangles spans it as Liepa's fill would, on the surface."""
+    for _ in range(3):
+        extra, tris2 = split_edges(V, tris, 0.0, levels=1,
+                                   split_if=lambda P, e: ~reference.within(P[e].mean(1), FIT_TOLERANCE))
+        if not len(extra):
+            break
+        allv = np.concatenate([V, extra])
+        fn = np.cross(allv[tris2[:, 1]] - allv[tris2[:, 0]], allv[tris2[:, 2]] - allv[tris2[:, 0]])
+        vn = np.zeros((len(allv), 3))
+        for j in range(3):
+            np.add.at(vn, tris2[:, j], fn)
+        vn = vn[len(V):]
+        vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-30)
+        V, tris = np.concatenate([V, project_onto(reference, extra, vn, reach)]), tris2
+    return V, tris

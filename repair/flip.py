@@ -15,7 +15,8 @@ from polymesh import PolyMesh
 from polymesh.graph import directed_edges, edge_groups
 from polymesh.facing import inverted_faces
 
-from .gate import Patch, ReferenceNormals
+from .gate import Patch
+from .reference import ReferenceQueries
 
 
 def reversed_faces(faces: np.ndarray) -> np.ndarray:
@@ -60,7 +61,7 @@ def wound_against(mesh: PolyMesh, target: np.ndarray) -> np.ndarray:
     return flipped[lab]
 
 
-def flip_candidates(mesh: PolyMesh, target: np.ndarray, ref: ReferenceNormals, radius: float,
+def flip_candidates(mesh: PolyMesh, target: np.ndarray, reference: ReferenceQueries, radius: float,
                     also=None) -> list[Patch]:
     """The flip-back patches, best first: with the detector's faces `also` (when it adds
     any), then without them; the facing test runs once for both.  Last (ours), the target's
@@ -68,12 +69,12 @@ def flip_candidates(mesh: PolyMesh, target: np.ndarray, ref: ReferenceNormals, r
     would then be turned away, where no earlier candidate reverses the same faces."""
     target = np.unique(np.asarray(target, dtype=np.int64))
     faces = mesh.faces[target]
-    bad = inverted_faces(PolyMesh(mesh.vertices, faces), ref, radius)
+    bad = inverted_faces(PolyMesh(mesh.vertices, faces), reference, radius)
     masks = []
     if also is not None:
         extra = np.flatnonzero(np.isin(target, also) & ~bad)
         if len(extra):
-            extra = extra[~inverted_faces(PolyMesh(mesh.vertices, reversed_faces(faces[extra])), ref, radius)]
+            extra = extra[~inverted_faces(PolyMesh(mesh.vertices, reversed_faces(faces[extra])), reference, radius)]
         if len(extra):
             with_also = bad.copy()
             with_also[extra] = True
@@ -82,7 +83,7 @@ def flip_candidates(mesh: PolyMesh, target: np.ndarray, ref: ReferenceNormals, r
     against = wound_against(mesh, target)
     if against.any():
         keep = np.flatnonzero(against)
-        against[keep[inverted_faces(PolyMesh(mesh.vertices, reversed_faces(faces[keep])), ref, radius)]] = False
+        against[keep[inverted_faces(PolyMesh(mesh.vertices, reversed_faces(faces[keep])), reference, radius)]] = False
         if against.any() and not any((m == against).all() for m in masks):
             masks.append(against)
     out = []
@@ -94,8 +95,8 @@ def flip_candidates(mesh: PolyMesh, target: np.ndarray, ref: ReferenceNormals, r
     return out
 
 
-def flip_back(mesh: PolyMesh, target: np.ndarray, ref: ReferenceNormals, radius: float,
+def flip_back(mesh: PolyMesh, target: np.ndarray, reference: ReferenceQueries, radius: float,
               also=None) -> Patch | None:
     """The first flip-back patch (`flip_candidates`), or None when no face is to reverse."""
-    cands = flip_candidates(mesh, target, ref, radius, also)
+    cands = flip_candidates(mesh, target, reference, radius, also)
     return cands[0] if cands else None

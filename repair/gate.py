@@ -18,8 +18,6 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from configs import GateConfig
@@ -27,9 +25,11 @@ from polymesh import PolyMesh
 from polymesh.graph import (boundary_edges, edge_island, key_lookup, misoriented_edges, nonmanifold_edges,
                             open_half_edges, region_boundary_vertices)
 from polymesh.facing import inverted_faces
-from polymesh.proximity import TriangleIndex, closest_on_triangles, mesh_index, segments_along, within_distance
+from polymesh.proximity import closest_on_triangles, segments_along, within_distance
 from polymesh.sampling import sample_surface
 from polymesh.rays import RayScene
+
+from .reference import ReferenceQueries
 from polymesh.triangulate import triangle_normals, triangulate
 
 
@@ -59,37 +59,6 @@ class GateResult:
 
     def to_json(self) -> dict:
         return {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in self.__dict__.items()}
-
-
-class ReferenceNormals(RayScene):
-    """The reference (unit-sphere frame) for the facing and on-reference tests: an Embree BVH
-    for rays and a `TriangleIndex` for exact distances, each built once per mesh."""
-
-    @property
-    def index(self) -> TriangleIndex:
-        return mesh_index(self.mesh)
-
-    def distance(self, points: np.ndarray, max_dist: float) -> np.ndarray:
-        return self.index.distance(points, max_dist)
-
-    def within(self, points: np.ndarray, eps: float) -> np.ndarray:
-        """Whether each point lies within eps of the reference (exact)."""
-        return self.index.within(points, eps)
-
-    def parts_within(self, points: np.ndarray, eps: float) -> np.ndarray:
-        """How many of the reference's parts have a triangle within eps of each point (exact).
-        A part: triangles connected through shared corners, corners at the same position
-        counted as one (a triangle soup is still one part where it is closed)."""
-        def parts():
-            _, pos = np.unique(self.mesh.vertices, axis=0, return_inverse=True)
-            t = pos.reshape(-1)[self.tris]
-            e = np.concatenate([t[:, [0, 1]], t[:, [1, 2]]])
-            m = int(pos.max()) + 1 if len(pos) else 0
-            adj = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(m, m))
-            return connected_components(adj, directed=False)[1][t[:, 0]]
-
-        labels = self.mesh.cached("triangle_parts", parts)
-        return self.index.labels_within(points, eps, labels)
 
 
 def _edge_set(edges: np.ndarray) -> set:
@@ -163,113 +132,193 @@ def _removal(mesh: PolyMesh, target: np.ndarray, cfg: GateConfig, seed: int) -> 
     return GateResult(True, "", off_reference=far)
 
 
+@dataclass
+class _Merge:
+    """One patch merged for the gate's rules: the mesh and region as they are, the patch
+    welded, the merged mesh and the patch alone in it, and the patch's sample points."""
+    mesh: PolyMesh
+    target: np.ndarray
+    context: np.ndarray
+    patch: Patch
+    merged: PolyMesh
+    alone: PolyMesh
+    points: np.ndarray
+    reference: ReferenceQueries | None
+    cfg: GateConfig
+
+    @property
+    def open_before(self) -> np.ndarray:
+        return boundary_edges(self.mesh)
+
+    def away(self) -> np.ndarray:
+        """Per face of the mesh: outside the target and its context."""
+        out = np.ones(self.mesh.n_faces, bool)
+        out[self.target] = False
+        out[np.asarray(self.context, dtype=np.int64)] = False
+        return out
+
+
 def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
-          ref: ReferenceNormals | None, cfg: GateConfig = GateConfig(), seed: int = 0) -> tuple[GateResult, Patch]:
+          reference: ReferenceQueries | None, cfg: GateConfig, seed: int = 0) -> tuple[GateResult, Patch]:
     """Gate one patch against the mesh (all unit-sphere frame).  Returns the verdict and the
-    welded patch (what `apply` should merge)."""
+    welded patch (what `apply` should merge).  An empty patch is a removal (`_removal`);
+    else the patch must be well formed and then pass each of RULES in order, the first that
+    fails giving the reason."""
     target = np.unique(np.asarray(target, dtype=np.int64))
     patch = weld(mesh, target, patch, cfg.tau_weld)
-    f = patch.faces
-    if len(f) == 0:
+    if len(patch.faces) == 0:
         return _removal(mesh, target, cfg, seed), patch
-    if ((f >= 0).sum(1) < 3).any():
-        return GateResult(False, "degenerate patch face"), patch
-    if f.max() >= mesh.n_vertices + len(patch.vertices):
-        return GateResult(False, "patch face refers to a missing vertex"), patch
+    why = _malformed(mesh, patch)
+    if why:
+        return GateResult(False, why), patch
     merged = apply(mesh, [(target, patch)])
-    pm = PolyMesh(merged.vertices, merged.faces[mesh.n_faces - len(target):])   # the patch alone
-    # overflow onto K = M \ (target U context)
+    alone = PolyMesh(merged.vertices, merged.faces[mesh.n_faces - len(target):])
+    layered = reference if cfg.layered_overflow else None
+    tm = PolyMesh(mesh.vertices, mesh.faces[target]) if cfg.relative_overflow else None
+    measured = _overflows(alone, tm, _far_from_patch(mesh, target, context, patch), cfg, layered, seed)
+    if measured is None:
+        return GateResult(False, "patch has no area"), patch
+    overflow, baseline, points = measured
+    res = GateResult(True, "", overflow=overflow, baseline_overflow=baseline)
+    m = _Merge(mesh, target, context, patch, merged, alone, points, reference, cfg)
+    for rule in RULES:
+        reason = rule(m, res)
+        if reason:
+            res.ok, res.reason = False, reason
+            return res, patch
+    return res, patch
+
+
+def _malformed(mesh: PolyMesh, patch: Patch) -> str:
+    """Why the patch's faces cannot be merged at all, or ""."""
+    f = patch.faces
+    if ((f >= 0).sum(1) < 3).any():
+        return "degenerate patch face"
+    if f.max() >= mesh.n_vertices + len(patch.vertices):
+        return "patch face refers to a missing vertex"
+    return ""
+
+
+def _far_from_patch(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch) -> PolyMesh:
+    """Alg. 3's K = M minus (target and context), less the faces welded to the patch
+    (sharing a seam vertex): those are its neighbours, as the context is, and a fill whose
+    hole runs past the context touches them by construction."""
+    f = patch.faces
     rest = np.ones(mesh.n_faces, bool)
     rest[target] = False
     rest[np.asarray(context, dtype=np.int64)] = False
-    away = rest.copy()              # outside the target and its context
-    # faces welded to the patch (sharing a seam vertex) are its neighbours, as the context is:
-    # a fill whose hole runs past the context touches them by construction
     seam = np.zeros(mesh.n_vertices + 1, bool)
     rim = np.zeros(mesh.n_vertices, bool)
-    bd = region_boundary_vertices(mesh, target)
-    open_before = boundary_edges(mesh)
-    rim[bd] = True
-    rim[open_before.ravel()] = True
+    rim[region_boundary_vertices(mesh, target)] = True
+    rim[boundary_edges(mesh).ravel()] = True
     sv = f[(f >= 0) & (f < mesh.n_vertices)]
     seam[sv[rim[sv]]] = True
     rest &= ~seam[np.where(mesh.faces >= 0, mesh.faces, mesh.n_vertices)].any(1)
-    K = PolyMesh(mesh.vertices, mesh.faces[rest])
-    layered = ref if cfg.layered_overflow else None
-    tm = PolyMesh(mesh.vertices, mesh.faces[target]) if cfg.relative_overflow else None
-    measured = _overflows(pm, tm, K, cfg, layered, seed)
-    if measured is None:
-        return GateResult(False, "patch has no area"), patch
-    overflow, baseline, pts = measured
-    res = GateResult(True, "", overflow=overflow, baseline_overflow=baseline)
-    if overflow > baseline + cfg.theta_ovf:
-        res.ok, res.reason = False, (f"overflow {100 * overflow:.1f}% > {100 * cfg.theta_ovf:.0f}%"
-                                     + (f" + no-edit {100 * baseline:.1f}%" if cfg.relative_overflow else ""))
-        return res, patch
-    if cfg.require_boundary:
-        res.unmatched = int(len(np.setdiff1d(bd, f[f >= 0])))
-        if res.unmatched:
-            res.ok, res.reason = False, f"{res.unmatched} boundary vertices not matched"
-            return res, patch
-    for on, edges, before, field_, what in (
-            (cfg.forbid_new_open, boundary_edges, open_before, "new_open", "open"),
-            (cfg.forbid_new_nonmanifold, nonmanifold_edges, None, "new_nonmanifold", "non-manifold"),
-            (cfg.forbid_new_misoriented, misoriented_edges,
-             mesh.cached("misoriented_edges", lambda: misoriented_edges(mesh)) if cfg.forbid_new_misoriented
-             else None, "new_misoriented", "misoriented")):
-        if before is None and on:
-            before = edges(mesh)
-        after = edges(merged) if on else None
-        new = _edge_set(after) - _edge_set(before) if on else set()
-        if new and what == "open" and ref is not None:
-            # an open edge along the reference's own rim is where the surface ends (a hole
-            # at a sheet's border is closed up to the border, which stays open): the rim of
-            # the surface the edge's face lies on (RayScene.open_along_rim)
-            e = np.array(sorted(new), dtype=np.int64)
-            he_m, fo_m = open_half_edges(merged)
-            m = merged.n_vertices
-            i = key_lookup(np.sort(he_m, 1) @ np.array([m, 1]))(e @ np.array([m, 1]))   # each new edge's half-edge
-            new = set(map(tuple, e[~ref.open_along_rim(merged, he_m[i], fo_m[i], cfg.reference_gap)].tolist()))
-        if new and what == "open" and cfg.seam_open:
-            # an open edge along an open edge of the mesh away from the region (outside the
-            # target and its context) is a seam between two parts, as the mesh has them
-            e = np.array(sorted(new), dtype=np.int64)
-            he, fo = open_half_edges(mesh)
-            he = he[away[fo]]
-            v = merged.vertices
-            seam_ = segments_along(v[e[:, 0]], v[e[:, 1]], mesh.vertices[he[:, 0]], mesh.vertices[he[:, 1]],
-                                   cfg.reference_gap / 2)
-            new = set(map(tuple, e[~seam_].tolist()))
-        n_new = len(new)
-        if what == "misoriented" and n_new:
-            # counted, not matched: restoring a face an author wound against its neighbour
-            # brings back that edge, while it removes as many the damage made
-            n_new = max(0, len(_edge_set(after)) - len(_edge_set(before)))
-        setattr(res, field_, n_new)
-        if n_new:
-            res.ok, res.reason = False, f"{n_new} new {what} edges"
-            return res, patch
-    if cfg.max_off_reference < 1 and ref is not None:
-        off = float((~ref.within(pts, cfg.reference_gap)).mean())
-        res.off_reference = off
-        if off > cfg.max_off_reference:
-            res.ok, res.reason = False, f"{100 * off:.0f}% of the patch is off the reference"
-            return res, patch
-    if cfg.forbid_inverted and ref is not None:
-        # a face of the target that the patch keeps as it is (a fill keeps the target and adds
-        # to it) is not the patch's doing: it was turned that way before (ours; the facing
-        # verdict is deterministic per face)
-        inv = inverted_faces(pm, ref, cfg.facing_radius, cfg.sliver_width)
-        if inv.any():
-            k = max(pm.faces.shape[1], mesh.faces.shape[1])
-            pad = lambda f: np.pad(f, ((0, 0), (0, k - f.shape[1])), constant_values=-1)
-            kept = set(map(tuple, pad(mesh.faces[target]).tolist()))
-            inv &= ~np.array([tuple(f) in kept for f in pad(pm.faces).tolist()])
-        res.inverted = int(inv.sum())
-        if res.inverted:
-            res.ok, res.reason = False, f"{res.inverted} patch faces turned away from the reference"
-            return res, patch
-    return res, patch
+    return PolyMesh(mesh.vertices, mesh.faces[rest])
+
+
+def _overflow_rule(m: _Merge, res: GateResult) -> str:
+    """Alg. 3: at most theta_ovf of the patch's points within eps_ovf of K (ours, with
+    relative_overflow: more than the target's own as it is)."""
+    cfg = m.cfg
+    if res.overflow > res.baseline_overflow + cfg.theta_ovf:
+        return (f"overflow {100 * res.overflow:.1f}% > {100 * cfg.theta_ovf:.0f}%"
+                + (f" + no-edit {100 * res.baseline_overflow:.1f}%" if cfg.relative_overflow else ""))
+    return ""
+
+
+def _boundary_rule(m: _Merge, res: GateResult) -> str:
+    """Every vertex of the exposed boundary used by the patch (require_boundary)."""
+    if not m.cfg.require_boundary:
+        return ""
+    f = m.patch.faces
+    res.unmatched = int(len(np.setdiff1d(region_boundary_vertices(m.mesh, m.target), f[f >= 0])))
+    return f"{res.unmatched} boundary vertices not matched" if res.unmatched else ""
+
+
+def _open_edges_rule(m: _Merge, res: GateResult) -> str:
+    """No open edge the mesh did not have (forbid_new_open), but one along the reference's
+    own rim (the surface ends there: a hole at a sheet's border is closed up to the border,
+    which stays open) or, with seam_open, along an open edge of the mesh away from the region
+    (a seam between two parts, as the mesh has them)."""
+    cfg = m.cfg
+    if not cfg.forbid_new_open:
+        return ""
+    new = _edge_set(boundary_edges(m.merged)) - _edge_set(m.open_before)
+    if new and m.reference is not None:
+        # the rim of the surface the edge's face lies on (RayScene.open_along_rim)
+        e = np.array(sorted(new), dtype=np.int64)
+        he_m, fo_m = open_half_edges(m.merged)
+        n = m.merged.n_vertices
+        i = key_lookup(np.sort(he_m, 1) @ np.array([n, 1]))(e @ np.array([n, 1]))   # each new edge's half-edge
+        new = set(map(tuple, e[~m.reference.open_along_rim(m.merged, he_m[i], fo_m[i], cfg.reference_gap)].tolist()))
+    if new and cfg.seam_open:
+        e = np.array(sorted(new), dtype=np.int64)
+        he, fo = open_half_edges(m.mesh)
+        he = he[m.away()[fo]]
+        v = m.merged.vertices
+        seam = segments_along(v[e[:, 0]], v[e[:, 1]], m.mesh.vertices[he[:, 0]], m.mesh.vertices[he[:, 1]],
+                              cfg.reference_gap / 2)
+        new = set(map(tuple, e[~seam].tolist()))
+    res.new_open = len(new)
+    return f"{res.new_open} new open edges" if res.new_open else ""
+
+
+def _nonmanifold_rule(m: _Merge, res: GateResult) -> str:
+    """No non-manifold edge the mesh did not have (forbid_new_nonmanifold)."""
+    if not m.cfg.forbid_new_nonmanifold:
+        return ""
+    res.new_nonmanifold = len(_edge_set(nonmanifold_edges(m.merged)) - _edge_set(nonmanifold_edges(m.mesh)))
+    return f"{res.new_nonmanifold} new non-manifold edges" if res.new_nonmanifold else ""
+
+
+def _misoriented_rule(m: _Merge, res: GateResult) -> str:
+    """No more edges whose two faces run the same way than the mesh had
+    (forbid_new_misoriented).  Counted, not matched: restoring a face an author wound against
+    its neighbour brings back that edge, while it removes as many the damage made."""
+    if not m.cfg.forbid_new_misoriented:
+        return ""
+    before = m.mesh.cached("misoriented_edges", lambda: misoriented_edges(m.mesh))
+    after = misoriented_edges(m.merged)
+    if not _edge_set(after) - _edge_set(before):
+        return ""
+    res.new_misoriented = max(0, len(_edge_set(after)) - len(_edge_set(before)))
+    return f"{res.new_misoriented} new misoriented edges" if res.new_misoriented else ""
+
+
+def _off_reference_rule(m: _Merge, res: GateResult) -> str:
+    """At most max_off_reference of the patch's points farther than reference_gap from the
+    reference (ours)."""
+    cfg = m.cfg
+    if cfg.max_off_reference >= 1 or m.reference is None:
+        return ""
+    res.off_reference = float((~m.reference.within(m.points, cfg.reference_gap)).mean())
+    if res.off_reference > cfg.max_off_reference:
+        return f"{100 * res.off_reference:.0f}% of the patch is off the reference"
+    return ""
+
+
+def _inverted_rule(m: _Merge, res: GateResult) -> str:
+    """No patch face turned away from the reference where the reference is near (the facing
+    test, forbid_inverted).  A face of the target that the patch keeps as it is (a fill keeps
+    the target and adds to it) is not the patch's doing: it was turned that way before (the
+    facing verdict is deterministic per face)."""
+    cfg = m.cfg
+    if not cfg.forbid_inverted or m.reference is None:
+        return ""
+    pm, mesh = m.alone, m.mesh
+    inv = inverted_faces(pm, m.reference, cfg.facing_radius, cfg.sliver_width)
+    if inv.any():
+        k = max(pm.faces.shape[1], mesh.faces.shape[1])
+        pad = lambda f: np.pad(f, ((0, 0), (0, k - f.shape[1])), constant_values=-1)  # noqa: E731
+        kept = set(map(tuple, pad(mesh.faces[m.target]).tolist()))
+        inv &= ~np.array([tuple(f) in kept for f in pad(pm.faces).tolist()])
+    res.inverted = int(inv.sum())
+    return f"{res.inverted} patch faces turned away from the reference" if res.inverted else ""
+
+
+RULES = (_overflow_rule, _boundary_rule, _open_edges_rule, _nonmanifold_rule, _misoriented_rule,
+         _off_reference_rule, _inverted_rule)
 
 
 def _overflows(pm: PolyMesh, tm: PolyMesh | None, K: PolyMesh, cfg: GateConfig, layered, seed: int):

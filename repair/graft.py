@@ -4,7 +4,7 @@ over a hole, cut out, stitched to the hole's rim, fitted and simplified.
 Liepa's fill spans a hole with as little area as it can and then moves its vertices onto the
 reference; where the hole wraps round a corner (a beam's end lost) that cuts the corner, and
 the detector sees the chamfer.  The reference has the corner.  For every hole loop of the
-target (`liepa._target_loops`: closed loops and loops at a border, closed along the
+target (`holes.target_loops`: closed loops and loops at a border, closed along the
 reference's rim):
 
 1. the reference triangles the mesh does not cover (a centre and three inner points each
@@ -28,6 +28,8 @@ badly, seen through as a chamfer).  The gate decides either way.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import numpy as np
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
@@ -35,15 +37,28 @@ from scipy.spatial import cKDTree
 from configs import GateConfig
 from polymesh import PolyMesh
 from polymesh.facing import inverted_faces
-from polymesh.graph import face_adjacency, open_half_edges, rim_cycles
+from polymesh.collapse import collapse_flat
+from polymesh.graph import face_adjacency, open_half_edges, rim_cycles, triangle_outlines, triangle_pinches
 from polymesh.proximity import TriangleIndex, mesh_index, segment_distance, segments_along
-from polymesh.triangulate import triangulate
 
 from .gate import Patch
-from .liepa import FIT_TOLERANCE, _loose_piece, _runs, _target_loops, fill_new_openings, project_onto, refine, triangulate_loop
+from .fit import FIT_TOLERANCE, fit_strip
+from .holes import circular_runs, fill_new_openings, loose_piece, target_loops
+from .liepa import triangulate_loop
 
 FLAT_DEG = 2.0     # a collapse may turn no face by more than this (degrees)
 SMALL_HOLE = 8     # a second outline along a loop is closed only up to this many vertices
+
+
+@dataclass
+class GraftResult:
+    """The grafts made (best first), or none and one line saying why."""
+    patches: list[Patch] = field(default_factory=list)
+    why: str = ""
+
+    @classmethod
+    def refused(cls, why: str) -> "GraftResult":
+        return cls([], why)
 
 
 def _inner_points(P: np.ndarray, clear: float) -> np.ndarray:
@@ -66,53 +81,16 @@ def _pieces(adj, sub: np.ndarray) -> np.ndarray:
     return connected_components(adj[sub][:, sub], directed=False)[1]
 
 
-def _boundary(F: np.ndarray) -> np.ndarray:
-    """The half-edges (k, 2) of triangles F that no triangle of F runs the other way."""
-    he = np.stack([F, np.roll(F, -1, 1)], 2).reshape(-1, 2)
-    m = int(F.max()) + 1
-    return he[~np.isin(he[:, 0] * m + he[:, 1], he[:, 1] * m + he[:, 0])]
-
-
-def outlines(F: np.ndarray) -> list[np.ndarray] | None:
-    """The boundary cycles of triangles F (vertex ids, in face winding: the triangles on the
-    left), or None where the boundary pinches (a vertex on two of its runs)."""
-    bd = _boundary(F)
-    if not len(bd):
-        return []
-    if len(np.unique(bd[:, 0])) != len(bd):
-        return None
-    nxt = dict(zip(bd[:, 0].tolist(), bd[:, 1].tolist()))
-    cycles, seen = [], set()
-    for a in nxt:
-        if a in seen:
-            continue
-        cyc, x = [a], nxt[a]
-        seen.add(a)
-        while x != a:
-            if x in seen or x not in nxt:
-                return None
-            cyc.append(x)
-            seen.add(x)
-            x = nxt[x]
-        cycles.append(np.array(cyc))
-    return cycles
-
-
-def _pinches(F: np.ndarray) -> np.ndarray:
-    """Vertices that start more than one boundary half-edge of triangles F."""
-    u, c = np.unique(_boundary(F)[:, 0], return_counts=True)
-    return u[c > 1]
-
-
 def zipper(A: np.ndarray, PA: np.ndarray, B: np.ndarray, PB: np.ndarray, reference=None,
-           distance=None, closed: bool = True, thin: float = GateConfig.reference_gap / 2) -> np.ndarray:
+           distance=None, closed: bool = True, thin: float | None = None,
+           facing_radius: float | None = None) -> np.ndarray:
     """The strip of triangles between loop A (ids, wound as its fill: (a_i, a_i+1) in a
     triangle) and outline B (ids, wound as the triangles inside it), both closed, from a_0
     and B's vertex nearest it (`closed=False`: two open chains, a_0 beside b_0 and the last
     beside the last): the cheapest walk (dynamic programming over how far along each), a
     triangle costing its area (in squared mean edges), and with a `reference` also the
     largest distance from it of its centre and edge midpoints (in steps of
-    liepa.FIT_TOLERANCE) and 100 if it is turned away from it (the gate's facing test) and no
+    fit.FIT_TOLERANCE) and 100 if it is turned away from it (the gate's facing test) and no
     thinner than `thin` (twice its area over its longest edge)."""
     if closed:
         k = int(np.argmin(np.linalg.norm(PB - PA[0], axis=1)))
@@ -149,7 +127,7 @@ def zipper(A: np.ndarray, PA: np.ndarray, B: np.ndarray, PB: np.ndarray, referen
             # a sliver thinner than `thin` (the jitter between a loop vertex and the
             # reference's corner under it, which _stitch snaps into one) faces by noise
             cost[new] += np.floor(np.minimum(d, 0.05) / FIT_TOLERANCE) + \
-                100.0 * inverted_faces(flat, reference, GateConfig.facing_radius, thin)
+                100.0 * inverted_faces(flat, reference, facing_radius, thin)
         judged |= todo
         step = _walk(np.where(judged, cost, np.inf), n, m, tb0)
         if step is not None:
@@ -183,110 +161,26 @@ def _walk(cost: np.ndarray, n: int, m: int, tb0: int) -> np.ndarray | None:
     return step if np.isfinite(best[n, m]) else None
 
 
-def _fit_strips(V: np.ndarray, tris: np.ndarray, reference, reach: float = 0.05):
-    """Every interior edge whose midpoint lies more than liepa.FIT_TOLERANCE off the
-    reference split (red-green, `liepa.refine`: the loop is never split) and the midpoint
-    moved onto the reference facing the fill's way there, up to 3 times: a strip across a
-    hole wider than the reference's triangles spans it as Liepa's fill would, on the surface."""
-    for _ in range(3):
-        extra, tris2 = refine(V, tris, 0.0, levels=1,
-                              split_if=lambda P, e: ~reference.within(P[e].mean(1), FIT_TOLERANCE))
-        if not len(extra):
-            break
-        allv = np.concatenate([V, extra])
-        fn = np.cross(allv[tris2[:, 1]] - allv[tris2[:, 0]], allv[tris2[:, 2]] - allv[tris2[:, 0]])
-        vn = np.zeros((len(allv), 3))
-        for j in range(3):
-            np.add.at(vn, tris2[:, j], fn)
-        vn = vn[len(V):]
-        vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-30)
-        V, tris = np.concatenate([V, project_onto(reference, extra, vn, reach)]), tris2
-    return V, tris
-
-
-def simplify(V: np.ndarray, tris: np.ndarray, fixed: np.ndarray, flat_deg: float = FLAT_DEG):
-    """Half-edge collapses of the vertices not `fixed` (bool per vertex of V) into a
-    neighbour, shortest edges first, wherever every face around the vertex keeps its normal
-    within `flat_deg` of the face's first one and the link condition holds (the surface stays
-    a manifold).  Returns the triangles left."""
-    tris = [list(t) for t in np.asarray(tris).tolist()]
-    alive = [True] * len(tris)
-    cos = np.cos(np.radians(flat_deg))
-
-    def normal(t):
-        n = np.cross(V[t[1]] - V[t[0]], V[t[2]] - V[t[0]])
-        ln = np.linalg.norm(n)
-        return n / ln if ln > 0 else None
-
-    first = [normal(t) for t in tris]
-    around = {}
-    for f, t in enumerate(tris):
-        for v in t:
-            around.setdefault(v, set()).add(f)
-    changed = True
-    while changed:
-        changed = False
-        for u in sorted((v for v in around if not fixed[v]), key=lambda v: len(around[v])):
-            fu = [f for f in around[u] if alive[f]]
-            ring = {v for f in fu for v in tris[f]} - {u}
-            for v in sorted(ring, key=lambda w: np.linalg.norm(V[w] - V[u])):
-                shared = [f for f in fu if v in tris[f]]
-                rest = [f for f in fu if v not in tris[f]]
-                # link condition: the vertices next to both u and v are the shared faces' third ones
-                nv = {w for f in around[v] if alive[f] for w in tris[f]} - {v}
-                third = {w for f in shared for w in tris[f]} - {u, v}
-                if len(shared) != 2 or (ring & nv) != third:
-                    continue
-                # a face that was degenerate (a strip triangle along a loop edge the outline
-                # runs on) is judged against the mean of the others round u
-                known = [first[f] for f in fu if first[f] is not None]
-                mean = np.sum(known, 0) if known else None
-                ok = True
-                for f in rest:
-                    t = [v if w == u else w for w in tris[f]]
-                    n = normal(t)
-                    if n is None and first[f] is None:
-                        continue                     # degenerate before and after: no worse
-                    ref_n = first[f] if first[f] is not None else mean
-                    if n is None or ref_n is None or n @ ref_n < cos * np.linalg.norm(ref_n):
-                        ok = False
-                        break
-                if not ok:
-                    continue
-                for f in shared:
-                    alive[f] = False
-                for f in rest:
-                    tris[f] = [v if w == u else w for w in tris[f]]
-                    around[v].add(f)
-                around[u] = set()
-                changed = True
-                break
-        around = {v: {f for f in fs if alive[f]} for v, fs in around.items() if any(alive[f] for f in fs)}
-    out = np.array([t for t, a in zip(tris, alive) if a], dtype=np.int64).reshape(-1, 3)
-    return out
-
-
-def graft_candidates(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfig.reference_gap,
-                     rebuild: bool = False, closed: set | None = None, flat_deg: float = FLAT_DEG) -> list[Patch]:
+def graft_candidates(mesh: PolyMesh, target: np.ndarray, reference, gate: GateConfig, rebuild: bool = False,
+                     closed: set | None = None, flat_deg: float = FLAT_DEG) -> list[Patch]:
     """The grafts over the target's hole loops (`rebuild`: over the loops the target's
     removal leaves; the target is then not in the patch), best first: the cut-out piece less
     its ring along the loop (the strip then spans one reference triangle, not a sliver the
     jitter turns), then the piece as cut; [] when no loop gets one.  `closed`: loops another
     patch of the round already closes (hole mode)."""
-    out = grafts(mesh, target, reference, gap, rebuild, closed, flat_deg)
-    return [] if isinstance(out, str) else out
+    return grafts(mesh, target, reference, gate, rebuild, closed, flat_deg).patches
 
 
-def graft(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfig.reference_gap,
-          rebuild: bool = False, closed: set | None = None, flat_deg: float = FLAT_DEG) -> Patch | str:
-    """The first of graft_candidates, or one line saying why there is none."""
-    out = grafts(mesh, target, reference, gap, rebuild, closed, flat_deg)
-    return out if isinstance(out, str) else out[0]
+def graft(mesh: PolyMesh, target: np.ndarray, reference, gate: GateConfig, rebuild: bool = False,
+          closed: set | None = None, flat_deg: float = FLAT_DEG) -> Patch | None:
+    """The first of graft_candidates, or None."""
+    out = grafts(mesh, target, reference, gate, rebuild, closed, flat_deg).patches
+    return out[0] if out else None
 
 
-def grafts(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfig.reference_gap,
-           rebuild: bool = False, closed: set | None = None, flat_deg: float = FLAT_DEG) -> list[Patch] | str:
-    """graft_candidates' patches, or one line saying why there is none (the last variant's).
+def grafts(mesh: PolyMesh, target: np.ndarray, reference, gate: GateConfig, rebuild: bool = False,
+           closed: set | None = None, flat_deg: float = FLAT_DEG) -> GraftResult:
+    """graft_candidates' patches, or one line saying why there are none (the last variant's).
 
     The target's hole loops first (closed loops, and loops at a border closed along the
     reference's rim); where they give none and a hole runs into the reference's rim (a sheet or
@@ -294,22 +188,23 @@ def grafts(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfi
     the target that are not the reference's rim, each outline of the piece then stitched to
     them where it is not the reference's rim itself."""
     target = np.unique(np.asarray(target, dtype=np.int64))
+    gap = gate.reference_gap
     if rebuild:
         keep = np.ones(mesh.n_faces, bool)
         keep[target] = False
         rest = PolyMesh(mesh.vertices, mesh.faces[keep])
-        _, lps = fill_new_openings(mesh, rest, reference)
+        _, lps = fill_new_openings(mesh, rest, reference, gate.facing_radius)
         loops = [(lp, np.zeros((0, 3))) for lp in lps]
         cover = rest
     else:
-        loops = [(lp, extra) for t, lp, extra in _target_loops(mesh, target, reference, gap)
-                 if t is not None and not (closed and frozenset(lp) in closed)]
+        loops = [(h.loop, h.rim_points) for h in target_loops(mesh, target, reference, gate)
+                 if not h.opening and not (closed and frozenset(h.loop) in closed)]
         if not loops:          # else a loose piece there is a fragment beside the hole, not a part's remains
             loops = [(lp, np.zeros((0, 3))) for lp in _loose_loops(mesh, target, reference, gap)
                      if not (closed and frozenset(lp) in closed)]
         cover = mesh
     if not len(cover.faces):
-        return "no hole loop"
+        return GraftResult.refused("no hole loop")
 
     # the reference, welded by position (once per reference)
     def welded():
@@ -331,16 +226,16 @@ def grafts(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfi
             lp = np.asarray(lp, dtype=np.int64)
             chains.append((np.where(lp >= n_v, lp + offs[k], lp), True))   # each loop's own rim points
         out = _graft(mesh, target, reference, cover, welded_ref, Vx, chains, [frozenset(lp) for lp, _ in loops],
-                     rebuild, flat_deg, gap)
-        if not isinstance(out, str):
+                     rebuild, flat_deg, gate)
+        if out.patches:
             return out
-        why = out
+        why = out.why
     # every hole chain of the mesh; the target's own are those through one of its vertices
     every = list(zip(*_hole_chains(cover, reference, gap, closed)))
     touch = set(np.unique(mesh.faces[target][mesh.faces[target] >= 0]).tolist())
     own = [(ch, k) for ch, k in every if not touch.isdisjoint(k)]
     if not any(not c for (_, c), _ in own):
-        return why
+        return GraftResult.refused(why)
     # the open edges of the mesh off the target and off every chain: a seam with another part
     # the piece may leave open beside them, as the mesh has it
     he, fo = open_half_edges(cover)
@@ -354,8 +249,8 @@ def grafts(mesh: PolyMesh, target: np.ndarray, reference, gap: float = GateConfi
     # outline may run along them too
     more = [(ch, k) for ch, k in every if touch.isdisjoint(k)]
     out = _graft(mesh, target, reference, cover, welded_ref, mesh.vertices, [ch for ch, _ in own],
-                 [k for _, k in own], rebuild, flat_deg, gap, seams, more)
-    return out if not isinstance(out, str) else f"{why}; at the border: {out}"
+                 [k for _, k in own], rebuild, flat_deg, gate, seams, more)
+    return out if out.patches else GraftResult.refused(f"{why}; at the border: {out.why}")
 
 
 def _hole_chains(cover: PolyMesh, reference, gap: float, closed: set | None):
@@ -390,7 +285,7 @@ def _all_hole_chains(cover: PolyMesh, reference, gap: float):
             chains.append((lp, True))
             keys.append(key)
             continue
-        for run in _runs(h):
+        for run in circular_runs(h):
             chains.append((lp[np.r_[run, (run[-1] + 1) % len(lp)]], False))
             keys.append(key)
     return chains, keys
@@ -462,13 +357,14 @@ def _bare(cover: PolyMesh, reference, W: np.ndarray, T: np.ndarray, near: np.nda
     return memo[near] == 1
 
 
-def _graft(mesh, target, reference, cover, welded_ref, Vx, chains, keys, rebuild, flat_deg, gap, seams=None,
-           more=()):
+def _graft(mesh, target, reference, cover, welded_ref, Vx, chains, keys, rebuild, flat_deg, gate: GateConfig,
+           seams=None, more=()) -> GraftResult:
     """Cut the piece along the chains (ids into Vx, closed or not), then stitch it (both
     candidates); patches or why not.  `seams`: at a border, the segments (starts, ends) of the
     mesh's open edges a piece's outline may be left open along; `more`: (chain, key) of other
     chains it may be stitched to, those within reach of the chains."""
     W, T, rim_keys = welded_ref
+    gap = gate.reference_gap
     cen = W[T].mean(1)
     segs = [_segments(Vx[ids], c) for ids, c in chains]
     A_all = np.concatenate([a for a, _ in segs])
@@ -482,17 +378,17 @@ def _graft(mesh, target, reference, cover, welded_ref, Vx, chains, keys, rebuild
     while True:
         near = np.flatnonzero(np.linalg.norm(cen - c, axis=1) < reach)
         if not len(near):
-            return "no reference near the loops"
+            return GraftResult.refused("no reference near the loops")
         bare = _bare(cover, reference, W, T, near, gap)
         if not bare.any():
-            return "the mesh covers the reference near the loops"
+            return GraftResult.refused("the mesh covers the reference near the loops")
         adj = face_adjacency(PolyMesh(W, T[near]))          # the near triangles across shared edges
         unc = np.flatnonzero(bare)
         ulab = _pieces(adj, unc)                             # pieces of the bare triangles
         d_loop = segment_distance(cen[near[unc]], A_all, B_all)
         seeds = np.unique(ulab[d_loop < max(2 * edge, 2 * gap)])
         if not len(seeds):
-            return "no uncovered reference along the loops"
+            return GraftResult.refused("no uncovered reference along the loops")
         chosen = np.zeros(len(near), bool)
         chosen[unc[np.isin(ulab, seeds)]] = True
         if seams is None or reach > 2.5 or np.linalg.norm(cen[near[chosen]] - c, axis=1).max() < 0.75 * reach:
@@ -512,7 +408,7 @@ def _graft(mesh, target, reference, cover, welded_ref, Vx, chains, keys, rebuild
         sel_keys = set(map(tuple, sel_edges.tolist()))
         for p in np.unique(clab):
             F = T[near[cov[clab == p]]]
-            cyc = outlines(F)
+            cyc = triangle_outlines(F)
             if not cyc or len(F) > chosen.sum():
                 continue
             if (segment_distance(W[np.concatenate(cyc)], A_all, B_all) <= gap / 2).any():
@@ -524,7 +420,7 @@ def _graft(mesh, target, reference, cover, welded_ref, Vx, chains, keys, rebuild
     # the near triangles round it join them (up to 3 times)
     for _ in range(3):
         F = T[near[chosen]]
-        pinch = _pinches(F)
+        pinch = triangle_pinches(F)
         if not len(pinch):
             break
         chosen |= np.isin(T[near], pinch).any(1)
@@ -538,13 +434,13 @@ def _graft(mesh, target, reference, cover, welded_ref, Vx, chains, keys, rebuild
     distance = lambda q: near_index.distance(q, 0.05)  # noqa: E731
     out, why = [], None
     for piece in ([inside, chosen] if inside.any() and inside.sum() < chosen.sum() else [chosen]):
-        p = _stitch(mesh, target, reference, T[near[piece]], W, Vx, chains, keys, rebuild, flat_deg, gap,
+        p = _stitch(mesh, target, reference, T[near[piece]], W, Vx, chains, keys, rebuild, flat_deg, gate,
                     distance, rim_keys, seams)
-        if isinstance(p, str):
-            why = p
+        if p.patches:
+            out += p.patches
         else:
-            out.append(p)
-    return out or why
+            why = p.why
+    return GraftResult(out) if out else GraftResult.refused(why)
 
 
 def _loose_loops(mesh: PolyMesh, target: np.ndarray, reference, gap: float) -> list[list]:
@@ -560,7 +456,7 @@ def _loose_loops(mesh: PolyMesh, target: np.ndarray, reference, gap: float) -> l
     for v, e in rim_cycles(mesh, he):
         if on_target.isdisjoint(v.tolist()) or not inside[fo[e]].all():   # the piece is the target's
             continue
-        if len(np.unique(fo[e])) > 1 and not _loose_piece(mesh, fo[e], v):
+        if len(np.unique(fo[e])) > 1 and not loose_piece(mesh, fo[e], v):
             continue
         if not reference.rim_half_edges(mesh, gap)[e].any():
             out.append(v[::-1].tolist())
@@ -588,8 +484,8 @@ def _manifold(tris: np.ndarray, chains: list) -> bool:
 
 
 def _stitch(mesh: PolyMesh, target: np.ndarray, reference, F: np.ndarray, W: np.ndarray, Vx: np.ndarray,
-            chains: list, keys: list, rebuild: bool, flat_deg: float, gap: float, distance=None,
-            rim_keys=None, seams=None):
+            chains: list, keys: list, rebuild: bool, flat_deg: float, gate: GateConfig, distance=None,
+            rim_keys=None, seams=None) -> GraftResult:
     """The patch of the reference triangles F (ids into W, welded) stitched to the chains
     (ids into Vx, closed or not), simplified; or why not.  An outline made of the reference's
     own open edges (`rim_keys`, a*len(W)+b for a < b) is where the surface ends: it stays
@@ -597,12 +493,13 @@ def _stitch(mesh: PolyMesh, target: np.ndarray, reference, F: np.ndarray, W: np.
     every run of such edges in an outline, and of edges along the seams, and the runs between
     them are stitched each to the part of a chain it lies along."""
     at_border = seams is not None
+    gap = gate.reference_gap
     n_v = mesh.n_vertices
-    cyc = outlines(F)
+    cyc = triangle_outlines(F)
     if cyc is None:
-        return "the uncovered reference's outline pinches"
+        return GraftResult.refused("the uncovered reference's outline pinches")
     if not cyc:
-        return "the uncovered reference is closed"
+        return GraftResult.refused("the uncovered reference is closed")
     runs, open_rim = [], []              # (vertex ids, closed); the vertices left open on the rim
     for cy in cyc:
         a, b = cy, np.roll(cy, -1)
@@ -616,9 +513,9 @@ def _stitch(mesh: PolyMesh, target: np.ndarray, reference, F: np.ndarray, W: np.
             runs.append((cy, True))
         else:
             open_rim.append(cy[np.flatnonzero(on | np.roll(on, 1))])
-            runs += [(cy[np.r_[r, (r[-1] + 1) % len(cy)]], False) for r in _runs(~on)]
+            runs += [(cy[np.r_[r, (r[-1] + 1) % len(cy)]], False) for r in circular_runs(~on)]
     if not runs:
-        return "the uncovered reference's outline is the reference's own rim"
+        return GraftResult.refused("the uncovered reference's outline is the reference's own rim")
     # each run along one chain: within 2 gaps and one reference edge of that chain's polyline
     # everywhere (the bare triangles stop short of the rim by up to one of theirs)
     long = float(np.linalg.norm(W[F] - W[np.roll(F, -1, 1)], axis=2).max())
@@ -630,8 +527,8 @@ def _stitch(mesh: PolyMesh, target: np.ndarray, reference, F: np.ndarray, W: np.
         d = [np.max(segment_distance(W[cy], a, b)) for a, b in segs]
         k = int(np.argmin(d))
         if d[k] > match:
-            return (f"an outline of the uncovered reference ({len(cy)} vertices) lies {d[k]:.3f} off the "
-                    f"nearest loop")
+            return GraftResult.refused(f"an outline of the uncovered reference ({len(cy)} vertices) lies "
+                                       f"{d[k]:.3f} off the nearest loop")
         along.setdefault(k, []).append((cy, closed_run))
     vids, F2 = np.unique(F, return_inverse=True)
     F2 = F2.reshape(-1, 3)
@@ -643,7 +540,7 @@ def _stitch(mesh: PolyMesh, target: np.ndarray, reference, F: np.ndarray, W: np.
         ids, chain_closed = chains[k]
         cys = [cy for cy, c in rs if c]
         if cys and (not chain_closed or len(cys) < len(rs)):
-            return "an outline closes where the hole's edges do not"
+            return GraftResult.refused("an outline closes where the hole's edges do not")
         if cys:
             # where more than one outline runs along a loop, the longest is stitched to it and
             # the others must be small holes in the cut-out piece (a reference triangle the
@@ -653,10 +550,11 @@ def _stitch(mesh: PolyMesh, target: np.ndarray, reference, F: np.ndarray, W: np.
             o = np.argsort(length)[::-1]
             for i in o[1:]:
                 if length[i] > length[o[0]] / 4 or len(cys[i]) > SMALL_HOLE:
-                    return "two outlines along one loop"
+                    return GraftResult.refused("two outlines along one loop")
                 holes.append(cys[i][::-1])
             cy = cys[o[0]]
-            strips.append(zipper(ids, P[k], newid[cy], W[cy], reference, distance))
+            strips.append(zipper(ids, P[k], newid[cy], W[cy], reference, distance, thin=gap / 2,
+                                 facing_radius=gate.facing_radius))
             stitched.append(cy)
             grafted.append(keys[k])
             continue
@@ -672,14 +570,16 @@ def _stitch(mesh: PolyMesh, target: np.ndarray, reference, F: np.ndarray, W: np.
             elif not chain_closed and i0 < i1:
                 idx = np.arange(i0, i1 + 1)
             else:
-                return "an outline runs against the hole's edges"
+                return GraftResult.refused("an outline runs against the hole's edges")
             if taken[idx[:-1]].any():
-                return "two outlines along one stretch of the hole's edges"
+                return GraftResult.refused("two outlines along one stretch of the hole's edges")
             taken[idx[:-1]] = True
-            strips.append(zipper(ids[idx], P[k][idx], newid[cy], W[cy], reference, distance, closed=False))
+            strips.append(zipper(ids[idx], P[k][idx], newid[cy], W[cy], reference, distance, closed=False,
+                                 thin=gap / 2, facing_radius=gate.facing_radius))
             stitched.append(cy)
         grafted.append(keys[k])
-    strips += [newid[cy][triangulate_loop(W[cy], reference=reference)] for cy in holes]
+    strips += [newid[cy][triangulate_loop(W[cy], reference=reference, facing_radius=gate.facing_radius)]
+               for cy in holes]
     allv = np.concatenate([Vx, W[vids]])
     fill = np.concatenate([F2 + base] + strips)
     # an outline vertex and a loop vertex nearest each other within half the gap are one
@@ -696,15 +596,15 @@ def _stitch(mesh: PolyMesh, target: np.ndarray, reference, F: np.ndarray, W: np.
     snapped = _proper(same[fill])
     if _manifold(snapped, chains):                          # else the strips as they were
         fill = snapped
-    allv, fill = _fit_strips(allv, fill, reference)
+    allv, fill = fit_strip(allv, fill, reference)
     fixed = np.zeros(len(allv), bool)
     fixed[:base] = True
     if open_rim:                                  # the outline left open stays as the reference has it
         fixed[newid[np.concatenate(open_rim)]] = True
-    fill = simplify(allv, fill, fixed, flat_deg)
+    fill = collapse_flat(allv, fill, fixed, flat_deg)
     # a grafted vertex where a loop vertex is (the reference's corner under the mesh's) is that
     # vertex, and the strip triangles that then repeat a corner go
-    d, j = cKDTree(Vx[ring]).query(allv[base:], distance_upper_bound=GateConfig.tau_weld)
+    d, j = cKDTree(Vx[ring]).query(allv[base:], distance_upper_bound=gate.tau_weld)
     same = np.arange(len(allv))
     hit = np.isfinite(d)
     same[base + np.flatnonzero(hit)] = ring[j[hit]]
@@ -721,7 +621,7 @@ def _stitch(mesh: PolyMesh, target: np.ndarray, reference, F: np.ndarray, W: np.
     if not rebuild:
         rows = np.concatenate([np.pad(mesh.faces[target], ((0, 0), (0, k - mesh.faces.shape[1])),
                                       constant_values=-1), rows])
-    return Patch(new_v, rows, "regraft" if rebuild else "graft",
+    return GraftResult([Patch(new_v, rows, "regraft" if rebuild else "graft",
                  {"grafted_loops": len(grafted), "loops": grafted if not rebuild else [],
                   "at_border": at_border, "reference_triangles": int(len(F)), "fill_faces": int(len(fill)),
-                  "new_vertices": int(len(new_v))})
+                  "new_vertices": int(len(new_v))})])

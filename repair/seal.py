@@ -3,7 +3,8 @@
 A MeshFIM patch may use every boundary vertex and still not close the rim exactly: a rim edge
 or a seam between two of its own faces stays open, and the gate rightly refuses the new open
 edges.  `seal` closes each such crack, a loop of edges open in the merged mesh that the input
-did not have open, with Liepa's minimum-area triangulation (repair/liepa.py) and no new
+did not have open, with Liepa's minimum-area triangulation (repair/liepa.py, over the loops
+of repair/holes.py) and no new
 vertex, and returns the patch plus those triangles.  The gate still judges the result like any
 other candidate; a crack that is not a simple loop is left, and the gate refuses it.
 """
@@ -14,7 +15,7 @@ import numpy as np
 from polymesh import PolyMesh
 
 from .gate import Patch, apply
-from .liepa import fill_new_openings
+from .holes import fill_new_openings
 
 
 def seal(mesh: PolyMesh, target: np.ndarray, patch: Patch) -> Patch | None:

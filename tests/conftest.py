@@ -30,10 +30,11 @@ def _indexer(verts: list):
 def merged_watertight(mesh: PolyMesh, target, context, patch, reference) -> PolyMesh:
     """The patch gated (it must pass) and merged: no open or non-manifold edge, and every face
     outside the target untouched and in its order."""
+    from configs import GateConfig
     from polymesh.graph import boundary_edges, nonmanifold_edges
     from repair.gate import apply, check
 
-    res, welded = check(mesh, target, context, patch, reference)
+    res, welded = check(mesh, target, context, patch, reference, GateConfig())
     assert res.ok, res.reason
     out = apply(mesh, [(target, welded)])
     assert len(boundary_edges(out)) == 0 and len(nonmanifold_edges(out)) == 0
@@ -167,3 +168,26 @@ def small_ckpt(tmp_path_factory):
                                 "train": {"batch": 4, "workers": 0, "eval_every": 0, "ckpt_every": 0}}))
     train(str(spec), synthetic_corpus(tmp), steps=3, out=tmp / "small.pt", progress=False)
     return tmp / "small.pt"
+
+
+@pytest.fixture(scope="module")
+def ref():
+    """The 6 x 6 cube sphere, as a mesh and as its own reference."""
+    return cube_sphere(6)
+
+
+@pytest.fixture(scope="module")
+def normals(ref):
+    """The cube sphere's reference surface."""
+    from repair.reference import ReferenceQueries
+
+    return ReferenceQueries(ref)
+
+
+def region(mesh, seed=20, rings=2):
+    """A target grown `rings` rings round face `seed`, and its 1-ring context."""
+    from polymesh.graph import bfs_rings, grow
+
+    t = grow(mesh, [seed], rings)
+    c = np.concatenate(bfs_rings(mesh, t, 1)[1:])
+    return t, c

@@ -16,7 +16,7 @@ import pytest
 from pipeline.batch import repair_batch
 from pipeline.rounds import repair_mesh
 from polymesh import load
-from configs import DetectConfig, RoundsConfig
+from configs import GateConfig, DetectConfig, RoundsConfig
 from detection.views import fibonacci_sphere
 
 from conftest import ROOT, SAMPLES, flip_faces
@@ -86,15 +86,15 @@ def test_a_flip_on_a_two_sided_reference_is_flipped_back_on_the_detectors_eviden
     from polymesh import PolyMesh
     from polymesh.facing import inverted_faces
     from repair.flip import flip_back
-    from repair.gate import ReferenceNormals
+    from repair.reference import ReferenceQueries
 
     inner = PolyMesh(sphere.vertices * 0.999, sphere.faces[:, ::-1])
     ref = PolyMesh(np.concatenate([sphere.vertices, inner.vertices]),
                    np.concatenate([sphere.faces, inner.faces + sphere.n_vertices]))
     bad = flip_faces(sphere, [100, 101])
-    assert not inverted_faces(bad, ReferenceNormals(ref), 0.01).any()                    # cannot tell
+    assert not inverted_faces(bad, ReferenceQueries(ref), 0.01).any()                    # cannot tell
     # (the windings can: the flip-back's last candidate; the detector's comes first)
-    p = flip_back(bad, np.arange(bad.n_faces), ReferenceNormals(ref), 0.01, also=np.array([100, 101]))
+    p = flip_back(bad, np.arange(bad.n_faces), ReferenceQueries(ref), 0.01, also=np.array([100, 101]))
     assert p.info["flipped"] == 2 and np.array_equal(p.faces, sphere.faces)
     res = repair_mesh(bad, ref, cfg=RoundsConfig(repairers=("flip",)))
     cycles = lambda m: {tuple(np.roll(f, -int(np.argmin(f))).tolist()) for f in m.faces}
@@ -394,16 +394,16 @@ def test_two_patches_of_a_round_never_close_the_same_hole():
     from pipeline.rounds import _clashes
     from polymesh.graph import nonmanifold_edges
     from repair import gate
-    from repair.liepa import fill_candidates
+    from repair.fill import fill_candidates
 
     clean = grid_plane(8)                                    # face 8 i + j
     holed = remove_faces(clean, [3 * 8 + 3])                 # faces after it shift down by one
-    ref = gate.ReferenceNormals(subdivide_reference(clean))
+    ref = gate.ReferenceQueries(subdivide_reference(clean))
     left, right = np.array([2 * 8 + 3]), np.array([4 * 8 + 3 - 1])   # across the hole from each other
     welded = []
     for t in (left, right):
-        p = fill_candidates(holed, t, ref)[0]
-        res, w = gate.check(holed, t, np.array([0]), p, ref)
+        p = fill_candidates(holed, t, ref, GateConfig())[0]
+        res, w = gate.check(holed, t, np.array([0]), p, ref, GateConfig())
         assert res.ok, res.reason
         welded.append((t, w))
     assert len(nonmanifold_edges(gate.apply(holed, welded))) > 0          # what the rule prevents
@@ -424,14 +424,14 @@ def test_a_region_rebuilt_first_never_bars_the_fill_of_the_hole_beside_it():
     from pipeline.rounds import _clashes, _defer_rebuilds, _rivals
     from polymesh.graph import boundary_edges, nonmanifold_edges
     from repair import gate
-    from repair.liepa import fill_candidates
+    from repair.fill import fill_candidates
 
     clean = grid_plane(8)
     holed = remove_faces(clean, [3 * 8 + 3])
-    ref = gate.ReferenceNormals(subdivide_reference(clean))
+    ref = gate.ReferenceQueries(subdivide_reference(clean))
     welded = []
     for t in (np.array([2 * 8 + 3]), np.array([4 * 8 + 3 - 1])):
-        res, w = gate.check(holed, t, np.array([0]), fill_candidates(holed, t, ref)[0], ref)
+        res, w = gate.check(holed, t, np.array([0]), fill_candidates(holed, t, ref, GateConfig())[0], ref, GateConfig())
         assert res.ok, res.reason
         welded.append((t, w))
     rebuilt = [(welded[0][0], replace(welded[0][1], repairer="refill"))]
@@ -455,21 +455,21 @@ def test_a_hole_one_patch_of_the_round_closes_is_left_out_of_the_next_regions_fi
     from conftest import grid_plane, remove_faces
     from polymesh.graph import boundary_edges, nonmanifold_edges
     from repair import gate
-    from repair.liepa import fill_candidates
+    from repair.fill import fill_candidates
 
     clean = grid_plane(8)                                    # face 8 i + j
     holes = [3 * 8 + 3, 3 * 8 + 5]
     holed = remove_faces(clean, holes)
-    ref = gate.ReferenceNormals(subdivide_reference(clean))
+    ref = gate.ReferenceQueries(subdivide_reference(clean))
     first, second = np.array([3 * 8 + 2]), np.array([3 * 8 + 4 - 1])   # left of hole 1; between the two
-    p1 = fill_candidates(holed, first, ref)[0]
-    res, w1 = gate.check(holed, first, np.array([0]), p1, ref)
+    p1 = fill_candidates(holed, first, ref, GateConfig())[0]
+    res, w1 = gate.check(holed, first, np.array([0]), p1, ref, GateConfig())
     assert res.ok and p1.info["filled_loops"] == 1
-    both = fill_candidates(holed, second, ref)[0]
+    both = fill_candidates(holed, second, ref, GateConfig())[0]
     assert both.info["filled_loops"] == 2                  # alone it would close both holes
-    p2 = fill_candidates(holed, second, ref, closed=set(w1.info["loops"]))[0]
+    p2 = fill_candidates(holed, second, ref, GateConfig(), closed=set(w1.info["loops"]))[0]
     assert p2.info["filled_loops"] == 1
-    res, w2 = gate.check(holed, second, np.array([0]), p2, ref)
+    res, w2 = gate.check(holed, second, np.array([0]), p2, ref, GateConfig())
     assert res.ok, res.reason
     merged = gate.apply(holed, [(first, w1), (second, w2)])
     assert len(nonmanifold_edges(merged)) == 0
@@ -518,11 +518,11 @@ def test_at_a_hole_the_fill_is_tried_before_the_flip_back():
     configured order."""
     from conftest import grid_plane, remove_faces
     from pipeline.rounds import _hole_faces, _order
-    from repair.gate import ReferenceNormals
+    from repair.reference import ReferenceQueries
 
     clean = grid_plane(8)
     damaged = remove_faces(clean, [27])
-    holed = _hole_faces(damaged, ReferenceNormals(clean), 0.01)
+    holed = _hole_faces(damaged, ReferenceQueries(clean), 0.01)
     rim = np.flatnonzero([np.isin(f, clean.faces[27]).sum() == 2 for f in damaged.faces])
     assert set(np.flatnonzero(holed)) == set(rim) and len(rim) == 4
     order = RoundsConfig().repairers
@@ -560,9 +560,10 @@ def test_flip_back_reverses_faces_wound_against_their_neighbours_where_the_refer
     from polymesh import PolyMesh
     from polymesh.graph import bfs_rings, grow
     from repair.flip import flip_candidates
-    from repair.gate import ReferenceNormals, check
+    from repair.gate import check
+    from repair.reference import ReferenceQueries
 
-    two_sided = ReferenceNormals(PolyMesh(sphere.vertices, np.concatenate([sphere.faces, sphere.faces[:, ::-1]])))
+    two_sided = ReferenceQueries(PolyMesh(sphere.vertices, np.concatenate([sphere.faces, sphere.faces[:, ::-1]])))
     bad = grow(sphere, [20], 1)
     mesh = flip_faces(sphere, bad)
     t = grow(mesh, bad, 2)
@@ -571,7 +572,7 @@ def test_flip_back_reverses_faces_wound_against_their_neighbours_where_the_refer
     assert cands
     changed = t[(cands[0].faces != mesh.faces[t]).any(1)]
     assert set(changed.tolist()) == set(bad.tolist())
-    res, _ = check(mesh, t, c, cands[0], two_sided)
+    res, _ = check(mesh, t, c, cands[0], two_sided, GateConfig())
     assert res.ok, res.reason
 
 

@@ -2,8 +2,11 @@
 import numpy as np
 import trimesh
 
+from polymesh import PolyMesh
+from polymesh.graph import boundary_edges, nonmanifold_edges
 from polymesh.proximity import TriangleLocator, closest_on_triangles, distance_near, distance_to_triangles
 from repair.fit import fit_patch, patch_locator, reference_locator
+from repair.reference import ReferenceQueries
 
 
 def _sphere():
@@ -104,3 +107,45 @@ def test_a_fit_never_makes_a_patch_farther_or_turns_a_triangle_over():
         V0, V1 = np.concatenate([ring, new]), np.concatenate([ring, nv])
         n = lambda V: np.cross(V[faces[:, 1]] - V[faces[:, 0]], V[faces[:, 2]] - V[faces[:, 0]])
         assert (np.einsum("ij,ij->i", n(V1), n(V0)) > 0).all()
+
+
+def test_project_onto_with_a_normal_per_point_looks_for_the_reference_facing_its_way():
+    """A thin slab's two sides (top facing +z at z = 0.004, bottom facing -z at z = 0): a
+    point just above the bottom moves to the top when its normal is +z, to the bottom when
+    it is -z, whichever is nearer."""
+    from repair.fit import project_onto
+
+    sq = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1.0]])
+    V = np.concatenate([np.c_[sq, np.full(4, 0.004)], np.c_[sq, np.zeros(4)]])
+    ref_n = ReferenceQueries(PolyMesh(V, np.array([[0, 1, 2], [0, 2, 3], [4, 6, 5], [4, 7, 6]])))
+    pts = np.array([[0.1, 0.2, 0.001], [0.3, -0.2, 0.001]])
+    out = project_onto(ref_n, pts, np.array([[0, 0, 1.0], [0, 0, -1.0]]), 0.1)
+    assert np.allclose(out, [[0.1, 0.2, 0.004], [0.3, -0.2, 0.0]])
+    assert np.allclose(project_onto(ref_n, pts, np.array([0, 0, 1.0]), 0.1)[:, 2], 0.004)
+
+
+def test_fit_strip_brings_a_chord_across_a_curved_reference_onto_it():
+    """Two triangles across a patch of a sphere (their diagonal sagging 0.02 below it): after
+    the fit every edge between new vertices has its midpoint within FIT_TOLERANCE of the
+    sphere, the outline is never split, and the triangles still make one manifold sheet with
+    that outline."""
+    from conftest import cube_sphere
+    from repair.fit import FIT_TOLERANCE, fit_strip
+
+    ref = ReferenceQueries(cube_sphere(16))
+    corners = np.array([[0.15, 0.15], [-0.15, 0.15], [-0.15, -0.15], [0.15, -0.15]])
+    V = np.c_[corners, np.sqrt(1 - (corners ** 2).sum(1))]
+    V = V / np.linalg.norm(V, axis=1, keepdims=True) * 0.999      # on the polygonal sphere's side
+    tris = np.array([[0, 1, 2], [0, 2, 3]])
+    assert not ref.within(V[[0, 2]].mean(0)[None], 0.01)[0]           # the diagonal sags
+    V2, t2 = fit_strip(V, tris, ref)
+    assert np.array_equal(V2[:4], V) and len(t2) > 2
+    m = PolyMesh(V2, t2)
+    rim = set(map(tuple, np.sort(boundary_edges(m), 1).tolist()))
+    assert len(nonmanifold_edges(m)) == 0
+    # the outline's four edges, each still whole (never split)
+    assert rim == {(0, 1), (1, 2), (2, 3), (0, 3)}
+    e = np.sort(np.concatenate([t2[:, [0, 1]], t2[:, [1, 2]], t2[:, [2, 0]]]), 1)
+    inner = np.array([x for x in set(map(tuple, e.tolist())) if x not in rim])
+    inner = inner[(inner >= 4).all(1)]          # between new vertices (the outline's own chords sag)
+    assert len(inner) and ref.within(V2[inner].mean(1), FIT_TOLERANCE).all()

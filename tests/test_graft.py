@@ -4,13 +4,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from configs import GateConfig
 from polymesh import PolyMesh
-from polymesh.graph import boundary_edges, nonmanifold_edges
+from polymesh.graph import boundary_edges, nonmanifold_edges, triangle_outlines
 from polymesh.sampling import sample_surface
-from polymesh.triangulate import triangle_normals, triangulate
-from repair.gate import ReferenceNormals, apply, check
-from repair.graft import graft, graft_candidates, outlines, simplify, zipper
-from repair.liepa import fill_candidates
+from polymesh.triangulate import triangle_normals
+from repair.gate import apply, check
+from repair.fill import fill_candidates
+from repair.graft import graft, graft_candidates, grafts, zipper
+from repair.reference import ReferenceQueries
 
 from conftest import box_grid, grid_plane, merged_watertight, remove_faces
 
@@ -21,7 +23,7 @@ def _end_faces(mesh: PolyMesh, x: float) -> np.ndarray:
 
 
 def _distance(points: np.ndarray, mesh: PolyMesh) -> np.ndarray:
-    return ReferenceNormals(mesh).distance(points, 1.0)
+    return ReferenceQueries(mesh).distance(points, 1.0)
 
 
 def _context(mesh: PolyMesh, target: np.ndarray) -> np.ndarray:
@@ -52,10 +54,10 @@ def beam():
 
 def test_a_lost_beam_end_is_grafted_back_exactly_where_the_liepa_fill_cuts_the_corners(beam):
     clean, ref, damaged = beam
-    rn = ReferenceNormals(ref)
+    rn = ReferenceQueries(ref)
     target = np.flatnonzero(damaged.face_centroids()[:, 0] > 0.4)      # the ring round the hole
     context = _context(damaged, target)
-    cands = graft_candidates(damaged, target, rn)
+    cands = graft_candidates(damaged, target, rn, GateConfig())
     # the piece less its ring along the loop, then the piece as cut (160 reference triangles)
     assert [p.info["reference_triangles"] for p in cands] == [128, 160]
     assert all(p.repairer == "graft" for p in cands)
@@ -64,10 +66,10 @@ def test_a_lost_beam_end_is_grafted_back_exactly_where_the_liepa_fill_cuts_the_c
     # simplified: the 5 lost quads' surface in 10 triangles, two a quad, either way
     assert [p.info["fill_faces"] for p in cands] == [10, 10]
     # every Liepa fill, moved onto the reference as it is, cuts the end's corners
-    cands = fill_candidates(damaged, target, rn)
+    cands = fill_candidates(damaged, target, rn, GateConfig())
     assert cands
     for p in cands:
-        merged = apply(damaged, [(target, check(damaged, target, context, p, rn)[1])])
+        merged = apply(damaged, [(target, check(damaged, target, context, p, rn, GateConfig())[1])])
         pts, _ = sample_surface(ref, 4000, np.random.default_rng(0))
         assert _distance(pts, merged).max() > 0.02
 
@@ -81,12 +83,12 @@ def test_a_jittered_beam_end_is_grafted_along_its_loop_by_slivers_not_across_the
     clean, ref, damaged = beam
     rng = np.random.default_rng(3)
     damaged = PolyMesh(damaged.vertices + rng.normal(0, 1e-3, damaged.vertices.shape), damaged.faces)
-    rn = ReferenceNormals(ref)
+    rn = ReferenceQueries(ref)
     target = np.flatnonzero(damaged.face_centroids()[:, 0] > 0.4)
     context = _context(damaged, target)
-    whole = [p for p in graft_candidates(damaged, target, rn) if p.info["reference_triangles"] == 160]
+    whole = [p for p in graft_candidates(damaged, target, rn, GateConfig()) if p.info["reference_triangles"] == 160]
     assert len(whole) == 1
-    res, welded = check(damaged, target, context, whole[0], rn)
+    res, welded = check(damaged, target, context, whole[0], rn, GateConfig())
     assert res.ok, res.reason
     assert whole[0].info["fill_faces"] == 10
     out = apply(damaged, [(target, welded)])
@@ -107,8 +109,8 @@ def test_a_fine_reference_is_cut_out_up_to_the_loop():
     damaged = remove_faces(clean, top)
     dc = damaged.face_centroids()
     target = np.flatnonzero((dc[:, 2] > 0) & (np.abs(dc[:, :2]) < 0.6).all(1))
-    rn = ReferenceNormals(ref)
-    cands = graft_candidates(damaged, target, rn)
+    rn = ReferenceQueries(ref)
+    cands = graft_candidates(damaged, target, rn, GateConfig())
     assert [p.info["reference_triangles"] for p in cands] == [392, 512]   # less its ring, as cut
     for p in cands:
         _exact(merged_watertight(damaged, target, _context(damaged, target), p, rn), ref)
@@ -124,10 +126,10 @@ def test_the_other_side_of_a_thin_plate_does_not_cover_the_hole():
     top = np.flatnonzero((c[:, 2] > 0) & (np.abs(c[:, 0]) < 0.3) & (np.abs(c[:, 1]) < 0.3))
     assert len(top) == 4
     damaged = remove_faces(clean, top)
-    rn = ReferenceNormals(ref)
+    rn = ReferenceQueries(ref)
     target = np.flatnonzero((damaged.face_centroids()[:, 2] > 0) & (np.abs(damaged.face_centroids()[:, :2]) < 0.6).all(1))
-    p = graft(damaged, target, rn)
-    assert not isinstance(p, str), p
+    p = graft(damaged, target, rn, GateConfig())
+    assert p is not None, grafts(damaged, target, rn, GateConfig()).why
     _exact(merged_watertight(damaged, target, _context(damaged, target), p, rn), ref)
 
 
@@ -138,10 +140,10 @@ def test_a_badly_rebuilt_end_is_regrafted(beam):
     v = clean.vertices.copy()
     v[np.isclose(v[:, 0], 0.8)] *= [1, 0.2, 0.2]                          # the end squeezed to a point
     squeezed = PolyMesh(v, clean.faces)
-    rn = ReferenceNormals(ref)
+    rn = ReferenceQueries(ref)
     target = _end_faces(squeezed, 0.55)
-    assert graft(squeezed, target, rn) == "no hole loop"
-    cands = graft_candidates(squeezed, target, rn, rebuild=True)
+    assert grafts(squeezed, target, rn, GateConfig()).why == "no hole loop"
+    cands = graft_candidates(squeezed, target, rn, GateConfig(), rebuild=True)
     assert cands and all(p.repairer == "regraft" for p in cands)
     _exact(merged_watertight(squeezed, target, _context(squeezed, target), cands[0], rn), ref)
 
@@ -154,46 +156,8 @@ def test_a_graft_whose_uncovered_reference_reaches_past_the_hole_is_refused(beam
     longer = PolyMesh(longer.vertices + [0.4, 0, 0], longer.faces)
     damaged = remove_faces(clean, _end_faces(clean, 0.6))
     target = np.flatnonzero(damaged.face_centroids()[:, 0] > 0.4)
-    why = graft(damaged, target, ReferenceNormals(longer))
-    assert isinstance(why, str) and "off the nearest loop" in why
-
-
-def test_simplify_leaves_a_flat_patch_with_no_interior_vertex():
-    """A flat square of 8 x 8 x 2 triangles, its outline fixed: every interior vertex is
-    collapsed away, the square stays covered exactly once, every triangle faces up."""
-    n = 8
-    xs = np.linspace(0, 1, n + 1)
-    X, Y = np.meshgrid(xs, xs, indexing="ij")
-    V = np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], 1)
-    idx = np.arange(X.size).reshape(n + 1, n + 1)
-    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
-    tris = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
-    fixed = (V[:, 0] == 0) | (V[:, 0] == 1) | (V[:, 1] == 0) | (V[:, 1] == 1)
-    out = simplify(V, tris, fixed)
-    assert not np.isin(out, np.flatnonzero(~fixed)).any()
-    assert len(out) == fixed.sum() - 2                                     # a polygon's triangulation
-    m = PolyMesh(V, out)
-    nrm = triangle_normals(m)
-    assert (nrm[:, 2] > 0.999).all()
-    area = 0.5 * np.linalg.norm(np.cross(V[out[:, 1]] - V[out[:, 0]], V[out[:, 2]] - V[out[:, 0]]), axis=1)
-    assert np.isclose(area.sum(), 1.0)
-    assert len(nonmanifold_edges(m)) == 0 and len(boundary_edges(m)) == 4 * n
-
-
-def test_simplify_keeps_a_corner():
-    """On a box's reference triangles with nothing fixed, collapses run along faces and
-    creases but never move a corner: the box keeps its eight corners and its volume."""
-    box = box_grid((1.0, 1.0, 1.0), (3, 3, 3))
-    tris, _ = triangulate(box)
-    out = simplify(box.vertices, tris, np.zeros(box.n_vertices, bool))
-    used = np.unique(out)
-    corners = np.flatnonzero((np.abs(box.vertices) == 0.5).all(1))
-    assert set(corners) <= set(used.tolist()) and len(out) < len(tris)
-    V = box.vertices
-    vol = np.einsum("ij,ij->i", V[out[:, 0]], np.cross(V[out[:, 1]], V[out[:, 2]])).sum() / 6
-    assert np.isclose(vol, 1.0)
-    m = PolyMesh(V, out)
-    assert len(nonmanifold_edges(m)) == 0 and len(boundary_edges(m)) == 0
+    out = grafts(damaged, target, ReferenceQueries(longer), GateConfig())
+    assert out.patches == [] and "off the nearest loop" in out.why
 
 
 def test_zipper_joins_two_loops_with_one_strip():
@@ -206,7 +170,7 @@ def test_zipper_joins_two_loops_with_one_strip():
     V = np.concatenate([PA, PB, [[0, 0, 0]]])
     A, B = np.arange(n), n + np.arange(m)
     disk = np.stack([B, np.roll(B, -1), np.full(m, n + m)], 1)            # counter-clockwise, facing up
-    assert [len(c) for c in outlines(disk)] == [m]
+    assert [len(c) for c in triangle_outlines(disk)] == [m]
     strip = zipper(A, PA, B, PB)
     assert len(strip) == n + m
     both = PolyMesh(V, np.concatenate([strip, disk]))
@@ -214,13 +178,6 @@ def test_zipper_joins_two_loops_with_one_strip():
     assert len(nonmanifold_edges(both)) == 0
     assert set(map(tuple, np.sort(boundary_edges(both), 1).tolist())) == \
         set(map(tuple, np.sort(np.stack([A, np.roll(A, -1)], 1), 1).tolist()))
-
-
-def test_outlines_refuse_a_pinch():
-    """Two triangles touching at one vertex: their outline passes it twice."""
-    tris = np.array([[0, 1, 2], [0, 3, 4]])
-    assert outlines(tris) is None
-    assert [len(c) for c in outlines(tris[:1])] == [3]
 
 
 def test_the_batch_grafts_a_lost_beam_end(beam):
@@ -236,44 +193,16 @@ def test_the_batch_grafts_a_lost_beam_end(beam):
     _exact(res.mesh, ref, 1e-6)
 
 
-def test_fit_strips_brings_a_chord_across_a_curved_reference_onto_it():
-    """Two triangles across a patch of a sphere (their diagonal sagging 0.02 below it): after
-    the fit every edge between new vertices has its midpoint within liepa.FIT_TOLERANCE of the
-    sphere, the outline is never split, and the triangles still make one manifold sheet with
-    that outline."""
-    from conftest import cube_sphere
-    from repair.graft import _fit_strips
-    from repair.liepa import FIT_TOLERANCE
-
-    ref = ReferenceNormals(cube_sphere(16))
-    corners = np.array([[0.15, 0.15], [-0.15, 0.15], [-0.15, -0.15], [0.15, -0.15]])
-    V = np.c_[corners, np.sqrt(1 - (corners ** 2).sum(1))]
-    V = V / np.linalg.norm(V, axis=1, keepdims=True) * 0.999      # on the polygonal sphere's side
-    tris = np.array([[0, 1, 2], [0, 2, 3]])
-    assert not ref.within(V[[0, 2]].mean(0)[None], 0.01)[0]           # the diagonal sags
-    V2, t2 = _fit_strips(V, tris, ref)
-    assert np.array_equal(V2[:4], V) and len(t2) > 2
-    m = PolyMesh(V2, t2)
-    rim = set(map(tuple, np.sort(boundary_edges(m), 1).tolist()))
-    assert len(nonmanifold_edges(m)) == 0
-    # the outline's four edges, each still whole (never split)
-    assert rim == {(0, 1), (1, 2), (2, 3), (0, 3)}
-    e = np.sort(np.concatenate([t2[:, [0, 1]], t2[:, [1, 2]], t2[:, [2, 0]]]), 1)
-    inner = np.array([x for x in set(map(tuple, e.tolist())) if x not in rim])
-    inner = inner[(inner >= 4).all(1)]          # between new vertices (the outline's own chords sag)
-    assert len(inner) and ref.within(V2[inner].mean(1), FIT_TOLERANCE).all()
-
-
 def test_a_closed_part_lost_all_but_one_face_is_grafted_back_whole():
     """A box that kept one quad: the quad's outline is a loose piece's (Liepa leaves it, its
     fill would be the quad's reversed twin), and the graft puts the other five sides back
     from the reference, exactly."""
     box = box_grid((0.8, 0.4, 0.4), (2, 1, 1))
     ref = box_grid((0.8, 0.4, 0.4), (8, 4, 4))
-    rn = ReferenceNormals(ref)
+    rn = ReferenceQueries(ref)
     lone = remove_faces(box, np.arange(1, box.n_faces))
-    assert not fill_candidates(lone, np.array([0]), rn)
-    cands = graft_candidates(lone, np.array([0]), rn)
+    assert not fill_candidates(lone, np.array([0]), rn, GateConfig())
+    cands = graft_candidates(lone, np.array([0]), rn, GateConfig())
     assert cands and not cands[0].info["at_border"]
     out = merged_watertight(lone, np.array([0]), np.array([], dtype=np.int64), cands[0], rn)
     _exact(out, ref)
@@ -288,12 +217,12 @@ def test_a_sheet_lost_all_but_a_corner_is_grafted_back_up_to_its_rim(kept):
     at their common corner) and leaves it open along the reference's rim: the sheet is back,
     exactly, open only along its outline."""
     sheet, ref = grid_plane(4), grid_plane(16)
-    rn = ReferenceNormals(ref)
+    rn = ReferenceQueries(ref)
     damaged = remove_faces(sheet, np.setdiff1d(np.arange(16), kept))
     target = np.array([0])
-    cands = graft_candidates(damaged, target, rn)
+    cands = graft_candidates(damaged, target, rn, GateConfig())
     assert cands and cands[0].info["at_border"]
-    res, welded = check(damaged, target, np.array([], dtype=np.int64), cands[0], rn)
+    res, welded = check(damaged, target, np.array([], dtype=np.int64), cands[0], rn, GateConfig())
     assert res.ok, res.reason
     out = apply(damaged, [(target, welded)])
     assert len(nonmanifold_edges(out)) == 0

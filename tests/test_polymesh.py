@@ -5,9 +5,11 @@ from polymesh import MeshError, PolyMesh, Similarity, load, save
 from polymesh import graph
 from polymesh.io import ply_bytes
 from polymesh.sampling import sample_surface
-from polymesh.triangulate import face_areas, triangulate
+from polymesh.collapse import collapse_flat
+from polymesh.graph import boundary_edges, nonmanifold_edges, triangle_outlines
+from polymesh.triangulate import face_areas, triangle_normals, triangulate
 
-from conftest import SAMPLES, remove_faces
+from conftest import SAMPLES, box_grid, remove_faces
 
 
 def mixed_mesh():
@@ -339,7 +341,6 @@ def test_dense_obj_is_read_with_numpy_as_line_by_line(tmp_path, monkeypatch, cor
 
 def test_bisection_covers_each_triangle_exactly_with_small_pieces():
     from polymesh.proximity import bisect_triangles
-    from polymesh.triangulate import triangle_areas
 
     rng = np.random.default_rng(0)
     tv = rng.normal(size=(50, 3, 3))
@@ -449,3 +450,69 @@ def test_orient_coherently_leaves_what_it_cannot_decide(plane):
     assert not flipped.any() and np.array_equal(fixed, strip)
     fixed, flipped = orient_coherently(np.zeros((0, 4), np.int64), rest)
     assert fixed.shape == (0, 4) and flipped.shape == (0,)
+
+
+def test_split_edges_splits_interior_chords_only_and_keeps_the_loop():
+    from polymesh.split import split_edges
+
+    ang = np.linspace(0, 2 * np.pi, 13)[:-1]
+    P = np.stack([np.cos(ang), np.sin(ang), np.zeros(12)], 1)
+    tri = np.stack([np.zeros(10, np.int64), np.arange(1, 11), np.arange(2, 12)], 1)   # a fan
+    new_v, out = split_edges(P, tri, max_edge=0.6, levels=6)
+    allv = np.concatenate([P, new_v])
+    e = np.sort(np.stack([out, np.roll(out, -1, axis=1)], 2).reshape(-1, 2), 1)
+    uniq, cnt = np.unique(e, axis=0, return_counts=True)
+    loop = np.sort(np.stack([np.arange(12), (np.arange(12) + 1) % 12], 1), 1)
+    assert sorted(map(tuple, uniq[cnt == 1].tolist())) == sorted(map(tuple, loop.tolist()))  # rim = loop
+    assert (cnt <= 2).all()                                             # no T-junction, manifold
+    inner = uniq[cnt == 2]
+    assert np.linalg.norm(allv[inner[:, 0]] - allv[inner[:, 1]], axis=1).max() <= 0.6
+    n = np.cross(allv[out[:, 1]] - allv[out[:, 0]], allv[out[:, 2]] - allv[out[:, 0]])
+    assert (n[:, 2] > 0).all()                                          # winding kept
+    area = 0.5 * np.linalg.norm(n, axis=1).sum()
+    assert np.isclose(area, 0.5 * 12 * np.sin(2 * np.pi / 12))         # same surface, subdivided
+
+
+def test_collapse_flat_leaves_a_flat_patch_with_no_interior_vertex():
+    """A flat square of 8 x 8 x 2 triangles, its outline fixed: every interior vertex is
+    collapsed away, the square stays covered exactly once, every triangle faces up."""
+    n = 8
+    xs = np.linspace(0, 1, n + 1)
+    X, Y = np.meshgrid(xs, xs, indexing="ij")
+    V = np.stack([X.ravel(), Y.ravel(), np.zeros(X.size)], 1)
+    idx = np.arange(X.size).reshape(n + 1, n + 1)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    tris = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    fixed = (V[:, 0] == 0) | (V[:, 0] == 1) | (V[:, 1] == 0) | (V[:, 1] == 1)
+    out = collapse_flat(V, tris, fixed, 2.0)
+    assert not np.isin(out, np.flatnonzero(~fixed)).any()
+    assert len(out) == fixed.sum() - 2                                     # a polygon's triangulation
+    m = PolyMesh(V, out)
+    nrm = triangle_normals(m)
+    assert (nrm[:, 2] > 0.999).all()
+    area = 0.5 * np.linalg.norm(np.cross(V[out[:, 1]] - V[out[:, 0]], V[out[:, 2]] - V[out[:, 0]]), axis=1)
+    assert np.isclose(area.sum(), 1.0)
+    assert len(nonmanifold_edges(m)) == 0 and len(boundary_edges(m)) == 4 * n
+
+
+def test_collapse_flat_keeps_a_corner():
+    """On a box's reference triangles with nothing fixed, collapses run along faces and
+    creases but never move a corner: the box keeps its eight corners and its volume."""
+    box = box_grid((1.0, 1.0, 1.0), (3, 3, 3))
+    tris, _ = triangulate(box)
+    out = collapse_flat(box.vertices, tris, np.zeros(box.n_vertices, bool), 2.0)
+    used = np.unique(out)
+    corners = np.flatnonzero((np.abs(box.vertices) == 0.5).all(1))
+    assert set(corners) <= set(used.tolist()) and len(out) < len(tris)
+    V = box.vertices
+    vol = np.einsum("ij,ij->i", V[out[:, 0]], np.cross(V[out[:, 1]], V[out[:, 2]])).sum() / 6
+    assert np.isclose(vol, 1.0)
+    m = PolyMesh(V, out)
+    assert len(nonmanifold_edges(m)) == 0 and len(boundary_edges(m)) == 0
+
+
+def test_triangle_outlines_refuse_a_pinch():
+    """Two triangles touching at one vertex: their outline passes it twice."""
+    tris = np.array([[0, 1, 2], [0, 3, 4]])
+    assert triangle_outlines(tris) is None
+    assert [len(c) for c in triangle_outlines(tris[:1])] == [3]

@@ -28,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.cli import parse_settings
+
 VARIANTS = [("clean", 0), ("flip", 1), ("flip", "2-10"), ("hole", 1), ("hole", "2-30")]
 
 
@@ -104,7 +106,7 @@ def run_mesh(args):
             if cfg.coverage:
                 bf = det.source == BACKFACE
                 results[name + "+nocov"] = cluster_points(det.points[bf], cfg.eps_cls, cfg.tau_bp,
-                                                          cfg.dedupe_voxel, det.view[bf], cfg.min_views)
+                                                          cfg.dedupe_voxel)
             for vname, clusters in results.items():
                 h = hits(det, clusters, defect)
                 out.append({"mesh": Path(path).name, "faces": clean.n_faces, "kind": kind, "size": n,
@@ -206,8 +208,7 @@ def main(argv=None):
     configs = {"default": {}}
     for spec in args.config:
         name, _, kv = spec.partition(":")
-        configs[name] = {k: (v.lower() == "true" if v.lower() in ("true", "false") else float(v) if "." in v or "e" in v else int(v))
-                         for k, v in (x.split("=") for x in kv.split(",") if x)}
+        configs[name] = parse_settings([x for x in kv.split(",") if x])
     paths = dev_meshes(Path(args.data), args.limit)
     jobs = [(i, p, args.sigma, configs, args.refs) for i, p in enumerate(paths)
             if args.refs is None or (Path(args.refs) / Path(p).name).exists()]

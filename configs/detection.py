@@ -4,7 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from ._base import Overridable
-from .repair import GateConfig
+from .repair import FACING_RADIUS
 
 
 @dataclass(frozen=True)
@@ -43,13 +43,10 @@ class DetectConfig(Overridable):
     # behind it.  A missing surface is farther than that from the mesh except in a band along
     # its rim; a flip shows its surface at the point's depth, and is not guarded.
     near_miss_gap: float = 0.003
-    # Agreement margin (ours): drop candidates within `agree_radius` pixels of a pixel where
-    # mesh and reference both show a front face less than `agree_gap` apart in depth.
-    agree_radius: int = 0
+    # A broken point lies this much nearer the camera than the mesh surface its pixel shows
+    # (or the pixel shows none): the mesh surface is missing there (a hole), else the mesh is
+    # there facing the wrong way (a flip); the near-miss guard's "well behind" is the same.
     agree_gap: float = 0.01
-    # Opening (3x3, this many times) of each view's confirmed pixels (ours): removes the
-    # 1-2 pixel bands where a jittered mesh and its reference disagree at rims and silhouettes.
-    confirm_open: int = 0
     # Support filter (ours; False = the paper: every DBSCAN cluster of tau_bp points counts).
     # A cluster is kept when it has at least big_cluster points, or a support of min_support
     # (the share of the pixels showing its reference triangles, facing the camera, over all
@@ -66,7 +63,7 @@ class DetectConfig(Overridable):
     # triangle), if at least facing_min_width wide (a sliver's normal is noise), are defects
     # too: one cluster per connected group that no raster cluster already covers.
     facing: bool = True
-    facing_radius: float = GateConfig.facing_radius   # the gate's own test, the same ray
+    facing_radius: float = FACING_RADIUS   # the gate's own test, the same ray (set each with --set)
     facing_min_width: float = 0.005
     # Open rims (ours, detection/open_rims.py): a point of an open edge of the mesh, farther
     # than open_rim_gap from every open edge of the reference, is a hole's rim when, 1 or 3
@@ -77,8 +74,6 @@ class DetectConfig(Overridable):
     open_rim_gap: float = 0.0075
     open_rim_probe: float = 0.005
     open_rim_min: int = 2
-    # A cluster must be seen from this many distinct views (ours; 1 = the paper).
-    min_views: int = 1
     # Coverage test (beyond the paper): the reference is seen at a pixel where the mesh shows
     # nothing, or shows a surface more than `coverage_gap` farther than the reference.
     coverage: bool = True
@@ -101,8 +96,3 @@ class DetectConfig(Overridable):
 class RegionConfig(Overridable):
     w_B: int = 3     # target grown by this many BFS rings around the seed faces
     w_ctx: int = 1   # context: BFS rings around the target's boundary
-    # Ours, off (0 = the paper): a hole cluster also seeds the faces whose open edge passes
-    # within rim_gap of its points (the hole's rim), not only the nearest faces.  0.05 gave
-    # +0.4 points of detection recall, but in the repair benchmark a region it added got a
-    # MeshFIM patch that passed the gate and made the mesh worse (docs/changelog.md).
-    rim_gap: float = 0.0

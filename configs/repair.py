@@ -5,6 +5,11 @@ from dataclasses import dataclass
 
 from ._base import Overridable
 
+# The facing test (polymesh/facing.py, ours): a ray from this far outside a point of a face.
+# One number for the gate's test and the detector's inside-out clusters (configs/detection.py),
+# so that a patch the gate passes is not one the detector flags.
+FACING_RADIUS = 0.01
+
 
 @dataclass(frozen=True)
 class GateConfig(Overridable):
@@ -38,7 +43,7 @@ class GateConfig(Overridable):
     sliver_width: float = 0.0025      # ... except a face narrower than this (twice its area over its
                                       # longest edge): its facing is jitter, under a pixel of the
                                       # detector's views (ours)
-    facing_radius: float = 0.01       # facing test: ray from this far outside a patch point
+    facing_radius: float = FACING_RADIUS   # facing test: ray from this far outside a patch point
     max_off_reference: float = 0.05   # at most this share of the patch farther than
     reference_gap: float = 0.01       # ... this from the reference (never close an intended opening)
 
@@ -65,10 +70,8 @@ class SamplingConfig(Overridable):
     top_p: float = 0.95
     cover_boundary: bool = True   # "done" signal: [eos] only once every exposed boundary vertex is used
     stop_when_closed: bool = True # ... and [eos] forced once the patch closes the hole exactly
-    close_before_eos: bool = False  # ... and [eos] only then (else decoding runs to the face budget)
     face_retries: int = 2         # a finished face is drawn again up to this often (0: never) ...
     face_on_share: float = 0.75   # ... while less than this share of it lies in or next to a reference cell
-    new_vertex_bias: float = 0.0  # added to the logits of a new vertex's first token over the pointer's
     strict_order: bool = True     # each face strictly after the previous one: decoding cannot loop
     on_reference: bool = True     # new vertices only in cells the reference surface crosses, then onto it
     reference_margin: float = 0.25  # ... within the region's box grown by this share of its size

@@ -1,9 +1,5 @@
 """Alg. 1, line 9: DBSCAN of the confirmed broken points; small clusters are dropped.
 
-Beyond the paper, a cluster must be seen from `min_views` distinct views: a real defect is
-a surface seen from many directions, while the disagreements of a mesh that is not exactly
-its reference (grazing rims and silhouettes) show in one to three views.
-
 Tens of thousands of points fall on a few defects, so points are first deduplicated onto a
 fine voxel grid and DBSCAN runs on the voxel means weighted by their point counts
 (`sample_weight`), which gives the same clusters as on the raw points up to the voxel size.
@@ -31,10 +27,9 @@ class Cluster:
 
 
 def cluster_points(points: np.ndarray, eps: float, tau_bp: int, voxel: float,
-                   view: np.ndarray | None = None, min_views: int = 1,
                    normal: np.ndarray | None = None, hole: np.ndarray | None = None) -> list[Cluster]:
-    """DBSCAN clusters of at least `tau_bp` points, each seen from at least `min_views`
-    distinct views (`view` gives the view of each point)."""
+    """DBSCAN clusters of at least `tau_bp` points (`normal`, `hole`: per point, averaged
+    and voted per voxel point)."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if len(points) < tau_bp:
         return []
@@ -61,8 +56,6 @@ def cluster_points(points: np.ndarray, eps: float, tau_bp: int, voxel: float,
         size = int(w.sum())
         members = np.flatnonzero(point_label == lab)
         if size < tau_bp:
-            continue
-        if view is not None and min_views > 1 and len(np.unique(view[members])) < min_views:
             continue
         pts = reps[sel]
         out.append(Cluster(size, (pts * w[:, None]).sum(0) / size, pts, w, members,

@@ -88,18 +88,6 @@ def _eroded_at(mask: np.ndarray, pix: np.ndarray, size: int) -> np.ndarray:
     return mask[pix] & (mask[nbr] & inside).all(axis=0)
 
 
-def _near(mask: np.ndarray, pix: np.ndarray, size: int, radius: int) -> np.ndarray:
-    """For each flat pixel index: is any pixel of `mask` within `radius` (Chebyshev)?"""
-    row, col = np.divmod(pix, size)
-    out = np.zeros(len(pix), dtype=bool)
-    for dy in range(-radius, radius + 1):
-        for dx in range(-radius, radius + 1):
-            r, c = row + dy, col + dx
-            inside = (r >= 0) & (r < size) & (c >= 0) & (c < size)
-            out |= inside & mask[np.where(inside, r * size + c, 0)]
-    return out
-
-
 def _erode(mask: np.ndarray, size: int, iterations: int) -> np.ndarray:
     pix = np.flatnonzero(mask)
     for _ in range(iterations):
@@ -108,32 +96,6 @@ def _erode(mask: np.ndarray, size: int, iterations: int) -> np.ndarray:
         pix = pix[keep]
         mask[pix] = True
     return mask
-
-
-def _open_per_view(ok: np.ndarray, pix: np.ndarray, key: np.ndarray, size: int, it: int) -> np.ndarray:
-    """Morphological opening (3x3 cross, `it` times) of the confirmed-pixel mask of each view
-    and candidate source (`key`): bands one or two pixels wide, where a mesh that is not
-    exactly its reference differs from it at silhouettes and open rims, vanish; any defect at
-    least 3x3 pixels wide in a view stays."""
-    out = np.zeros_like(ok)
-    order = np.argsort(key, kind="stable")
-    k = key[order]
-    starts = np.r_[0, np.flatnonzero(np.diff(k)) + 1, len(k)]
-    img = np.zeros(size * size, dtype=bool)
-    for a, b in zip(starts[:-1], starts[1:]):
-        idx = order[a:b][ok[order[a:b]]]
-        if len(idx) == 0:
-            continue
-        p = pix[idx]
-        img[p] = True
-        eroded = _erode(img, size, it)
-        for _ in range(it):  # dilation within the original set (exact opening for it == 1)
-            kept_mask = _dilated_at(eroded, p, size)
-            eroded = np.zeros_like(img)
-            eroded[p[kept_mask]] = True
-        out[idx] = eroded[p]
-        img[p] = False
-    return out
 
 
 def _voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
@@ -203,6 +165,159 @@ def supported(c: Cluster, cfg: DetectConfig) -> bool:
     return c.size >= cfg.big_cluster or c.support >= cfg.min_support or c.local_support >= cfg.min_local_support
 
 
+@dataclass
+class _Rays:
+    """The candidate rays of every view, one row each: from the camera `origin` along `dir`,
+    its candidate `source` (BACKFACE or COVERAGE), `view`, and `seen`, the distance to the
+    mesh surface the pixel shows (inf: background)."""
+    origin: np.ndarray
+    dir: np.ndarray
+    source: np.ndarray
+    view: np.ndarray
+    seen: np.ndarray
+
+    def seen_points(self, idx: np.ndarray) -> np.ndarray:
+        """The mesh surface points the rays `idx` (all with a finite `seen`) show."""
+        return self.origin[idx] + self.dir[idx] * self.seen[idx, None]
+
+
+def _reference_scene(reference: PolyMesh, transform: Similarity, cache: dict | None):
+    """The reference in the unit-sphere frame and its Embree scene, from `cache` when the
+    frame is the one it holds."""
+    key = (transform.center.tobytes(), transform.scale)
+    if cache is not None and key in cache:
+        return cache[key]
+    ref_u = transform.apply_mesh(reference)
+    out = ref_u, ReferenceSurface(ref_u)
+    if cache is not None:
+        cache.clear()              # one frame kept: the rounds' frame rarely moves
+        cache[key] = out
+    return out
+
+
+def _view_candidates(cam, img: np.ndarray, rimg: np.ndarray | None, mesh_normals: np.ndarray,
+                     ref_surface: ReferenceSurface, cfg: DetectConfig):
+    """One view's candidate pixels, their rays and sources: the paper's back faces (less
+    those the reference's raster shows no front face near, `raster_prefilter`, and those
+    seen almost edge-on, `back_facing`), and the coverage candidates (`coverage`)."""
+    ids = img[:, 0]
+    cand = ids < 0
+    src = np.zeros(len(ids), dtype=np.int8)
+    if rimg is not None and cfg.raster_prefilter:
+        # The reference's own raster already says where its first surface faces away (or is
+        # absent); only rays it sees front-facing are worth casting.
+        cpix = np.flatnonzero(cand)
+        cand[cpix[~_dilated_at(rimg[:, 0] > 0, cpix, cfg.H)]] = False
+    if cfg.coverage:
+        uncovered = (rimg[:, 0] > 0) & ((ids == 0) | (img[:, 1] > rimg[:, 1] + cfg.coverage_gap))
+        # Only where the reference faces the camera squarely: at grazing angles a vertex
+        # offset far below a pixel moves the silhouette or the depth by a lot.
+        upix = np.flatnonzero(uncovered)
+        if len(upix):
+            tri = rimg[upix, 0].astype(np.int64) - 1
+            nd = np.einsum("ij,ij->i", ref_surface.normals[tri], cam.pixel_rays(upix))
+            uncovered[upix[nd >= -cfg.coverage_facing]] = False
+        uncovered = _erode(uncovered, cfg.H, cfg.coverage_erode) & ~cand
+        src[uncovered] = COVERAGE
+        cand |= uncovered
+    pix = np.flatnonzero(cand)
+    strided = cfg.max_view_rays > 0 and len(pix) > cfg.max_view_rays
+    if strided:
+        pix = pix[::-(-len(pix) // cfg.max_view_rays)]
+    d = cam.pixel_rays(pix)
+    if len(pix) and cfg.back_facing > -cfg.eps_dot:
+        # The back-face test with a margin (ours): a face seen almost edge-on flips sides
+        # under a vertex offset far below a pixel.
+        back = np.flatnonzero(src[pix] == BACKFACE)
+        tri = (-ids[pix[back]]).astype(np.int64) - 1
+        keep = np.ones(len(pix), dtype=bool)
+        keep[back] = np.einsum("ij,ij->i", mesh_normals[tri], d[back]) > cfg.back_facing
+        pix, d = pix[keep], d[keep]
+    return pix, d, src[pix], strided
+
+
+def _reference_sheet(rays: _Rays, ok, loc, ref_surface, mesh_surface, cfg: DetectConfig) -> np.ndarray:
+    """Sheet guard (ours, `sheet_gap`): the confirmations withdrawn where the reference itself
+    has a surface facing away within sheet_gap behind its hit (through up to 4 layers): a
+    two-sided sheet (or two crossing sheets, or a stack of cards) whose depth order a little
+    vertex noise in the mesh can swap; except (`double_back_gap`) where the mesh shows two
+    layers there and both face away (a flip in a sheet drawn as two layers: the flipped face
+    lies on the other layer's, both turned from the camera), with no camera-facing one behind
+    them."""
+    sheet = np.zeros(len(ok), bool)
+    if cfg.sheet_gap <= 0 or not ok.any():
+        return sheet
+    idx = np.flatnonzero(ok)
+    sheet[idx[ref_surface.layer_behind(loc[idx], rays.dir[idx], cfg.sheet_gap, facing=False,
+                                       margin=cfg.ref_facing)]] = True
+    if cfg.double_back_gap > 0:
+        idx = np.flatnonzero(sheet & (rays.source == BACKFACE) & np.isfinite(rays.seen))
+        if len(idx):
+            seen_pt = rays.seen_points(idx)
+            ms = mesh_surface()
+            two = ms.layer_behind(seen_pt, rays.dir[idx], cfg.double_back_gap, facing=False)
+            two &= ~ms.front_behind(seen_pt, rays.dir[idx], cfg.mesh_sheet_gap)
+            sheet[idx[two]] = False
+    return sheet
+
+
+def _mesh_sheet(rays: _Rays, ok, mesh_surface, cfg: DetectConfig) -> np.ndarray:
+    """Sheet guard on the mesh (ours, `mesh_sheet_gap`): the confirmations withdrawn where the
+    mesh shows the back of a surface but right behind it (closer than mesh_sheet_gap) has the
+    camera-facing surface the reference has: a two-sided sheet or a folded sliver whose depth
+    order a small offset swapped, not a missing or inverted surface."""
+    out = np.zeros(len(ok), bool)
+    if cfg.mesh_sheet_gap <= 0:
+        return out
+    idx = np.flatnonzero(ok & (rays.source == BACKFACE) & np.isfinite(rays.seen))
+    if len(idx):
+        out[idx[mesh_surface().front_behind(rays.seen_points(idx), rays.dir[idx], cfg.mesh_sheet_gap)]] = True
+    return out
+
+
+def _rim_margin(rays: _Rays, ok, loc, ref_surface, cfg: DetectConfig) -> np.ndarray:
+    """Rim margin (ours, `rim_gap`): the confirmations withdrawn where the reference hit or
+    the mesh surface seen at the pixel lies within rim_gap of the reference's open edges: a
+    mesh that is not exactly its reference ends a little short of (or beyond) its open rims,
+    and a pixel that sees past a rim on one of them and not on the other is no defect."""
+    out = np.zeros(len(ok), bool)
+    if cfg.rim_gap <= 0:
+        return out
+    idx = np.flatnonzero(ok)
+    near = ref_surface.rim_distance(loc[idx], cfg.rim_gap / 4) < cfg.rim_gap
+    seen = np.flatnonzero(np.isfinite(rays.seen[idx]))
+    near[seen] |= ref_surface.rim_distance(rays.seen_points(idx[seen]), cfg.rim_gap / 4) < cfg.rim_gap
+    out[idx[near]] = True
+    return out
+
+
+def _near_miss(rays: _Rays, ok, loc, tri, mesh_u, mesh_normals, ref_surface, cfg: DetectConfig) -> np.ndarray:
+    """Near-miss guard (ours, `near_miss_gap`): the confirmations withdrawn where the mesh
+    surface seen lies well behind the broken point (or there is none), yet the mesh has a
+    surface facing the reference's way right at it: the ray only missed it.  Where the mesh
+    shows a surface at the point's depth (a flip), the guard does not apply."""
+    out = np.zeros(len(ok), bool)
+    if cfg.near_miss_gap <= 0 or not ok.any():
+        return out
+    missed = rays.seen > np.linalg.norm(loc - rays.origin, axis=1) + cfg.agree_gap
+    idx = np.flatnonzero(ok & missed)
+    out[idx[within_distance(loc[idx], mesh_u.vertices, triangulate(mesh_u)[0], cfg.near_miss_gap,
+                            facing=(ref_surface.normals[tri[idx]], mesh_normals))]] = True
+    return out
+
+
+def _confirmed(rays: _Rays, ref_surface, mesh_surface, mesh_u, mesh_normals, cfg: DetectConfig):
+    """Alg. 1, line 7: each candidate ray cast against the reference, confirmed where its first
+    hit faces the camera; then the guards withdraw, in order, the confirmations that only say
+    the mesh is not exactly its reference.  Returns (confirmed mask, hit points, hit triangles)."""
+    ok, loc, tri = ref_surface.confirm(rays.origin, rays.dir, cfg.ref_facing)
+    ok &= ~_reference_sheet(rays, ok, loc, ref_surface, mesh_surface, cfg)
+    ok &= ~_mesh_sheet(rays, ok, mesh_surface, cfg)
+    ok &= ~_rim_margin(rays, ok, loc, ref_surface, cfg)
+    ok &= ~_near_miss(rays, ok, loc, tri, mesh_u, mesh_normals, ref_surface, cfg)
+    return ok, loc, tri
+
+
 def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig(),
            reference_cache: dict | None = None, measure_all: bool = False) -> Detection:
     """Run Alg. 1 on `mesh` against `reference` (both in input coordinates).  With
@@ -213,19 +328,11 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
     t0 = time.perf_counter()
     transform = Similarity.unit_sphere(np.concatenate([used_vertices(reference), used_vertices(mesh)]))
     mesh_u = transform.apply_mesh(mesh)
-    key = (transform.center.tobytes(), transform.scale)
-    if reference_cache is not None and key in reference_cache:
-        ref_u, ref_surface = reference_cache[key]
-    else:
-        ref_u = transform.apply_mesh(reference)
-        ref_surface = ReferenceSurface(ref_u)
-        if reference_cache is not None:
-            reference_cache.clear()              # one frame kept: the rounds' frame rarely moves
-            reference_cache[key] = ref_u, ref_surface
+    ref_u, ref_surface = _reference_scene(reference, transform, reference_cache)
     rast = rasterizer(cfg.H)
     rast.upload_mesh("mesh", mesh_u)
     mesh_normals = triangle_normals(mesh_u)
-    mesh_surface = functools.cache(lambda: ReferenceSurface(mesh_u))  # only if the sheet guard needs it
+    mesh_surface = functools.cache(lambda: ReferenceSurface(mesh_u))  # only if a sheet guard needs it
     use_ref_raster = cfg.coverage or cfg.raster_prefilter
     if use_ref_raster:
         rast.upload_mesh("ref", ref_u)
@@ -233,140 +340,39 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
     footprint = np.zeros(len(ref_surface.tris), dtype=np.int64)  # front-facing pixels per ref triangle
     t_setup = time.perf_counter() - t0
 
-    origins, dirs, sources, pixels, views, mesh_dist = [], [], [], [], [], []
+    rows = []                       # per view: (origins, dirs, sources, views, seen)
     t_render = 0.0
     strided = 0
     for cam_index, cam in enumerate(cams):
         t = time.perf_counter()
         img = rast.render("mesh", cam, cfg.eps_dot)
+        rimg = rast.render("ref", cam, cfg.eps_dot) if use_ref_raster else None
         t_render += time.perf_counter() - t
-        ids = img[:, 0]
-        cand = ids < 0
-        src = np.zeros(len(ids), dtype=np.int8)
-        if use_ref_raster:
-            t = time.perf_counter()
-            rimg = rast.render("ref", cam, cfg.eps_dot)
-            t_render += time.perf_counter() - t
-            ref_front = rimg[:, 0] > 0
-            footprint += np.bincount(rimg[ref_front, 0].astype(np.int64) - 1, minlength=len(footprint))
-            if cfg.raster_prefilter:
-                # The reference's own raster already says where its first surface faces away
-                # (or is absent); only rays it sees front-facing are worth casting.
-                cpix = np.flatnonzero(cand)
-                cand[cpix[~_dilated_at(ref_front, cpix, cfg.H)]] = False
-        if cfg.coverage:
-            uncovered = ref_front & ((ids == 0) | (img[:, 1] > rimg[:, 1] + cfg.coverage_gap))
-            # Only where the reference faces the camera squarely: at grazing angles a vertex
-            # offset far below a pixel moves the silhouette or the depth by a lot.
-            upix = np.flatnonzero(uncovered)
-            if len(upix):
-                tri = rimg[upix, 0].astype(np.int64) - 1
-                nd = np.einsum("ij,ij->i", ref_surface.normals[tri], cam.pixel_rays(upix))
-                uncovered[upix[nd >= -cfg.coverage_facing]] = False
-            uncovered = _erode(uncovered, cfg.H, cfg.coverage_erode) & ~cand
-            src[uncovered] = COVERAGE
-            cand |= uncovered
-        if use_ref_raster and cfg.agree_radius > 0:
-            # Where mesh and reference show the same front-facing surface at the same depth
-            # they agree; a candidate within a pixel or two of agreement is the seam of a
-            # mesh that is not exactly its reference (open rims, silhouettes), not a defect.
-            agree = (ids > 0) & (rimg[:, 0] > 0) & (np.abs(img[:, 1] - rimg[:, 1]) < cfg.agree_gap)
-            cpix = np.flatnonzero(cand)
-            cand[cpix[_near(agree, cpix, cfg.H, cfg.agree_radius)]] = False
-        pix = np.flatnonzero(cand)
-        if cfg.max_view_rays > 0 and len(pix) > cfg.max_view_rays:
-            pix = pix[::-(-len(pix) // cfg.max_view_rays)]
-            strided += 1
-        d = cam.pixel_rays(pix)
-        if len(pix) and cfg.back_facing > -cfg.eps_dot:
-            # The back-face test with a margin (ours): a face seen almost edge-on flips
-            # sides under a vertex offset far below a pixel.
-            back = np.flatnonzero(src[pix] == BACKFACE)
-            tri = (-ids[pix[back]]).astype(np.int64) - 1
-            keep = np.ones(len(pix), dtype=bool)
-            keep[back] = np.einsum("ij,ij->i", mesh_normals[tri], d[back]) > cfg.back_facing
-            pix, d = pix[keep], d[keep]
+        if rimg is not None:
+            front = rimg[:, 0] > 0
+            footprint += np.bincount(rimg[front, 0].astype(np.int64) - 1, minlength=len(footprint))
+        pix, d, src, cut = _view_candidates(cam, img, rimg, mesh_normals, ref_surface, cfg)
+        strided += cut
         if len(pix):
-            dirs.append(d)
-            origins.append(np.broadcast_to(cam.eye, d.shape))
-            sources.append(src[pix])
-            pixels.append(pix)
-            mesh_dist.append(np.where(ids[pix] != 0, img[pix, 1], np.inf))
-            views.append(np.full(len(pix), cam_index))
+            rows.append((np.broadcast_to(cam.eye, d.shape), d, src, np.full(len(pix), cam_index),
+                         np.where(img[pix, 0] != 0, img[pix, 1], np.inf)))
     t = time.perf_counter()
-    if dirs:
-        dirs_a = np.concatenate(dirs)
-        orig_a = np.ascontiguousarray(np.concatenate(origins))
-        src_a = np.concatenate(sources)
-        view_a = np.concatenate(views)
-        md = np.concatenate(mesh_dist)  # distance to the mesh surface seen (inf: background)
-        ok, loc, tri = ref_surface.confirm(orig_a, dirs_a, cfg.ref_facing)
-        sheet = np.zeros(len(ok), bool)
-        if cfg.sheet_gap > 0 and ok.any():
-            # Sheet guard (ours): no confirmation where the reference itself has a surface facing
-            # away within sheet_gap behind its hit (through up to 4 layers): a two-sided sheet
-            # (or two crossing sheets, or a stack of cards) whose depth order a little vertex
-            # noise in the mesh can swap.
-            idx = np.flatnonzero(ok)
-            sheet[idx[ref_surface.layer_behind(loc[idx], dirs_a[idx], cfg.sheet_gap, facing=False,
-                                               margin=cfg.ref_facing)]] = True
-            if cfg.double_back_gap > 0:
-                # ... except where the mesh shows two layers there and both face away (a flip in
-                # a sheet drawn as two layers: the flipped face lies on the other layer's, both
-                # turned from the camera), with no camera-facing one behind them
-                idx = np.flatnonzero(sheet & (src_a == BACKFACE) & np.isfinite(md))
-                if len(idx):
-                    seen_pt = orig_a[idx] + dirs_a[idx] * md[idx, None]
-                    ms = mesh_surface()
-                    two = ms.layer_behind(seen_pt, dirs_a[idx], cfg.double_back_gap, facing=False)
-                    two &= ~ms.front_behind(seen_pt, dirs_a[idx], cfg.mesh_sheet_gap)
-                    sheet[idx[two]] = False
-            ok &= ~sheet
-        if cfg.confirm_open > 0:
-            ok = _open_per_view(ok, np.concatenate(pixels), view_a * 2 + src_a, cfg.H, cfg.confirm_open)
-        if cfg.mesh_sheet_gap > 0:
-            # Sheet guard (ours): the mesh shows the back of a surface, but right behind it
-            # (closer than mesh_sheet_gap) the mesh has the camera-facing surface the
-            # reference has: a two-sided sheet or a folded sliver whose depth order a small
-            # offset swapped, not a missing or inverted surface.
-            idx = np.flatnonzero(ok & (src_a == BACKFACE) & np.isfinite(md))
-            if len(idx):
-                seen_pt = orig_a[idx] + dirs_a[idx] * md[idx, None]
-                ok[idx[mesh_surface().front_behind(seen_pt, dirs_a[idx], cfg.mesh_sheet_gap)]] = False
-        if cfg.rim_gap > 0:
-            # Rim margin (ours): a mesh that is not exactly its reference ends a little short
-            # of (or beyond) the reference's open rims, and a pixel that sees past a rim on
-            # one of them and not on the other is no defect.  Both the reference hit and the
-            # mesh surface seen at the pixel are checked against the reference's open edges.
-            idx = np.flatnonzero(ok)
-            near = ref_surface.rim_distance(loc[idx], cfg.rim_gap / 4) < cfg.rim_gap
-            seen = np.flatnonzero(np.isfinite(md[idx]))
-            seen_pt = orig_a[idx[seen]] + dirs_a[idx[seen]] * md[idx[seen], None]
-            near[seen] |= ref_surface.rim_distance(seen_pt, cfg.rim_gap / 4) < cfg.rim_gap
-            ok[idx[near]] = False
-        if cfg.near_miss_gap > 0 and ok.any():
-            # Near-miss guard (ours): the mesh surface seen lies well behind the broken point
-            # (or there is none), yet the mesh has a surface facing the reference's way right
-            # at it; the ray only missed it (see DetectConfig.near_miss_gap).  Where the mesh
-            # shows a surface at the point's depth (a flip), the guard does not apply.
-            missed = md > np.linalg.norm(loc - orig_a, axis=1) + cfg.agree_gap
-            idx = np.flatnonzero(ok & missed)
-            near = within_distance(loc[idx], mesh_u.vertices, triangulate(mesh_u)[0], cfg.near_miss_gap,
-                                   facing=(ref_surface.normals[tri[idx]], mesh_normals))
-            ok[idx[near]] = False
-        points, source, view, ref_tri = loc[ok], src_a[ok], view_a[ok], tri[ok]
+    if rows:
+        rays = _Rays(*(np.concatenate(c) for c in zip(*rows)))
+        rays.origin = np.ascontiguousarray(rays.origin)
+        ok, loc, tri = _confirmed(rays, ref_surface, mesh_surface, mesh_u, mesh_normals, cfg)
+        points, source, view, ref_tri = loc[ok], rays.source[ok], rays.view[ok], tri[ok]
         normal = ref_surface.normals[ref_tri]
         # Where the mesh shows a surface at the reference's depth, the mesh is there but faces
         # the wrong way (a flip); elsewhere the surface is missing (a hole).
-        hole = md[ok] > np.linalg.norm(points - orig_a[ok], axis=1) + cfg.agree_gap
-        n_cand = len(dirs_a)
+        hole = rays.seen[ok] > np.linalg.norm(points - rays.origin[ok], axis=1) + cfg.agree_gap
+        n_cand = len(rays.dir)
     else:
         points, source, view, n_cand = np.zeros((0, 3)), np.zeros(0, dtype=np.int8), np.zeros(0, dtype=np.int64), 0
         normal, hole, ref_tri = np.zeros((0, 3)), np.zeros(0, dtype=bool), np.zeros(0, dtype=np.int64)
     t_ray = time.perf_counter() - t
     t = time.perf_counter()
-    clusters = cluster_points(points, cfg.eps_cls, cfg.tau_bp, cfg.dedupe_voxel, view, cfg.min_views,
-                              normal, hole)
+    clusters = cluster_points(points, cfg.eps_cls, cfg.tau_bp, cfg.dedupe_voxel, normal, hole)
     for c in clusters:
         # support: the share of the pixels in which the reference triangles under the cluster
         # are seen facing the camera that confirmed a broken point (a defect is confirmed

@@ -16,7 +16,6 @@ from scipy.spatial import cKDTree
 from configs import RegionConfig
 from polymesh import PolyMesh
 from polymesh.proximity import closest_points_on_triangles
-from polymesh.sampling import sample_segments
 from polymesh import graph
 from polymesh.triangulate import triangle_normals, triangulate
 
@@ -53,18 +52,6 @@ def nearest_faces(mesh: PolyMesh, points: np.ndarray, k: int = 16, normals: np.n
         dist = np.where(use[:, None] & ~agree, np.inf, dist)
     best = cand[np.arange(len(points)), np.argmin(dist, axis=1)]
     return face_of[best]
-
-
-def rim_faces(mesh: PolyMesh, points: np.ndarray, gap: float) -> np.ndarray:
-    """The faces whose open edge passes within `gap` of a point (ours).  A hole's points lie
-    on the missing surface, and when the hole is large its nearest remaining face can be a
-    different part close by in space; its rim is the open edges around those points."""
-    he, face_of = graph.open_half_edges(mesh)
-    if len(he) == 0 or len(points) == 0:
-        return np.zeros(0, dtype=np.int64)
-    samples, seg = sample_segments(mesh.vertices[he[:, 0]], mesh.vertices[he[:, 1]], gap / 2)
-    near = np.isfinite(cKDTree(points).query(samples, distance_upper_bound=gap)[0])
-    return np.unique(face_of[seg[near]])
 
 
 def link_seeds(mesh: PolyMesh, seeds: np.ndarray) -> list[np.ndarray]:
@@ -209,8 +196,6 @@ def extract_regions(mesh: PolyMesh, clusters, cfg: RegionConfig = RegionConfig()
             seeds = nearest_faces(mesh, c)
         else:
             seeds = nearest_faces(mesh, c.points, normals=c.normals, same_side=c.hole)
-            if cfg.rim_gap > 0 and c.hole is not None and c.hole.any():
-                seeds = np.concatenate([seeds, rim_faces(mesh, c.points[c.hole], cfg.rim_gap)])
         for linked in link_seeds(mesh, np.unique(seeds)):
             targets.append(enclose(mesh, graph.grow(mesh, linked, cfg.w_B)))
     if not targets:

@@ -154,7 +154,8 @@ def cmd_repair(args) -> int:
         gate_cfg = GateConfig().override(**groups["gate"])
         sampling = SamplingConfig().override(**groups["sampling"])
         batch = BatchConfig().override(**groups["batch"])
-        rounds = RoundsConfig().override(T=args.rounds, seed=args.seed, **groups["rounds"])
+        given = {k: v for k, v in (("T", args.rounds), ("seed", args.seed)) if v is not None}
+        rounds = RoundsConfig().override(**given, **groups["rounds"])
         if args.repairers:
             rounds = rounds.override(repairers=tuple(args.repairers.split(",")))
     except KeyError as exc:
@@ -164,7 +165,7 @@ def cmd_repair(args) -> int:
     if workers < 0:
         print("meshfim repair: --workers must be 0 (in-process) or more", file=sys.stderr)
         return 2
-    if args.rounds < 1:
+    if rounds.T < 1:
         print("meshfim repair: --rounds must be at least 1", file=sys.stderr)
         return 2
     try:
@@ -278,6 +279,9 @@ def cmd_edit(args) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from configs import RoundsConfig
+
+    rounds = RoundsConfig()         # the defaults the help names
     p = argparse.ArgumentParser(prog="meshfim", description="Local low-poly mesh repair with MeshFIM.")
     sub = p.add_subparsers(dest="command", required=True)
     c = sub.add_parser("check", help="detect defects (Alg. 1 + 2) for CI; exit 0 clean, 1 defective, 2 error",
@@ -304,12 +308,12 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--ref-dir", help="folder of references: REFS/<name>.<any supported extension>")
     r.add_argument("--ref", help="the reference of a single mesh file")
     r.add_argument("--out", required=True, help="output folder (meshes/, stats.json, stats.md, report.html)")
-    r.add_argument("--rounds", type=int, default=4, help="max rounds T (paper: 4)")
+    r.add_argument("--rounds", type=int, help=f"max rounds T (rounds.T, default {rounds.T} as in the paper)")
     r.add_argument("--workers", type=int, help="Ray workers (default: all cores); 0 = in-process")
     r.add_argument("--address", help="join an existing Ray cluster at this address")
     r.add_argument("--weights", help="MeshFIM checkpoint (default: the shipped one)")
-    r.add_argument("--repairers", help="comma-separated order, default meshfim,flip,graft,liepa,regraft,refill,drop")
-    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--repairers", help=f"comma-separated order (rounds.repairers, default {','.join(rounds.repairers)})")
+    r.add_argument("--seed", type=int, help=f"MeshFIM's sampling seed (rounds.seed, default {rounds.seed})")
     r.add_argument("--set", action="append", metavar="GROUP.NAME=VALUE",
                    help="override a setting: detect.*, region.*, gate.*, rounds.*, sampling.* (MeshFIM's decoding), "
                         "e.g. --set sampling.face_retries=0")

@@ -53,6 +53,17 @@ def _round_seed(seed: int, r: int, g: int) -> int:
     return (seed * 1_000_003 + r * 1009 + g) % (2 ** 31)
 
 
+@dataclass
+class _Undo:
+    """The mesh as it was before a round's merge (input coordinates, each face's input index),
+    its broken points then, and the round's accepted (target, welded patch) pairs: what the
+    next round goes back to if the merge left more broken points."""
+    mesh: PolyMesh
+    origin: np.ndarray
+    broken_points: int
+    accepted: list
+
+
 def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = DetectConfig(),
                 reg_cfg: RegionConfig = RegionConfig(), gate_cfg: GateConfig = GateConfig(),
                 cfg: RoundsConfig = RoundsConfig(), meshfim=None) -> RepairResult:
@@ -63,47 +74,39 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
     ref_u = frame.apply_mesh(reference)
     ref_queries = ReferenceQueries(ref_u)
     reference_cache: dict = {}      # detection's copy of the reference, built once per frame
+
+    def detect_points(m: PolyMesh):
+        t = time.perf_counter()
+        det = detect(m, reference, det_cfg, reference_cache)
+        secs["detect"] += time.perf_counter() - t
+        return det, int(sum(c.size for c in det.clusters))
+
     cur = mesh                      # input coordinates
     n_input = mesh.n_faces
     origin = np.arange(mesh.n_faces)   # input face index of each current face, -1 if new
     rounds = []
     status, fixed = "broken", None
-    undo = None                     # (mesh, origin, broken points) before the last round's merge
+    undo: _Undo | None = None
     banned = set()                  # patches that made the mesh worse (undone): never again
     last_prints = set()
     for r in range(1, cfg.T + 2):
         t = time.perf_counter()
-        det = detect(cur, reference, det_cfg, reference_cache)
-        secs["detect"] += time.perf_counter() - t
-        n_points = int(sum(c.size for c in det.clusters))
+        det, n_points = detect_points(cur)
         rec = {"round": r, "broken_points": n_points, "clusters": len(det.clusters),
                "inside_out_clusters": sum(c.source == "facing" for c in det.clusters), "regions": [],
                "detect_s": round(time.perf_counter() - t, 3)}
         rounds.append(rec)
-        if undo is not None and n_points > undo[2]:
+        if undo is not None and n_points > undo.broken_points:
             # never leave a mesh worse than it was (ours): the last round's patches passed the
             # gate but the detector finds more broken points after them; undo that round
-            cur, origin = undo[0], undo[1]
+            cur, origin = undo.mesh, undo.origin
             for e in rounds[-2]["regions"]:
                 if e["fixed_by"]:
                     e["undone"], e["fixed_by"] = e["fixed_by"], None
-            rec["verdict"] = f"worse after round {r - 1} ({n_points} > {undo[2]} broken points): its patches undone"
+            rec["verdict"] = (f"worse after round {r - 1} ({n_points} > {undo.broken_points} broken points): "
+                              f"its patches undone")
             status = "broken"
-            # the next round starts again from the mesh as it was, with those patches barred
-            # (ours): the repairers' next candidates get their turn.  Where the round merged
-            # several, each is tried alone on the mesh as it was, and only those that alone
-            # leave more broken points are barred (a good flip-back is not lost with a bad
-            # fill of the same round); if none does alone, all are
-            bad = set()
-            if len(undo[3]) > 1:
-                before_u = frame.apply_mesh(cur)
-                for t_, w_ in undo[3]:
-                    alone = _merge(cur, origin, before_u, frame, [(t_, w_)])[0]
-                    t0 = time.perf_counter()
-                    worse = sum(c.size for c in detect(alone, reference, det_cfg, reference_cache).clusters) > undo[2]
-                    secs["detect"] += time.perf_counter() - t0
-                    if worse:
-                        bad.add(_fingerprint(t_, w_))
+            bad = _worse_alone(undo, frame, lambda m: detect_points(m)[1])
             banned |= bad or last_prints
             rec["barred"] = len(bad or last_prints)
             undo = None
@@ -121,49 +124,8 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
         holed = _hole_faces(cur_u, ref_queries, gate_cfg.reference_gap) if cfg.holes_first else None
         accepted = []
         for gi, grp in enumerate(groups):
-            target, context = np.asarray(grp.target), np.asarray(grp.context)
-            entry = {"target_faces": int(len(target)), "center": frame.invert(
-                cur_u.face_centroids()[target].mean(0)).tolist(), "tried": [], "fixed_by": None}
-            closed = {lp for _, w in accepted for lp in w.info.get("loops", ())}   # holes closed this round
-            for name in _order(cfg.repairers, holed is not None and holed[target].any()):
-                if name in ("liepa", "refill") and not cfg.liepa:
-                    continue
-                t = time.perf_counter()
-                patches = _propose(name, cur_u, target, context, ref_u, ref_queries, gate_cfg, cfg,
-                                   meshfim, _round_seed(cfg.seed, r, gi), seen, closed)
-                made = time.perf_counter() - t
-                secs["generate"] += made
-                if patches is None:
-                    entry["tried"].append({"repairer": name, "result": "not applicable", "seconds": round(made, 3)})
-                    continue
-                t = time.perf_counter()
-                verdicts = []
-                for p in patches:
-                    res, welded = gate_mod.check(cur_u, target, context, p, ref_queries, gate_cfg,
-                                                 seed=_round_seed(cfg.seed, r, gi))
-                    if res.ok and _fingerprint(target, welded) in banned:
-                        res.ok, res.reason = False, "made the mesh worse in an earlier round (undone)"
-                    others = _rivals(accepted, welded, cfg.defer_rebuilds)
-                    if res.ok and others and _clashes(cur_u, others, target, welded):
-                        res.ok, res.reason = False, "closes a hole another patch of this round closes"
-                    verdicts.append(res)
-                    if res.ok:
-                        accepted.append((target, welded))
-                        break
-                gated = time.perf_counter() - t
-                secs["gate"] += gated
-                best = next((v for v in verdicts if v.ok), verdicts[0] if verdicts else None)
-                entry["tried"].append({"repairer": name, "candidates": len(patches), "seconds": round(made, 3),
-                                       "gate_seconds": round(gated, 3),
-                                       "result": "accepted" if best is not None and best.ok else
-                                       (best.reason if best is not None else "no candidate"),
-                                       "gate": best.to_json() if best is not None else None,
-                                       "reasons": [v.reason for v in verdicts if not v.ok]})
-                if best is not None and best.ok:
-                    entry["fixed_by"] = name
-                    entry["faces_out"] = int(len(accepted[-1][1].faces))
-                    break
-            rec["regions"].append(entry)
+            rec["regions"].append(_repair_region(grp, _round_seed(cfg.seed, r, gi), cur_u, frame, ref_u, ref_queries,
+                                                 holed, seen, accepted, banned, gate_cfg, cfg, meshfim, secs))
         if cfg.defer_rebuilds:
             accepted = _defer_rebuilds(accepted, rec["regions"])
         rec["accepted"] = len(accepted)
@@ -172,13 +134,77 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
             status = "broken"
             # nothing changed: the next detection would find the same; stop here
             break
-        undo = (cur, origin, n_points, accepted)
+        undo = _Undo(cur, origin, n_points, accepted)
         last_prints = {_fingerprint(t, w) for t, w in accepted}
         cur, origin = _merge(cur, origin, cur_u, frame, accepted)
     kept_input = int((origin >= 0).sum())
     secs["total"] = time.perf_counter() - t_all
     return RepairResult(cur, status, fixed, rounds, {k: round(v, 3) for k, v in secs.items()},
                         faces_changed=n_input - kept_input, faces_added=int((origin < 0).sum()))
+
+
+def _worse_alone(undo: _Undo, frame: Similarity, broken_points) -> set:
+    """After a round that left the mesh worse (ours): the next round starts again from the
+    mesh as it was, with the patches that made it worse barred, so the repairers' next
+    candidates get their turn.  Where the round merged several, each is tried alone on the
+    mesh as it was, and only those that alone leave more broken points are returned (a good
+    flip-back is not lost with a bad fill of the same round); an empty set: bar them all."""
+    bad = set()
+    if len(undo.accepted) > 1:
+        before_u = frame.apply_mesh(undo.mesh)
+        for t, w in undo.accepted:
+            alone = _merge(undo.mesh, undo.origin, before_u, frame, [(t, w)])[0]
+            if broken_points(alone) > undo.broken_points:
+                bad.add(_fingerprint(t, w))
+    return bad
+
+
+def _repair_region(grp, seed: int, cur_u: PolyMesh, frame: Similarity, ref_u: PolyMesh, ref_queries, holed, seen,
+                   accepted: list, banned: set, gate_cfg: GateConfig, cfg: RoundsConfig, meshfim, secs: dict) -> dict:
+    """One region of a round: its repairers in order, each one's candidates through the gate,
+    until one passes (appended to `accepted`).  Returns the region's record."""
+    target, context = np.asarray(grp.target), np.asarray(grp.context)
+    entry = {"target_faces": int(len(target)), "center": frame.invert(
+        cur_u.face_centroids()[target].mean(0)).tolist(), "tried": [], "fixed_by": None}
+    closed = {lp for _, w in accepted for lp in w.info.get("loops", ())}   # holes closed this round
+    for name in _order(cfg.repairers, holed is not None and holed[target].any()):
+        if name in ("liepa", "refill") and not cfg.liepa:
+            continue
+        t = time.perf_counter()
+        patches = _propose(name, cur_u, target, context, ref_u, ref_queries, gate_cfg, cfg, meshfim, seed, seen,
+                           closed)
+        made = time.perf_counter() - t
+        secs["generate"] += made
+        if patches is None:
+            entry["tried"].append({"repairer": name, "result": "not applicable", "seconds": round(made, 3)})
+            continue
+        t = time.perf_counter()
+        verdicts = []
+        for p in patches:
+            res, welded = gate_mod.check(cur_u, target, context, p, ref_queries, gate_cfg, seed=seed)
+            if res.ok and _fingerprint(target, welded) in banned:
+                res.ok, res.reason = False, "made the mesh worse in an earlier round (undone)"
+            others = _rivals(accepted, welded, cfg.defer_rebuilds)
+            if res.ok and others and _clashes(cur_u, others, target, welded):
+                res.ok, res.reason = False, "closes a hole another patch of this round closes"
+            verdicts.append(res)
+            if res.ok:
+                accepted.append((target, welded))
+                break
+        gated = time.perf_counter() - t
+        secs["gate"] += gated
+        best = next((v for v in verdicts if v.ok), verdicts[0] if verdicts else None)
+        entry["tried"].append({"repairer": name, "candidates": len(patches), "seconds": round(made, 3),
+                               "gate_seconds": round(gated, 3),
+                               "result": "accepted" if best is not None and best.ok else
+                               (best.reason if best is not None else "no candidate"),
+                               "gate": best.to_json() if best is not None else None,
+                               "reasons": [v.reason for v in verdicts if not v.ok]})
+        if best is not None and best.ok:
+            entry["fixed_by"] = name
+            entry["faces_out"] = int(len(accepted[-1][1].faces))
+            break
+    return entry
 
 
 FIXES = ("flip", "graft", "liepa")          # repairers that undo a defect where it is ...

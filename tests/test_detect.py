@@ -83,7 +83,7 @@ def test_coverage_test_finds_hole_in_open_sheet_that_back_faces_cannot(plane):
 
 
 def test_rejects_nothing_silently_when_configured_like_the_paper(sphere):
-    paper = DetectConfig(coverage=False, confirm_open=0, min_views=1, sheet_gap=0.0)
+    paper = DetectConfig(coverage=False, sheet_gap=0.0)
     det = detect(flip_faces(sphere, 7), sphere, paper)
     (g,) = groups_of(det)
     assert 7 in g.target

@@ -284,20 +284,6 @@ def test_done_signal_ends_only_after_every_boundary_vertex_is_used():
     assert sum(r["ended"] for r in held) >= 2
 
 
-def test_close_before_eos_never_ends_a_patch_that_leaves_the_rim_open():
-    from repair.fim.sample import closes_hole, edge_counts
-    m, _, bt = eos_hungry()
-    pad, _ = special_tokens(128)
-    rim = Sampler(m, stop_when_closed=True)._rim(bt)
-    free = Sampler(m, cover_boundary=True, stop_when_closed=True).generate(
-        bt, k=4, temperature=1.0, max_faces=40, seed=1)
-    assert any(r["ended"] and not closes_hole(edge_counts(r["blocks"], pad), rim) for r in free)
-    held = Sampler(m, cover_boundary=True, close_before_eos=True).generate(
-        bt, k=4, temperature=1.0, max_faces=40, seed=1)
-    for r in held:
-        assert not r["ended"] or closes_hole(edge_counts(r["blocks"], pad), rim)
-
-
 @pytest.mark.parametrize("tri", [False, True])
 def test_the_true_target_closes_the_rim_and_no_part_of_it_does(tri):
     from repair.fim.sample import closes_hole, edge_counts

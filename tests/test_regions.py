@@ -84,37 +84,6 @@ def test_seeds_in_separate_mesh_components_stay_separate():
     assert_valid(cut, groups)
 
 
-def test_a_hole_cluster_reaches_its_rim_when_another_part_is_nearer():
-    # A 4 x 4 hole in a 12 x 12 sheet (faces 0.13 wide, the hole 0.53) and a separate small
-    # sheet floating 0.01 above most of it: the missing surface's points are all nearer to
-    # that sheet than to any face of the rim.
-    from detection.cluster import Cluster
-    from polymesh import PolyMesh
-
-    sheet = grid_plane(12)
-    c = sheet.face_centroids()
-    hole = np.flatnonzero((np.abs(c[:, 0]) < 0.27) & (np.abs(c[:, 1]) < 0.27))
-    assert len(hole) == 16
-    holed = remove_faces(sheet, hole)
-    n = holed.n_vertices
-    lid = grid_plane(6)
-    lid = PolyMesh(lid.vertices * [0.23 / 0.8, 0.23 / 0.8, 0] + [0, 0, 0.01], lid.faces + n)
-    mesh = PolyMesh(np.concatenate([holed.vertices, lid.vertices]), np.concatenate([holed.faces, lid.faces]))
-    xs = np.linspace(-0.23, 0.23, 13)
-    pts = np.stack(np.meshgrid(xs, xs), -1).reshape(-1, 2)
-    pts = np.c_[pts, np.zeros(len(pts))]                  # on the missing surface, inside the hole
-    cl = Cluster(len(pts), pts.mean(0), pts, np.ones(len(pts)), np.arange(len(pts)),
-                 np.tile([0.0, 0.0, 1.0], (len(pts), 1)), np.ones(len(pts), bool))
-    rim = graph.neighbors(sheet, hole)                    # the faces around the hole, sheet ids ...
-    keep = np.setdiff1d(np.arange(sheet.n_faces), hole)
-    rim = np.flatnonzero(np.isin(keep, rim))              # ... as ids of the holed mesh
-    paper = extract_regions(mesh, [cl], RegionConfig())
-    assert not any(np.isin(rim, g.target).any() for g in paper)        # only the floating sheet
-    ours = extract_regions(mesh, [cl], RegionConfig(rim_gap=0.05))
-    assert_valid(mesh, ours)
-    assert any(np.isin(rim, g.target).any() for g in ours)
-
-
 def test_a_face_whose_edges_all_border_the_target_joins_it(plane):
     """Removing a ring of faces would leave the face inside it hanging by its corners."""
     from detection.regions import enclose

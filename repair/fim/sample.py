@@ -7,8 +7,7 @@ sequences:
   used by a generated face; a block may then not start past the lowest boundary vertex still
   unused (faces come in the order of their lowest vertex, so that one could never be used);
 - [eos] forced (`stop_when_closed`) once the faces so far close the hole exactly: every rim
-  edge used once, every other edge of the patch twice; with `close_before_eos`, [eos] only
-  then (a patch that stops short of closing leaves open edges the gate refuses);
+  edge used once, every other edge of the patch twice;
 - PAD only at the 4th vertex (a triangle), which then pads the block to its end;
 - each block strictly after the previous one in token order (the canonical face order; a
   repeated face is impossible, so decoding cannot loop), no face on the vertex set of an
@@ -72,6 +71,31 @@ class _FaceState:
     ended: bool
 
 
+@dataclass
+class _Decoding:
+    """What `Sampler.generate` keeps across faces: the device and dtype, the context's face
+    count, both levels' KV caches and validity masks, the token position, the point-cloud
+    memory and the face level's last state per candidate, the pointer keys, and the context's
+    vertex candidates (tokens), count and pointer slots, boundary vertices, rim and edges."""
+    device: torch.device
+    dtype: torch.dtype
+    Fc: int
+    fc: list
+    tc: list
+    fvalid: torch.Tensor
+    tvalid: torch.Tensor
+    tpos: int
+    zk: torch.Tensor | None
+    h_last: torch.Tensor
+    keys: torch.Tensor
+    cand_tok: np.ndarray
+    n_ctx: int
+    n_slots: int
+    bdry: frozenset
+    rim: frozenset
+    ctx_edges: tuple | None
+
+
 def _block_edges(blk, pad: int, boundary=None) -> list:
     """A block's edges as frozensets of two vertex triples (its polygon, PAD slots dropped);
     with `boundary` (a flag per vertex slot), only edges between two flagged vertices."""
@@ -113,18 +137,15 @@ def _lex_ge(a, b, strict=False) -> bool:
 
 class Sampler:
     def __init__(self, model: MeshFIM, cover_boundary: bool = False, strict_order: bool = True,
-                 stop_when_closed: bool = False, close_before_eos: bool = False, new_vertex_bias: float = 0.0,
-                 face_retries: int = 0, face_on_share: float = 0.75, retry_temperature: float = 0.8,
+                 stop_when_closed: bool = False, face_retries: int = 0, face_on_share: float = 0.75, retry_temperature: float = 0.8,
                  manifold: bool = False):
         self.cover_boundary, self.strict_order = cover_boundary, strict_order
         self.manifold = manifold and model.cfg.pointer
-        self.new_vertex_bias = new_vertex_bias
         # a finished face with less than face_on_share of its lattice points on (or next to)
         # the reference's cells is drawn again, up to face_retries times (at retry_temperature
         # at least)
         self.face_retries, self.face_on_share, self.retry_temperature = face_retries, face_on_share, retry_temperature
-        self.stop_when_closed = stop_when_closed or close_before_eos
-        self.close_before_eos = close_before_eos
+        self.stop_when_closed = stop_when_closed
         self.m = model.eval()
         self.cfg = model.cfg
         self.L = model.cfg.levels
@@ -134,8 +155,7 @@ class Sampler:
     def from_config(cls, model: MeshFIM, sc) -> "Sampler":
         """A sampler with the grammar switches of a `configs.SamplingConfig`."""
         return cls(model, cover_boundary=sc.cover_boundary, strict_order=sc.strict_order,
-                   stop_when_closed=sc.stop_when_closed, close_before_eos=sc.close_before_eos,
-                   new_vertex_bias=sc.new_vertex_bias, face_retries=sc.face_retries,
+                   stop_when_closed=sc.stop_when_closed, face_retries=sc.face_retries,
                    face_on_share=sc.face_on_share, retry_temperature=sc.temperature, manifold=sc.manifold)
 
     # --- caches -------------------------------------------------------------------------
@@ -225,7 +245,7 @@ class Sampler:
             ok[PAD] = (not (eq and prev[9] >= L) and frozenset(face_verts) not in c.facesets
                        and edge_ok(face_verts[2], face_verts[0]))
         if s == 0 and len(c.blocks) >= 1:
-            ok[EOS] = not (self.cover_boundary and not bdry <= c.used) and (c.closed or not self.close_before_eos)
+            ok[EOS] = not (self.cover_boundary and not bdry <= c.used)
         if k == 0 and self.cfg.pointer:
             avail = list(range(n_ctx)) + [n_ctx + i for i, f in enumerate(c.new_face) if f < len(c.blocks)]
             for a in avail:
@@ -254,11 +274,46 @@ class Sampler:
         'blocks' (n, 12) int tokens, 'ended' (reached [eos]) and 'stuck' (stopped at a slot where
         the grammar allowed nothing, the partial face dropped); with record=True also the
         logits at every step (for the cached-vs-full test); `surface`: SurfaceCells that new
-        vertices are held to (None: anywhere)."""
+        vertices are held to (None: anywhere).
+
+        The context is encoded once (`_prefill`); then, face by face, the token level draws
+        the face's 12 slots for every candidate (`_draw_face`), a face off the reference is
+        drawn again (`_redraw`), and the face level takes the finished face (`_close_face`)."""
+        gen = torch.Generator(device="cpu").manual_seed(seed)
+        max_faces = min(max_faces or self.cfg.max_tgt_faces, self.cfg.max_tgt_faces)
+        st = self._prefill(b, k, max_faces)
+        cands = [_Cand() for _ in range(k)]
+        logs = [[] for _ in range(k)]
+        retries = self.face_retries if surface is not None else 0     # redraws need the cells
+        for j in range(max_faces + 1):
+            up = self.m.upsample(st.h_last)                  # (k, dt)
+            tpos0 = st.tpos
+            before = [c.face_state() for c in cands]
+            n_logged = [len(lg) for lg in logs]
+            kept = [None] * k          # rows whose face of an earlier draw stands: its (token, copy) per slot
+            for attempt in range(retries + 1):
+                st.tpos = tpos0
+                temp = temperature if attempt == 0 else max(temperature, self.retry_temperature)
+                fed = self._draw_face(st, up, cands, kept, logs, temp, top_p, gen, surface, record)
+                if attempt == retries or not self._redraw(cands, kept, fed, before, logs, n_logged, surface):
+                    break
+            if all(c.done for c in cands) or j == max_faces:
+                break
+            self._close_face(st, cands, j)
+        out = []
+        for i, c in enumerate(cands):
+            r = {"blocks": np.array(c.blocks, np.int64).reshape(-1, SLOTS), "ended": c.ended, "stuck": c.stuck}
+            if record:
+                r["logits"] = torch.stack(logs[i]) if logs[i] else torch.zeros(0)
+            out.append(r)
+        return out
+
+    def _prefill(self, b: dict, k: int, max_faces: int) -> "_Decoding":
+        """Both levels' caches filled with the context (the face level conditioned on the
+        point cloud), expanded to k candidates, and the context's vertex candidates, pointer
+        keys, boundary vertices, rim and edges."""
         m, cfg = self.m, self.cfg
         dev = b["ctx"].device
-        gen = torch.Generator(device="cpu").manual_seed(seed)
-        max_faces = min(max_faces or cfg.max_tgt_faces, cfg.max_tgt_faces)
         z, _ = m.condition(b)
         Fc = b["ctx"].shape[1]
         e_ctx = m.embed_ctx(b["ctx"], b["ctx_bdry"])
@@ -297,7 +352,6 @@ class Sampler:
         nc_all = int(b["cand_valid"][0].sum())              # distinct context triples (pointer or not)
         all_tok = b["cand"][0, :nc_all].cpu().numpy()
         n_ctx = nc_all if cfg.pointer else 0
-        cand_tok = all_tok[:n_ctx]
         rim = self._rim(b) if self.stop_when_closed else frozenset()
         ctx_edges = self._ctx_edges(b) if self.manifold else None
         bdry = frozenset(tuple(int(x) for x in t) for t in all_tok[b["cand_bdry"][0, :nc_all].cpu().numpy()])
@@ -305,123 +359,120 @@ class Sampler:
         keys = torch.zeros(k, n_slots, cfg.d_tok, device=dev, dtype=dtype)
         if cfg.pointer and n_ctx:
             keys[:, :n_ctx] = ctx_keys[0, :n_ctx]
-        cands = [_Cand() for _ in range(k)]
-        logs = [[] for _ in range(k)]
-        retries = self.face_retries if surface is not None else 0     # redraws need the cells
-        for j in range(max_faces + 1):
-            up = m.upsample(h_last)                          # (k, dt)
-            tpos0 = tpos
-            before = [c.face_state() for c in cands]
-            n_logged = [len(lg) for lg in logs]
-            kept = [None] * k          # rows whose face of an earlier draw stands: its (token, copy) per slot
-            for attempt in range(retries + 1):
-                tpos, prev_e = tpos0, None
-                fed = [[] for _ in range(k)]
-                temp = temperature if attempt == 0 else max(temperature, self.retry_temperature)
-                for s in range(SLOTS):
-                    item = up + m.slot.weight[s]
-                    if s > 0:
-                        item = item + prev_e
-                    tm = (torch.arange(tpos + 1, device=dev) <= tpos) & tvalid[:tpos + 1]
-                    y = item[:, None]
-                    for blk, c in zip(m.token_blocks, tc):
-                        y = blk(y, mask=tm[None, None, None], cache=c, pos=tpos)
-                    y = m.ln_out(y)[:, 0]
-                    logits = m.head(y)
-                    if cfg.pointer:
-                        sc = (m.ptr_q(y)[:, None] * keys).sum(-1) / np.sqrt(cfg.d_tok)
-                        logits = torch.cat([logits, sc], -1)
-                    tpos += 1
-                    chosen = []
-                    for i, c in enumerate(cands):
-                        if kept[i] is not None:
-                            chosen.append(kept[i][s])       # fed again as drawn (same cache)
-                            continue
-                        if c.done:
-                            chosen.append((self.PAD, False))
-                            continue
-                        ok = self._allowed(c, cand_tok, n_ctx, n_slots, bdry, surface, ctx_edges)
-                        if s % 3 != 0 or not cfg.pointer:
-                            ok[self.L + 2:] = False
-                        lg = logits[i].float().masked_fill(~torch.from_numpy(ok).to(dev), NEG)
-                        if self.new_vertex_bias and s % 3 == 0 and cfg.pointer:
-                            lg[:self.L] += self.new_vertex_bias     # a new vertex over naming one
-                        if record:
-                            logs[i].append(logits[i].float().clone())
-                        if not ok.any():
-                            c.done = c.stuck = True             # dead end: drop the partial block
-                            c.cur, c.copied, c.forced = [], [], []
-                            chosen.append((self.PAD, False))
-                            continue
-                        t = self._pick(lg, temp, top_p, gen)
-                        chosen.append(self._apply(c, t, cand_tok, n_ctx, s))
-                    for i in range(k):
-                        fed[i].append(chosen[i])
-                    toks = torch.tensor([t for t, _ in chosen], device=dev)
-                    cop = torch.tensor([cp for _, cp in chosen], device=dev, dtype=dtype)
-                    prev_e = m.tok(toks) + (cop[:, None] * m.copied if cfg.pointer else 0)
-                    if all(c.done for c in cands):
-                        break
-                if attempt == retries:
-                    break
-                # a face off the reference is drawn again (the rows whose face stands are fed
-                # the same tokens, so the token cache they share is rewritten as it was)
-                again = [i for i, c in enumerate(cands) if kept[i] is None and not c.done and len(c.cur) == SLOTS
-                         and surface.face_share(self._corners(c)) < self.face_on_share]
-                if not again:
-                    break
-                for i in range(k):
-                    if kept[i] is None and i not in again:
-                        kept[i] = fed[i]
-                for i in again:
-                    cands[i].restore(before[i])
-                    del logs[i][n_logged[i]:]              # record the draw that stands only
-            if all(c.done for c in cands) or j == max_faces:
-                break
-            # close block j: face level step, new vertices become pointer candidates
-            e = []
-            for c in cands:
-                blk_tok = c.cur if len(c.cur) == SLOTS and not c.done else [self.PAD] * SLOTS
-                cp = c.copied if len(c.cur) == SLOTS and not c.done else [False] * SLOTS
-                e.append((blk_tok, cp))
-            tt = torch.tensor([t for t, _ in e], device=dev)[:, None]
-            cc = torch.tensor([cp for _, cp in e], device=dev)[:, None]
-            fvec = m.face_vectors(m.embed_tgt(tt, cc))[:, 0] + m.tgt_pos.weight[j]
-            pos = Fc + 2 + j
-            fm = fvalid[:pos + 1]
-            hf = fvec[:, None]
-            for blk, c in zip(m.face_blocks, fc):
-                hf = blk(hf, mem=zk, mask=fm[None, None, None], cache=c, pos=pos)
-            h_last = m.ln_face(hf)[:, 0]
+        return _Decoding(dev, dtype, Fc, fc, tc, fvalid, tvalid, tpos, zk, h_last, keys, all_tok[:n_ctx], n_ctx,
+                         n_slots, bdry, rim, ctx_edges)
+
+    def _draw_face(self, st: "_Decoding", up, cands: list, kept: list, logs: list, temp: float, top_p: float,
+                   gen, surface, record: bool) -> list:
+        """The token level's 12 slots of one face for every candidate (a row in `kept` fed
+        the tokens of its earlier draw again), each slot drawn under the grammar's mask.
+        Returns the (token, copied) fed per candidate and slot."""
+        m, cfg, dev = self.m, self.cfg, st.device
+        k = len(cands)
+        prev_e = None
+        fed = [[] for _ in range(k)]
+        for s in range(SLOTS):
+            item = up + m.slot.weight[s]
+            if s > 0:
+                item = item + prev_e
+            tm = (torch.arange(st.tpos + 1, device=dev) <= st.tpos) & st.tvalid[:st.tpos + 1]
+            y = item[:, None]
+            for blk, c in zip(m.token_blocks, st.tc):
+                y = blk(y, mask=tm[None, None, None], cache=c, pos=st.tpos)
+            y = m.ln_out(y)[:, 0]
+            logits = m.head(y)
+            if cfg.pointer:
+                sc = (m.ptr_q(y)[:, None] * st.keys).sum(-1) / np.sqrt(cfg.d_tok)
+                logits = torch.cat([logits, sc], -1)
+            st.tpos += 1
+            chosen = []
             for i, c in enumerate(cands):
-                if c.done or len(c.cur) != SLOTS:
+                if kept[i] is not None:
+                    chosen.append(kept[i][s])       # fed again as drawn (same cache)
                     continue
-                c.blocks.append(list(c.cur))
-                c.used.update(tuple(c.cur[3 * vi:3 * vi + 3]) for vi in range(4))
-                c.facesets.add(frozenset(tuple(c.cur[3 * vi:3 * vi + 3]) for vi in range(4)
-                                         if c.cur[3 * vi] != self.PAD))
-                for e in _block_edges(c.cur, self.PAD):
-                    c.edges[e] = c.edges.get(e, 0) + 1
-                c.dedges.update(_block_dedges(c.cur, self.PAD))
-                if self.stop_when_closed:
-                    c.closed = closes_hole(c.edges, rim)
-                for vi in range(4):
-                    t = tuple(c.cur[3 * vi:3 * vi + 3])
-                    if t[0] == self.PAD or c.copied[3 * vi]:
-                        continue
-                    c.new.append(t)
-                    c.new_face.append(j)
-                    slot = n_ctx + len(c.new) - 1
-                    if cfg.pointer and slot < n_slots:
-                        keys[i, slot] = m.new_keys(torch.tensor([[t]], device=dev), h_last[i:i + 1, None])[0, 0]
-                c.cur, c.copied = [], []
-        out = []
+                if c.done:
+                    chosen.append((self.PAD, False))
+                    continue
+                ok = self._allowed(c, st.cand_tok, st.n_ctx, st.n_slots, st.bdry, surface, st.ctx_edges)
+                if s % 3 != 0 or not cfg.pointer:
+                    ok[self.L + 2:] = False
+                lg = logits[i].float().masked_fill(~torch.from_numpy(ok).to(dev), NEG)
+                if record:
+                    logs[i].append(logits[i].float().clone())
+                if not ok.any():
+                    c.done = c.stuck = True             # dead end: drop the partial block
+                    c.cur, c.copied, c.forced = [], [], []
+                    chosen.append((self.PAD, False))
+                    continue
+                t = self._pick(lg, temp, top_p, gen)
+                chosen.append(self._apply(c, t, st.cand_tok, st.n_ctx, s))
+            for i in range(k):
+                fed[i].append(chosen[i])
+            toks = torch.tensor([t for t, _ in chosen], device=dev)
+            cop = torch.tensor([cp for _, cp in chosen], device=dev, dtype=st.dtype)
+            prev_e = m.tok(toks) + (cop[:, None] * m.copied if cfg.pointer else 0)
+            if all(c.done for c in cands):
+                break
+        return fed
+
+    def _redraw(self, cands: list, kept: list, fed: list, before: list, logs: list, n_logged: list,
+                surface) -> bool:
+        """After a draw: the candidates whose finished face lies off the reference (less than
+        face_on_share of it in or next to its cells) go back to the face's start, and every
+        other row keeps its draw (fed the same tokens again, so the token cache they share is
+        rewritten as it was).  Whether any is drawn again."""
+        again = [i for i, c in enumerate(cands) if kept[i] is None and not c.done and len(c.cur) == SLOTS
+                 and surface.face_share(self._corners(c)) < self.face_on_share]
+        if not again:
+            return False
+        for i in range(len(cands)):
+            if kept[i] is None and i not in again:
+                kept[i] = fed[i]
+        for i in again:
+            cands[i].restore(before[i])
+            del logs[i][n_logged[i]:]              # record the draw that stands only
+        return True
+
+    def _close_face(self, st: "_Decoding", cands: list, j: int) -> None:
+        """Block j closed: the face level takes each candidate's finished face (PAD for one
+        done), and the face's new vertices become pointer candidates."""
+        m, cfg, dev = self.m, self.cfg, st.device
+        e = []
+        for c in cands:
+            blk_tok = c.cur if len(c.cur) == SLOTS and not c.done else [self.PAD] * SLOTS
+            cp = c.copied if len(c.cur) == SLOTS and not c.done else [False] * SLOTS
+            e.append((blk_tok, cp))
+        tt = torch.tensor([t for t, _ in e], device=dev)[:, None]
+        cc = torch.tensor([cp for _, cp in e], device=dev)[:, None]
+        fvec = m.face_vectors(m.embed_tgt(tt, cc))[:, 0] + m.tgt_pos.weight[j]
+        pos = st.Fc + 2 + j
+        fm = st.fvalid[:pos + 1]
+        hf = fvec[:, None]
+        for blk, c in zip(m.face_blocks, st.fc):
+            hf = blk(hf, mem=st.zk, mask=fm[None, None, None], cache=c, pos=pos)
+        st.h_last = m.ln_face(hf)[:, 0]
         for i, c in enumerate(cands):
-            r = {"blocks": np.array(c.blocks, np.int64).reshape(-1, SLOTS), "ended": c.ended, "stuck": c.stuck}
-            if record:
-                r["logits"] = torch.stack(logs[i]) if logs[i] else torch.zeros(0)
-            out.append(r)
-        return out
+            if c.done or len(c.cur) != SLOTS:
+                continue
+            c.blocks.append(list(c.cur))
+            c.used.update(tuple(c.cur[3 * vi:3 * vi + 3]) for vi in range(4))
+            c.facesets.add(frozenset(tuple(c.cur[3 * vi:3 * vi + 3]) for vi in range(4)
+                                     if c.cur[3 * vi] != self.PAD))
+            for e in _block_edges(c.cur, self.PAD):
+                c.edges[e] = c.edges.get(e, 0) + 1
+            c.dedges.update(_block_dedges(c.cur, self.PAD))
+            if self.stop_when_closed:
+                c.closed = closes_hole(c.edges, st.rim)
+            for vi in range(4):
+                t = tuple(c.cur[3 * vi:3 * vi + 3])
+                if t[0] == self.PAD or c.copied[3 * vi]:
+                    continue
+                c.new.append(t)
+                c.new_face.append(j)
+                slot = st.n_ctx + len(c.new) - 1
+                if cfg.pointer and slot < st.n_slots:
+                    st.keys[i, slot] = m.new_keys(torch.tensor([[t]], device=dev), st.h_last[i:i + 1, None])[0, 0]
+            c.cur, c.copied = [], []
 
     def _corners(self, c: _Cand) -> np.ndarray:
         """The current block's triangles (T, 3, 3) in token coordinates (a quad as two)."""

@@ -7,7 +7,8 @@ and holes (1-30 faces); every fourth mesh also gives a jittered clean copy.  The
 `meshfim repair` runs on the folder and each repaired mesh is checked against its clean mesh:
 no open edge the clean mesh does not have, no face wound against the clean mesh, the removed
 surface covered (95% of points sampled on it within 0.01 of the output, unit-sphere frame),
-and the input's kept faces unchanged and in order.  Clean copies must come back byte-identical.
+the input's kept faces unchanged and in order, and the faces made within max(2 x, + 8) the faces
+replaced (the gate's face budget over the whole mesh).  Clean copies must come back byte-identical.
 Each damaged copy's ground truth (its clean faces on its jittered vertices: the damage
 undone) is run through the detector too: where the detector flags it, no repair could meet the
 paper's criterion, and the rate is also printed without those meshes.
@@ -115,6 +116,10 @@ def independent_checks(clean: PolyMesh, damaged: PolyMesh, out: PolyMesh, truth:
     dm = {tuple(f): i for i, f in enumerate(damaged.faces.tolist())}
     idx = [dm.get(tuple(f[:damaged.faces.shape[1]]), -1) for f in out.faces[:kept].tolist()]
     res["outside_unchanged"] = all(i >= 0 for i in idx) and idx == sorted(idx)
+    # low-poly stays low-poly: the faces made at most max(2 x, + 8) the faces replaced (the
+    # gate's default face budget, over the whole mesh)
+    replaced, made = damaged.n_faces - kept, out.n_faces - kept
+    res["within_budget"] = made <= max(2 * replaced, replaced + 8)
     return res
 
 
@@ -161,7 +166,8 @@ def main(argv=None):
     recs = {m["name"]: m for m in json.loads((root / "out" / "stats.json").read_text())["meshes"]}
     damaged = [n for n, t in truth.items() if t["kind"] != "clean"]
     ok_paper = ok_all = 0
-    fails = {"no_new_open": 0, "no_inverted": 0, "covered": 0, "outside_unchanged": 0}
+    fails = {"no_new_open": 0, "no_inverted": 0, "covered": 0, "outside_unchanged": 0, "within_budget": 0}
+    growth = []                   # per processed damaged mesh: (faces made, faces replaced)
     by_kind = {}
     failed_checks = []            # repaired by the paper's criterion, failing an independent check
     gt_flagged = {}               # damaged copies whose damage undone the detector flags
@@ -175,6 +181,7 @@ def main(argv=None):
             out = load(root / "out" / "meshes" / n)
             kept = dmg.n_faces - r.get("faces_changed", 0)
             chk = independent_checks(clean, dmg, out, t, kept)
+            growth.append((out.n_faces - kept, dmg.n_faces - kept))
             for k, v in chk.items():
                 fails[k] += int(not v)
             good = paper and all(chk.values())
@@ -208,6 +215,10 @@ def main(argv=None):
         print(f"  no detected defect, but failing a check: {line}")
     print("by kind: " + ", ".join(f"{k} {v[1]}/{v[0]} paper, {v[2]}/{v[0]} all checks" for k, v in by_kind.items()))
     print(f"independent check failures among processed: {fails}")
+    if growth:
+        ratio = sorted(m / max(r, 1) for m, r in growth if r)
+        print(f"faces made per face replaced: median {np.median(ratio):.2f}, max {max(ratio):.2f}; "
+              f"over max(2x, +8): {sum(m > max(2 * r, r + 8) for m, r in growth)} of {len(growth)} meshes")
     print(f"clean copies byte-identical: {same}/{len(cleans)}; flagged clean copies: "
           f"{sum(recs[n]['status'] != 'clean' for n in cleans)}")
     s = stats["seconds"]

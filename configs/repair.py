@@ -44,6 +44,11 @@ class GateConfig(Overridable):
                                       # longest edge): its facing is jitter, under a pixel of the
                                       # detector's views (ours)
     facing_radius: float = FACING_RADIUS   # facing test: ray from this far outside a patch point
+    # the face budget (ours): a patch has at most max(face_budget x target faces, target faces
+    # + face_budget_extra) faces, so that a repair against a dense reference leaves a low-poly
+    # mesh low-poly (0 = no budget)
+    face_budget: float = 2.0
+    face_budget_extra: int = 8
     max_off_reference: float = 0.05   # at most this share of the patch farther than
     reference_gap: float = 0.01       # ... this from the reference (never close an intended opening)
 

@@ -152,6 +152,7 @@ def repair_one(job: dict, mesh_data: bytes, ref_data: bytes | None, meshfim=None
                 files[_output_rel(rel)] = mesh_data
             rec.update(status=res.status, fixed_round=res.fixed_round, rounds=res.rounds,
                        faces_changed=res.faces_changed, faces_added=res.faces_added,
+                       faces_in=mesh.n_faces, faces_out=res.mesh.n_faces,
                        seconds=res.seconds, output=_output_rel(rel))
             if warning:
                 rec["warning"] = warning
@@ -191,6 +192,9 @@ def _pictures(rel: str, before, res) -> tuple[list, dict]:
         b_u, a_u = frame.apply_mesh(before), frame.apply_mesh(res.mesh)
         n_b = b_u.face_normals()
         centers_b = b_u.face_centroids()
+        # blue: the input faces the repair replaced, and the faces it made
+        new = np.flatnonzero(res.origin < 0)
+        removed = np.setdiff1d(np.arange(before.n_faces), res.origin[res.origin >= 0])
         k = 0
         for rd in res.rounds:
             for e in rd.get("regions", []):
@@ -204,9 +208,9 @@ def _pictures(rel: str, before, res) -> tuple[list, dict]:
                     direction = c if np.linalg.norm(c) > 1e-9 else np.array([0.0, 0.0, 1.0])
                 radius = max(float(near[idx].max()), 0.05)
                 names = []
-                for tag, m in (("before", b_u), ("after", a_u)):
+                for tag, m, mark in (("before", b_u, removed), ("after", a_u, new)):
                     name = f"renders/{rel}/r{rd['round']}-{k}-{tag}.png"
-                    files[name] = png_bytes(render_region(m, c, direction, radius))
+                    files[name] = png_bytes(render_region(m, c, direction, radius, highlight=mark))
                     names.append(name)
                 pics.append({"caption": f"round {rd['round']}, {e['target_faces']} faces, {e['fixed_by']}",
                              "before": names[0], "after": names[1]})

@@ -72,6 +72,37 @@ def data_uri(png: bytes) -> str:
     return "data:image/png;base64," + base64.b64encode(png).decode()
 
 
+def markdown_tables_html(md: str) -> str:
+    """stats.md as HTML: each markdown table a <table> (cells escaped, the columns the
+    separator row right-aligns kept right-aligned), every other line a paragraph."""
+    esc = html.escape
+    out, table = [], []
+
+    def cells(line):
+        return [c.strip() for c in line.strip().strip("|").split("|")]
+
+    def flush():
+        if not table:
+            return
+        head, sep, body = cells(table[0]), cells(table[1]) if len(table) > 1 else [], table[2:]
+        right = [c.endswith(":") for c in sep]
+        td = lambda i, c: f'<td class="n">{esc(c)}</td>' if i < len(right) and right[i] else f"<td>{esc(c)}</td>"
+        out.append("<table><tr>" + "".join(f"<th>{esc(c)}</th>" for c in head) + "</tr>"
+                   + "".join("<tr>" + "".join(td(i, c) for i, c in enumerate(cells(r))) + "</tr>" for r in body)
+                   + "</table>")
+        table.clear()
+
+    for line in md.splitlines():
+        if line.lstrip().startswith("|"):
+            table.append(line)
+            continue
+        flush()
+        if line.strip():
+            out.append(f"<p>{esc(line)}</p>")
+    flush()
+    return "\n".join(out)
+
+
 def report_html(stats: dict, stats_md: str, records: list[dict], pictures: dict) -> str:
     """The report: the paper's tables, then per mesh its rounds and before/after pictures.
     `pictures`: mesh name -> list of (caption, before png path, after png path) relative to OUT."""
@@ -90,12 +121,14 @@ def report_html(stats: dict, stats_md: str, records: list[dict], pictures: dict)
             f"<figcaption>{esc(c)}</figcaption></figure>" for c, b, a in pictures.get(name, []))
         rows.append(f'<section class="{esc(status)}"><h3>{esc(name)} — {esc(status)}</h3>'
                     f"<p>{esc(detail)}</p>{pics}</section>")
-    md_html = "<pre>" + esc(stats_md) + "</pre>"
+    md_html = markdown_tables_html(stats_md)
     return f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8"><title>meshfim repair report</title>
 <style>
 body {{ font-family: system-ui, sans-serif; margin: 2em; color: #222; }}
-pre {{ background: #f5f5f5; padding: 1em; }}
+table {{ border-collapse: collapse; margin: 1em 0; }}
+th, td {{ border: 1px solid #ccc; padding: .2em .6em; text-align: left; }}
+td.n {{ text-align: right; }} th {{ background: #f5f5f5; }}
 section {{ border-top: 1px solid #ddd; padding: .5em 0; }}
 section.error h3 {{ color: #a00; }} section.broken h3 {{ color: #b60; }} section.repaired h3 {{ color: #070; }}
 figure {{ display: inline-block; margin: .5em; }} img {{ width: 256px; height: 256px; border: 1px solid #ccc; }}

@@ -47,6 +47,7 @@ class RepairResult:
     seconds: dict = field(default_factory=dict)
     faces_changed: int = 0               # input faces removed or replaced
     faces_added: int = 0
+    origin: np.ndarray | None = None     # per output face: its input face, -1 where new
 
 
 def _round_seed(seed: int, r: int, g: int) -> int:
@@ -140,7 +141,7 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
     kept_input = int((origin >= 0).sum())
     secs["total"] = time.perf_counter() - t_all
     return RepairResult(cur, status, fixed, rounds, {k: round(v, 3) for k, v in secs.items()},
-                        faces_changed=n_input - kept_input, faces_added=int((origin < 0).sum()))
+                        faces_changed=n_input - kept_input, faces_added=int((origin < 0).sum()), origin=origin)
 
 
 def _worse_alone(undo: _Undo, frame: Similarity, broken_points) -> set:
@@ -203,6 +204,8 @@ def _repair_region(grp, seed: int, cur_u: PolyMesh, frame: Similarity, ref_u: Po
         if best is not None and best.ok:
             entry["fixed_by"] = name
             entry["faces_out"] = int(len(accepted[-1][1].faces))
+            entry["faces_added"] = entry["faces_out"] - entry["target_faces"]
+            entry["face_budget"] = gate_mod.face_budget(len(target), gate_cfg)
             break
     return entry
 

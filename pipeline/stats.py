@@ -14,11 +14,14 @@ def repair_stats(records: list[dict], T: int) -> dict:
         per_round.append({"round": t, "newly_fixed": new, "cumulative_fixed": cum,
                           "cumulative_pct": round(100 * cum / len(damaged), 1) if damaged else 0.0})
     by_repairer: dict = {}
+    added, over = [], 0
     for r in ok:
         for rd in r.get("rounds", []):
             for e in rd.get("regions", []):
                 if e.get("fixed_by"):
                     by_repairer[e["fixed_by"]] = by_repairer.get(e["fixed_by"], 0) + 1
+                    added.append(e.get("faces_added", 0))
+                    over += e.get("faces_out", 0) > e.get("face_budget", float("inf"))
     return {
         "total": len(records),
         "errors": len(records) - len(ok),
@@ -29,6 +32,12 @@ def repair_stats(records: list[dict], T: int) -> dict:
         "repaired_pct_of_damaged": round(100 * len(repaired) / len(damaged), 1) if damaged else 0.0,
         "per_round": per_round,
         "regions_fixed_by": by_repairer,
+        # the low-poly kept low-poly: faces in and out over the meshes, faces each fixed region
+        # added (its patch less the target it replaced), and regions over their face budget
+        "faces": {"in": sum(r.get("faces_in", 0) for r in ok), "out": sum(r.get("faces_out", 0) for r in ok),
+                  "added_per_region_max": max(added, default=0),
+                  "added_per_region_mean": round(sum(added) / len(added), 2) if added else 0.0,
+                  "regions_over_budget": int(over)},
         "seconds": {k: round(sum(r.get("seconds", {}).get(k, 0.0) for r in ok), 2)
                     for k in ("detect", "generate", "gate", "total")},
     }
@@ -50,15 +59,20 @@ def stats_markdown(s: dict, records: list[dict]) -> str:
     ]
     lines += [f"| {r['round']} | {r['newly_fixed']} | {r['cumulative_fixed']} | {r['cumulative_pct']}% |"
               for r in s["per_round"]]
+    f = s.get("faces", {})
     lines += ["", "Regions fixed by repairer: " + (", ".join(f"{k} {v}" for k, v in s["regions_fixed_by"].items()) or "none"),
-              "", "| Mesh | Status | Defects found per round | Fixed by | Faces changed | Seconds |",
-              "|---|---|---|---|---:|---:|"]
+              "", f"Faces: {f.get('in', 0)} in, {f.get('out', 0)} out; per fixed region at most "
+              f"{f.get('added_per_region_max', 0)} added (mean {f.get('added_per_region_mean', 0.0)}); "
+              f"{f.get('regions_over_budget', 0)} regions over the face budget",
+              "", "| Mesh | Status | Defects found per round | Fixed by | Faces changed | Faces in → out | Seconds |",
+              "|---|---|---|---|---:|---:|---:|"]
     for r in records:
         if r["status"] == "error":
-            lines.append(f"| {r['name']} | error: {r['error']} | | | | |")
+            lines.append(f"| {r['name']} | error: {r['error']} | | | | | |")
             continue
         found = ", ".join(str(rd["clusters"]) for rd in r.get("rounds", []))
         fixers = ", ".join(e["fixed_by"] for rd in r.get("rounds", []) for e in rd.get("regions", []) if e.get("fixed_by"))
+        inout = f"{r['faces_in']} → {r['faces_out']}" if "faces_in" in r else "-"
         lines.append(f"| {r['name']} | {r['status']} | {found} | {fixers or '-'} | {r.get('faces_changed', 0)} "
-                     f"| {r.get('seconds', {}).get('total', 0):.1f} |")
+                     f"| {inout} | {r.get('seconds', {}).get('total', 0):.1f} |")
     return "\n".join(lines) + "\n"

@@ -64,3 +64,102 @@ def collapse_flat(V: np.ndarray, tris: np.ndarray, fixed: np.ndarray, flat_deg: 
                 break
         around = {v: {f for f in fs if alive[f]} for v, fs in around.items() if any(alive[f] for f in fs)}
     return np.array([t for t, a in zip(tris, alive) if a], dtype=np.int64).reshape(-1, 3)
+
+
+def _plane_quadrics(V: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """Per vertex, the sum of the area-weighted plane quadrics (4 x 4) of its triangles."""
+    a, b, c = V[tris[:, 0]], V[tris[:, 1]], V[tris[:, 2]]
+    n = np.cross(b - a, c - a)
+    area2 = np.linalg.norm(n, axis=1)
+    ok = area2 > 0
+    n = np.where(ok[:, None], n / np.where(ok, area2, 1)[:, None], 0.0)
+    p = np.concatenate([n, -(n * a).sum(1, keepdims=True)], 1)          # (t, 4): n . x + d = 0
+    K = p[:, :, None] * p[:, None, :] * (0.5 * area2)[:, None, None]
+    Q = np.zeros((len(V), 4, 4))
+    for j in range(3):
+        np.add.at(Q, tris[:, j], K)
+    return Q
+
+
+def decimate(V: np.ndarray, tris: np.ndarray, fixed: np.ndarray, budget: int, accept=None,
+             min_cos: float = 0.5) -> np.ndarray:
+    """Half-edge collapses (a vertex not `fixed` moved onto a neighbour, so every vertex left
+    is one of V's), cheapest first by the quadric error of the triangles it came from
+    (Garland-Heckbert), until at most `budget` triangles are left or no collapse is allowed.
+    A collapse is allowed where the link condition holds (the surface stays a manifold), no
+    triangle moved turns by more than acos(min_cos) or degenerates, and `accept(V, moved
+    triangles) -> bool`, when given, agrees (the caller's test against a reference).
+    Returns the triangles left; the fixed vertices and the outline (a patch's rim) are never
+    moved."""
+    import heapq
+
+    tris = [list(t) for t in np.asarray(tris, dtype=np.int64).reshape(-1, 3).tolist()]
+    if len(tris) <= budget:
+        return np.asarray(tris, dtype=np.int64).reshape(-1, 3)
+    V = np.asarray(V, dtype=np.float64)
+    T = np.asarray(tris, dtype=np.int64)
+    e = np.sort(np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]]), 1)
+    uniq, count = np.unique(e, axis=0, return_counts=True)
+    fixed = np.array(fixed, dtype=bool)
+    fixed[uniq[count == 1].ravel()] = True              # the outline stays where it is
+    Q = _plane_quadrics(V, T)
+    alive = [True] * len(tris)
+    around: dict = {}
+    for f, t in enumerate(tris):
+        for v in t:
+            around.setdefault(v, set()).add(f)
+    version = {v: 0 for v in around}
+    vh = np.concatenate([V, np.ones((len(V), 1))], 1)
+
+    def normal(t):
+        return np.cross(V[t[1]] - V[t[0]], V[t[2]] - V[t[0]])
+
+    def ring(u):
+        return {w for f in around[u] for w in tris[f]} - {u}
+
+    heap = []
+
+    def push(u):
+        if fixed[u] or u not in around:
+            return
+        for v in ring(u):
+            heapq.heappush(heap, (float(vh[v] @ Q[u] @ vh[v]), u, v, version[u], version[v]))
+
+    for u in list(around):
+        push(u)
+    n_alive = len(tris)
+    while heap and n_alive > budget:
+        _, u, v, ku, kv = heapq.heappop(heap)
+        if version.get(u) != ku or version.get(v) != kv or u not in around or v not in around:
+            continue
+        fu = list(around[u])
+        shared = [f for f in fu if v in tris[f]]
+        rest = [f for f in fu if v not in tris[f]]
+        third = {w for f in shared for w in tris[f]} - {u, v}
+        if len(shared) != 2 or (ring(u) & ring(v)) != third:
+            continue                                   # link condition
+        moved = [[v if w == u else w for w in tris[f]] for f in rest]
+        ok = True
+        for f, t in zip(rest, moved):
+            n0, n1 = normal(tris[f]), normal(t)
+            l0, l1 = np.linalg.norm(n0), np.linalg.norm(n1)
+            if l1 <= 1e-12 * max(l0, 1e-30) or (l0 > 0 and n0 @ n1 < min_cos * l0 * l1):
+                ok = False
+                break
+        if not ok or (accept is not None and moved and not accept(V, np.asarray(moved, dtype=np.int64))):
+            continue
+        for f in shared:
+            alive[f] = False
+            for w in tris[f]:
+                around[w].discard(f)
+        for f, t in zip(rest, moved):
+            tris[f] = t
+            around[v].add(f)
+        n_alive -= len(shared)
+        del around[u]
+        Q[v] += Q[u]
+        for w in ring(v) | {v}:
+            version[w] += 1
+        for w in ring(v) | {v}:
+            push(w)
+    return np.asarray([t for t, a in zip(tris, alive) if a], dtype=np.int64).reshape(-1, 3)

@@ -21,8 +21,8 @@ from polymesh.facing import inverted_faces
 from polymesh.graph import open_half_edges
 from polymesh.sampling import sample_surface
 
-from .fit import FIT_TOLERANCE, PROJECTIONS, fit_fill
-from .gate import Patch
+from .fit import FIT_TOLERANCE, PROJECTIONS, decimate_on, fit_fill
+from .gate import Patch, face_budget
 from .holes import HoleLoop, fill_new_openings, target_loops, with_islands
 
 # interior fill edges longer than one of these times the rim's mean edge are split (up to 3
@@ -69,7 +69,7 @@ def _fill(mesh: PolyMesh, target: np.ndarray, keep: list[HoleLoop], reference, p
           gate: GateConfig, with_target: bool = True, name: str = "liepa") -> Patch | None:
     """fill_holes on loops already found (`target_loops`); the patch is the target's faces
     and the fills, or (with_target False) the fills alone."""
-    fills, news, n_new, skipped = [], [], 0, 0
+    fills, news, pinned, n_new, skipped = [], [], [], 0, 0
     n_v = mesh.n_vertices
 
     def off(Vx, new_v, f) -> bool:
@@ -105,18 +105,32 @@ def _fill(mesh: PolyMesh, target: np.ndarray, keep: list[HoleLoop], reference, p
         done.append(frozenset(lp))
         fills.append(np.where(f >= n_v, f + n_new, f))
         news.append(np.concatenate([extra, new_v]))
+        pinned.append(np.r_[np.ones(len(extra), bool), np.zeros(len(new_v), bool)])   # rim points stay
         n_new += len(extra) + len(new_v)
     if not fills:
         return None
     fill = np.concatenate(fills)
     new_v = np.concatenate(news)
+    # against a dense reference a fill refined onto it takes its density: decimated into the
+    # face budget, each collapse kept on the reference within half the gap
+    room = face_budget(len(target), gate) - (len(target) if with_target else 0)
+    decimated = reference is not None and len(fill) > room
+    if decimated:
+        allv = np.concatenate([mesh.vertices, new_v])
+        fixed = np.r_[np.ones(n_v, bool), np.concatenate(pinned)]
+        fill = decimate_on(reference, allv, fill, fixed, room, gate.reference_gap / 2)
+        used = np.unique(fill[fill >= n_v])
+        remap = np.arange(len(allv))
+        remap[used] = n_v + np.arange(len(used))
+        fill, new_v = remap[fill], allv[used]
     k = max(mesh.faces.shape[1], 3)
     base = np.pad(mesh.faces[target if with_target else target[:0]], ((0, 0), (0, k - mesh.faces.shape[1])),
                   constant_values=-1)
     fill = np.pad(fill, ((0, 0), (0, k - 3)), constant_values=-1)
     return Patch(new_v, np.concatenate([base, fill]), name,
                  {"filled_loops": len(fills), "left_open": skipped, "fill_faces": int(len(fill)), "loops": done,
-                  "new_vertices": int(len(new_v)), "projection": projection if reference is not None else "none"})
+                  "new_vertices": int(len(new_v)), "projection": projection if reference is not None else "none",
+                  "decimated": bool(decimated)})
 
 
 def refill_candidates(mesh: PolyMesh, target: np.ndarray, reference, gate: GateConfig) -> list[Patch]:

@@ -25,6 +25,7 @@ import numpy as np
 from polymesh import PolyMesh
 from polymesh.proximity import TriangleLocator
 from polymesh.sampling import barycentric_lattice
+from polymesh.collapse import decimate
 from polymesh.split import split_edges
 from polymesh.triangulate import triangulate
 
@@ -283,3 +284,20 @@ def fit_strip(V: np.ndarray, tris: np.ndarray, reference, reach: float = 0.05):
         vn /= np.maximum(np.linalg.norm(vn, axis=1, keepdims=True), 1e-30)
         V, tris = np.concatenate([V, project_onto(reference, extra, vn, reach)]), tris2
     return V, tris
+
+
+def decimate_on(reference, V: np.ndarray, tris: np.ndarray, fixed: np.ndarray, budget: int,
+                tol: float) -> np.ndarray:
+    """A patch's triangles decimated to at most `budget` (`polymesh.collapse.decimate`: quadric
+    half-edge collapses, the rim and `fixed` vertices never moved), each collapse kept only
+    where every triangle it moves still lies on the reference: its centre and edge midpoints
+    within `tol` of reference triangles facing its way.  Against a dense reference the fills
+    and the graft take its density; this brings the patch back to the size of what it
+    replaces."""
+    def on_reference(P: np.ndarray, moved: np.ndarray) -> bool:
+        a, b, c = P[moved[:, 0]], P[moved[:, 1]], P[moved[:, 2]]
+        n = np.cross(b - a, c - a)
+        pts = np.concatenate([(a + b + c) / 3, (a + b) / 2, (b + c) / 2, (c + a) / 2])
+        return bool(reference.index.within(pts, tol, facing=np.tile(n, (4, 1))).all())
+
+    return decimate(V, tris, fixed, budget, on_reference)

@@ -56,6 +56,7 @@ class GateResult:
     new_misoriented: int = 0    # edges two faces run the same way (windings disagree) that were not
     inverted: int = 0           # patch faces turned away from the reference
     off_reference: float = 0.0  # share of patch points farther than reference_gap from it
+    faces: int = 0              # the patch's faces (the face budget counts them)
 
     def to_json(self) -> dict:
         return {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in self.__dict__.items()}
@@ -171,6 +172,10 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
     why = _malformed(mesh, patch)
     if why:
         return GateResult(False, why), patch
+    budget = face_budget(len(target), cfg)
+    if len(patch.faces) > budget:
+        return GateResult(False, f"{len(patch.faces)} faces for a {len(target)}-face region (budget {budget})",
+                          faces=len(patch.faces)), patch
     merged = apply(mesh, [(target, patch)])
     alone = PolyMesh(merged.vertices, merged.faces[mesh.n_faces - len(target):])
     layered = reference if cfg.layered_overflow else None
@@ -179,7 +184,7 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
     if measured is None:
         return GateResult(False, "patch has no area"), patch
     overflow, baseline, points = measured
-    res = GateResult(True, "", overflow=overflow, baseline_overflow=baseline)
+    res = GateResult(True, "", overflow=overflow, baseline_overflow=baseline, faces=len(patch.faces))
     m = _Merge(mesh, target, context, patch, merged, alone, points, reference, cfg)
     for rule in RULES:
         reason = rule(m, res)
@@ -187,6 +192,14 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
             res.ok, res.reason = False, reason
             return res, patch
     return res, patch
+
+
+def face_budget(target_faces: int, cfg: GateConfig) -> int:
+    """The most faces a patch for a region of `target_faces` faces may have (cfg.face_budget;
+    no limit when it is 0)."""
+    if cfg.face_budget <= 0:
+        return np.iinfo(np.int64).max
+    return int(max(cfg.face_budget * target_faces, target_faces + cfg.face_budget_extra))
 
 
 def _malformed(mesh: PolyMesh, patch: Patch) -> str:

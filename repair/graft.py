@@ -36,13 +36,13 @@ from scipy.spatial import cKDTree
 
 from configs import GateConfig
 from polymesh import PolyMesh
-from polymesh.facing import inverted_faces
 from polymesh.collapse import collapse_flat
+from polymesh.facing import inverted_faces
 from polymesh.graph import face_adjacency, open_half_edges, rim_cycles, triangle_outlines, triangle_pinches
 from polymesh.proximity import TriangleIndex, mesh_index, segment_distance, segments_along
 
-from .gate import Patch
-from .fit import FIT_TOLERANCE, fit_strip
+from .fit import FIT_TOLERANCE, decimate_on, fit_strip
+from .gate import Patch, face_budget
 from .holes import circular_runs, fill_new_openings, loose_piece, target_loops
 from .liepa import triangulate_loop
 
@@ -602,6 +602,12 @@ def _stitch(mesh: PolyMesh, target: np.ndarray, reference, F: np.ndarray, W: np.
     if open_rim:                                  # the outline left open stays as the reference has it
         fixed[newid[np.concatenate(open_rim)]] = True
     fill = collapse_flat(allv, fill, fixed, flat_deg)
+    # against a dense reference the piece has its density: decimated into the face budget,
+    # each collapse kept on the reference within half the gap
+    room = face_budget(len(target), gate) - (0 if rebuild else len(target))
+    decimated = len(fill) > room
+    if decimated:
+        fill = decimate_on(reference, allv, fill, fixed, room, gap / 2)
     # a grafted vertex where a loop vertex is (the reference's corner under the mesh's) is that
     # vertex, and the strip triangles that then repeat a corner go
     d, j = cKDTree(Vx[ring]).query(allv[base:], distance_upper_bound=gate.tau_weld)
@@ -624,4 +630,4 @@ def _stitch(mesh: PolyMesh, target: np.ndarray, reference, F: np.ndarray, W: np.
     return GraftResult([Patch(new_v, rows, "regraft" if rebuild else "graft",
                  {"grafted_loops": len(grafted), "loops": grafted if not rebuild else [],
                   "at_border": at_border, "reference_triangles": int(len(F)), "fill_faces": int(len(fill)),
-                  "new_vertices": int(len(new_v))})])
+                  "new_vertices": int(len(new_v)), "decimated": bool(decimated)})])

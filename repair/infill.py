@@ -25,7 +25,7 @@ from polymesh.sampling import sample_surface
 from polymesh.triangulate import triangulate
 
 from .fit import fit_patch, locator_spacing, reference_locator
-from .gate import Patch, overflow_ratio
+from .gate import Patch, face_budget, overflow_ratio
 from .refine import refine_patch, rim_edges_of
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "meshfim-tiny.pt"
@@ -118,7 +118,9 @@ class MeshFIMRepairer:
                                    reference=reference, with_target=False)
         b = to_torch(collate([(ex, clouds)], tcfg.levels, with_labels=False, pointer=mcfg.pointer), self.device)
         sc = self.sampling
-        max_faces = min(mcfg.max_tgt_faces, max(sc.min_face_budget, int(sc.face_budget * len(target))))
+        # the decoder stops within the gate's face budget, which would refuse a longer patch
+        max_faces = min(mcfg.max_tgt_faces, max(sc.min_face_budget, int(sc.face_budget * len(target))),
+                        face_budget(len(target), gate_cfg))
         r_tris, _ = triangulate(reference)
         surface = self._surface(mesh, target, ctx, reference, r_tris, ex) if sc.on_reference else None
         torch.manual_seed(seed)

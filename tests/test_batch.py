@@ -182,6 +182,9 @@ def test_batch_outputs_errors_and_clean_copies(tmp_path):
     assert "Cumulative Fixed" in (out / "stats.md").read_text()
     html = (out / "report.html").read_text()
     assert "rock_flipped.obj" in html and "renders/rock_flipped.obj/r1-0-before.png" in html
+    assert "<table>" in html and "<pre>" not in html
+    rock = by["rock_flipped.obj"]
+    assert rock["faces_in"] == rock["faces_out"] and stats["stats"]["faces"]["regions_over_budget"] == 0
     assert (out / "renders" / "rock_flipped.obj" / "r1-0-after.png").read_bytes()[:4] == b"\x89PNG"
     # the input folder is never written
     assert sorted(p.name for p in meshes.iterdir()) == sorted(["garbage.obj", "orphan.obj", "rock_flipped.obj",

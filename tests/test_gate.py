@@ -352,3 +352,23 @@ def test_a_fill_that_keeps_a_target_face_turned_away_before_is_not_blamed_for_it
     f[row, :4] = f[row, :4][::-1]
     res, _ = check(mesh, t, c, Patch(cands[-1].vertices, f), normals, GateConfig(forbid_new_misoriented=False))
     assert not res.ok and res.inverted == 1
+
+
+def test_a_patch_over_the_face_budget_is_refused_whatever_else_it_does(ref, normals):
+    """The target's quads each split into 4 triangles round its centre (4 x the faces): over
+    max(2 x, + 8) of the target, refused for that alone; with no budget, judged on the rest."""
+    from repair.gate import face_budget
+
+    t, c = region(ref)
+    q = ref.faces[t]
+    centres = ref.vertices[q].mean(1)
+    new = ref.n_vertices + np.arange(len(q))
+    fan = np.concatenate([np.stack([q[:, i], q[:, (i + 1) % 4], new], 1) for i in range(4)])
+    patch = Patch(centres, np.pad(fan, ((0, 0), (0, 1)), constant_values=-1))
+    cfg = GateConfig()
+    assert face_budget(len(t), cfg) == max(2 * len(t), len(t) + 8) < len(fan)
+    res, _ = check(ref, t, c, patch, normals, cfg)
+    assert not res.ok and res.reason == f"{len(fan)} faces for a {len(t)}-face region (budget {2 * len(t)})"
+    res, _ = check(ref, t, c, patch, normals, cfg.override(face_budget=0))
+    assert "faces for a" not in res.reason
+    assert face_budget(3, cfg) == 11

@@ -516,3 +516,54 @@ def test_triangle_outlines_refuse_a_pinch():
     tris = np.array([[0, 1, 2], [0, 3, 4]])
     assert triangle_outlines(tris) is None
     assert [len(c) for c in triangle_outlines(tris[:1])] == [3]
+
+
+def _dense_square(n: int = 12, bump: float = 0.0):
+    """An n x n grid of the unit square in 2 n^2 triangles facing +z (z = bump x y (1-x) (1-y))."""
+    xs = np.linspace(0, 1, n + 1)
+    X, Y = np.meshgrid(xs, xs, indexing="ij")
+    V = np.stack([X.ravel(), Y.ravel(), bump * (X * Y * (1 - X) * (1 - Y)).ravel()], 1)
+    idx = np.arange(X.size).reshape(n + 1, n + 1)
+    a, b, c, d = idx[:-1, :-1].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel(), idx[:-1, 1:].ravel()
+    return V, np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+
+
+def test_decimate_brings_a_dense_flat_patch_to_its_budget_and_keeps_its_outline():
+    """A flat square of 288 triangles, nothing fixed but its outline: decimated to 60, it
+    stays one manifold sheet over the same area, wound the same way, its outline untouched."""
+    from polymesh.collapse import decimate
+
+    V, T = _dense_square()
+    out = decimate(V, T, np.zeros(len(V), bool), 60)
+    assert len(out) <= 60
+    key = lambda t: set(map(tuple, np.sort(boundary_edges(PolyMesh(V, t)), 1).tolist()))
+    assert key(out) == key(T)                                   # the outline, exactly
+    assert len(nonmanifold_edges(PolyMesh(V, out))) == 0
+    n = np.cross(V[out[:, 1]] - V[out[:, 0]], V[out[:, 2]] - V[out[:, 0]])
+    assert (n[:, 2] > 0).all()                                  # none flipped
+    assert np.isclose(0.5 * n[:, 2].sum(), 1.0)                 # the square covered exactly once
+
+
+def test_decimate_keeps_every_collapse_its_test_refuses():
+    from polymesh.collapse import decimate
+
+    V, T = _dense_square(4)
+    assert np.array_equal(decimate(V, T, np.zeros(len(V), bool), 10, accept=lambda P, t: False), T)
+    assert np.array_equal(decimate(V, T, np.ones(len(V), bool), 10), T)
+
+
+def test_decimate_on_a_reference_keeps_the_patch_on_it():
+    """A curved dense patch decimated against itself as the reference: every triangle left
+    lies within the tolerance of it, and a tighter tolerance leaves more triangles."""
+    from repair.fit import decimate_on
+    from repair.reference import ReferenceQueries
+
+    V, T = _dense_square(16, bump=3.0)
+    ref = ReferenceQueries(PolyMesh(V, T))
+    loose = decimate_on(ref, V, T, np.zeros(len(V), bool), 40, 0.01)
+    tight = decimate_on(ref, V, T, np.zeros(len(V), bool), 40, 0.001)
+    assert len(loose) < len(tight) < len(T)
+    for out, tol in ((loose, 0.01), (tight, 0.001)):
+        a, b, c = V[out[:, 0]], V[out[:, 1]], V[out[:, 2]]
+        pts = np.concatenate([(a + b + c) / 3, (a + b) / 2])
+        assert ref.distance(pts, 1.0).max() <= tol + 1e-12

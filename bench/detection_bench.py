@@ -112,10 +112,12 @@ def run_mesh(args):
                 out.append({"mesh": Path(path).name, "faces": clean.n_faces, "kind": kind, "size": n,
                             "config": vname, "flagged": bool(clusters), "detected": bool(any(h)),
                             "spurious": int(len(h) - sum(h)),
-                            # per cluster: points, distinct views, reaches the defect
+                            # per cluster: points, distinct views, reaches the defect, support,
+                            # local support, source (raster, facing, rim)
                             "clusters": [[int(c.size), int(len(np.unique(det.view[c.members]))), bool(x),
                                           None if vname.endswith("+nocov") else round(float(c.support), 4),
-                                          None if vname.endswith("+nocov") else round(float(c.local_support), 4)]
+                                          None if vname.endswith("+nocov") else round(float(c.local_support), 4),
+                                          c.source]
                                          for c, x in zip(clusters, h)],
                             "timings": det.timings if vname == name else None})
     return out

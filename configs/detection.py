@@ -52,10 +52,12 @@ class DetectConfig(Overridable):
     # (the share of the pixels showing its reference triangles, facing the camera, over all
     # views, that confirmed), or a local support of min_local_support (the same share counted
     # inside its own voxels of side local_voxel).  A defect is confirmed wherever it shows;
-    # the disagreement of a mesh that is not exactly its reference shows in a thin band.
+    # the disagreement of a mesh that is not exactly its reference shows in a thin band
+    # (against a re-tessellated, noisy reference those bands reach a support of 0.09:
+    # docs/benchmarks.md has the trade-off).
     support_filter: bool = True
     big_cluster: int = 100
-    min_support: float = 0.02
+    min_support: float = 0.1
     min_local_support: float = 0.3
     local_voxel: float = 0.01
     # Inside-out faces (ours): the faces the reference sees wound the other way (the gate's

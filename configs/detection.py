@@ -33,6 +33,15 @@ class DetectConfig(Overridable):
     # less than double_back_gap behind it and no camera-facing one within mesh_sheet_gap: a
     # flip in a sheet drawn as two layers (both layers then face away).
     double_back_gap: float = 0.003
+    # Single-sided sheets in a shell (ours; 0 = they are defects): a dense reference (marching
+    # cubes of a distance field, as generators make) draws a sheet of the low-poly mesh (a
+    # leaf, a sail) as a thin closed shell round it.  A back face seen, or an open edge, of
+    # the mesh lying inside such a shell of the reference (walls on both sides along the
+    # face's normal, facing away,
+    # less than shell_gap apart, each at least shell_clear from it: inside the shell, not on
+    # a wall, as a flipped face on a thin solid is) is the sheet as the low-poly draws it.
+    shell_gap: float = 0.03
+    shell_clear: float = 0.001
     # Rim margin (ours): broken points closer than this to an open edge of the reference
     # are dropped (a jittered or approximate mesh ends a little short of the reference's rims).
     rim_gap: float = 0.01

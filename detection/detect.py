@@ -18,6 +18,9 @@ Ours, each a switch in configs/detection.py, measured in bench/detection_bench.p
   are defects too, even where too few pixels show them;
 - open rims: open edges of the mesh where the reference goes on and the mesh has nothing
   beyond them (a hole's own rim, detection/open_rims.py), even where too few pixels show it;
+- single-sided sheets in a shell: a dense reference draws a sheet of the low-poly mesh as a
+  thin closed shell round it; a back face seen inside such a shell, and the shell's rim round
+  the sheet's border, are no defect (`shell_gap`; 0 makes them defects);
 - a raster pre-filter that sends to Embree only rays where the reference's own raster shows a
   camera-facing surface.
 Each confirmed point is also classified: a hole (the mesh surface is missing there) or a flip
@@ -41,7 +44,7 @@ from polymesh.triangulate import triangle_normals, triangulate
 
 from .cluster import Cluster, cluster_points
 from .confirm import ReferenceSurface
-from .open_rims import open_rim_clusters
+from .open_rims import edges_in_shell, open_rim_clusters
 from .raster import rasterizer
 from .views import cameras
 
@@ -168,13 +171,14 @@ def supported(c: Cluster, cfg: DetectConfig) -> bool:
 @dataclass
 class _Rays:
     """The candidate rays of every view, one row each: from the camera `origin` along `dir`,
-    its candidate `source` (BACKFACE or COVERAGE), `view`, and `seen`, the distance to the
-    mesh surface the pixel shows (inf: background)."""
+    its candidate `source` (BACKFACE or COVERAGE), `view`, `seen`, the distance to the mesh
+    surface the pixel shows (inf: background), and `face`, the mesh triangle shown (-1: none)."""
     origin: np.ndarray
     dir: np.ndarray
     source: np.ndarray
     view: np.ndarray
     seen: np.ndarray
+    face: np.ndarray
 
     def seen_points(self, idx: np.ndarray) -> np.ndarray:
         """The mesh surface points the rays `idx` (all with a finite `seen`) show."""
@@ -306,6 +310,40 @@ def _near_miss(rays: _Rays, ok, loc, tri, mesh_u, mesh_normals, ref_surface, cfg
     return out
 
 
+def _sheet_in_shell(rays: _Rays, ok, ref_surface, mesh_normals, cfg: DetectConfig) -> np.ndarray:
+    """Shell guard (ours, `shell_gap`): the confirmations withdrawn where the back face the
+    pixel shows lies inside a thin shell of the reference (walls on both sides of it along its
+    normal, facing away from it, less than shell_gap apart): a single-sided sheet of the mesh,
+    which a dense reference draws as a closed shell round it."""
+    out = np.zeros(len(ok), bool)
+    if cfg.shell_gap <= 0 or not ok.any():
+        return out
+    idx = np.flatnonzero(ok & (rays.source == BACKFACE) & np.isfinite(rays.seen))
+    if len(idx):
+        normals = mesh_normals[rays.face[idx]]
+        out[idx[ref_surface.shell_walls(rays.seen_points(idx), normals, cfg.shell_gap,
+                                                  cfg.shell_clear)]] = True
+    return out
+
+
+def _shell_border(rays: _Rays, ok, loc, mesh_u: PolyMesh, ref_surface, cfg: DetectConfig) -> np.ndarray:
+    """Shell guard at a sheet's border (ours, `shell_gap`): the coverage confirmations
+    withdrawn within shell_gap / 2 of an open edge of the mesh that lies inside a shell of the
+    reference (`open_rims.edges_in_shell`): the shell's rounded rim round the sheet's border,
+    which the sheet seen edge-on does not cover."""
+    out = np.zeros(len(ok), bool)
+    if cfg.shell_gap <= 0:
+        return out
+    idx = np.flatnonzero(ok & (rays.source == COVERAGE))
+    if not len(idx):
+        return out
+    border = edges_in_shell(mesh_u, ref_surface, cfg)
+    if len(border):
+        near = np.isfinite(cKDTree(border).query(loc[idx], distance_upper_bound=cfg.shell_gap / 2)[0])
+        out[idx[near]] = True
+    return out
+
+
 def _confirmed(rays: _Rays, ref_surface, mesh_surface, mesh_u, mesh_normals, cfg: DetectConfig):
     """Alg. 1, line 7: each candidate ray cast against the reference, confirmed where its first
     hit faces the camera; then the guards withdraw, in order, the confirmations that only say
@@ -315,6 +353,8 @@ def _confirmed(rays: _Rays, ref_surface, mesh_surface, mesh_u, mesh_normals, cfg
     ok &= ~_mesh_sheet(rays, ok, mesh_surface, cfg)
     ok &= ~_rim_margin(rays, ok, loc, ref_surface, cfg)
     ok &= ~_near_miss(rays, ok, loc, tri, mesh_u, mesh_normals, ref_surface, cfg)
+    ok &= ~_sheet_in_shell(rays, ok, ref_surface, mesh_normals, cfg)
+    ok &= ~_shell_border(rays, ok, loc, mesh_u, ref_surface, cfg)
     return ok, loc, tri
 
 
@@ -355,7 +395,7 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
         strided += cut
         if len(pix):
             rows.append((np.broadcast_to(cam.eye, d.shape), d, src, np.full(len(pix), cam_index),
-                         np.where(img[pix, 0] != 0, img[pix, 1], np.inf)))
+                         np.where(img[pix, 0] != 0, img[pix, 1], np.inf), np.abs(img[pix, 0]).astype(np.int64) - 1))
     t = time.perf_counter()
     if rows:
         rays = _Rays(*(np.concatenate(c) for c in zip(*rows)))

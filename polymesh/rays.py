@@ -45,6 +45,24 @@ class RayScene:
         loc[index_ray] = locations
         return tri >= 0, loc, tri
 
+    def shell_walls(self, points: np.ndarray, dirs: np.ndarray, gap: float, clear: float) -> np.ndarray:
+        """Does each point lie inside a thin shell of this surface, between two walls that
+        face away from it: the first hits along -dir and +dir, each facing its ray's way
+        (outward), less than `gap` apart in all, and each at least `clear` from the point
+        (inside the shell, not on its wall)?  A dense reference draws a single-sided sheet as
+        such a shell."""
+        n = len(points)
+        out = np.zeros(n, bool)
+        if n == 0:
+            return out
+        both = np.concatenate([-dirs, dirs])
+        hit, loc, tri = self.first_hits(np.concatenate([points, points]), both)
+        t = np.where(hit, np.linalg.norm(loc - np.concatenate([points, points]), axis=1), np.inf)
+        outward = hit & (np.einsum("ij,ij->i", self.normals[np.maximum(tri, 0)], both) > 0)
+        near, far = t[:n], t[n:]
+        width = near + far
+        return outward[:n] & outward[n:] & (width < gap) & (np.minimum(near, far) >= clear)
+
     def all_hits(self, origins: np.ndarray, dirs: np.ndarray):
         """Every hit of every ray: (locations (m, 3), ray index (m,), triangle (m,))."""
         if len(dirs) == 0:

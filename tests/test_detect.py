@@ -252,3 +252,35 @@ def test_a_slit_narrower_than_the_near_miss_gap_is_no_defect_and_a_hole_still_is
     hole = int(np.flatnonzero(np.isclose(c[:, 2], 0.5) & np.isclose(c[:, 0], 0.3125) & np.isclose(c[:, 1], 0.0625))[0])
     det = detect(remove_faces(mesh, [hole]), ref)
     assert det.n_broken > 100 and det.hole[np.concatenate([cl.members for cl in det.clusters if cl.source == "raster"])].all()
+
+
+def _sheet_in_a_shell():
+    """A single-sided 8 x 8 sheet (z = 0, the square [-0.8, 0.8]^2) and, as a dense reference
+    would draw it, a closed slab 0.008 thick round it, 0.004 beyond its border."""
+    from conftest import box_grid
+
+    sheet = grid_plane(8)
+    slab = box_grid((1.608, 1.608, 0.008), (16, 16, 1))
+    return sheet, slab
+
+
+def test_a_single_sided_sheet_inside_the_references_shell_is_no_defect():
+    """Seen from behind, the sheet shows back faces where the slab shows its underside, and
+    seen edge-on, nothing where the slab's rim goes on: both are how a dense reference draws a
+    sheet.  With the shell rule off (shell_gap 0) the same mesh is a defect."""
+    sheet, slab = _sheet_in_a_shell()
+    assert detect(sheet, slab).clusters == []
+    off = detect(sheet, slab, DetectConfig(shell_gap=0.0))
+    assert sum(c.size for c in off.clusters if c.source == "raster") > 1000
+
+
+def test_a_flip_on_a_thin_solid_is_still_found_beside_the_shell_rule():
+    """A closed slab 0.008 thick as mesh and reference, one face of its top flipped: the
+    flipped face lies on the reference's wall, not inside the shell, and is found."""
+    from conftest import box_grid
+
+    slab = box_grid((1.6, 1.6, 0.008), (8, 8, 1))
+    top = int(np.argmax(slab.face_centroids()[:, 2] + (np.abs(slab.face_centroids()[:, :2]) < 0.2).all(1)))
+    det = detect(flip_faces(slab, [top]), subdivide_reference(slab))
+    (g,) = groups_of(det)
+    assert top in g.target

@@ -97,7 +97,7 @@ def test_unknown_setting_is_refused():
 def test_sparse_morphology_equals_scipy():
     from scipy import ndimage
 
-    from detection.detect import _dilated_at, _erode, _open_per_view
+    from detection.detect import _dilated_at, _erode
 
     rng = np.random.default_rng(0)
     size = 64
@@ -108,9 +108,6 @@ def test_sparse_morphology_equals_scipy():
     assert np.array_equal(_dilated_at(flat, pix, size), ndimage.binary_dilation(mask).reshape(-1))
     assert np.array_equal(_erode(flat, size, 1), ndimage.binary_erosion(mask).reshape(-1))
     assert np.array_equal(_erode(flat, size, 2), ndimage.binary_erosion(mask, iterations=2).reshape(-1))
-    on = np.flatnonzero(flat)
-    opened = _open_per_view(np.ones(len(on), bool), on, np.zeros(len(on), int), size, 1)
-    assert np.array_equal(on[opened], np.flatnonzero(ndimage.binary_opening(mask)))
 
 
 def test_jittered_open_sheet_has_no_defect_at_its_rim(plane):

@@ -107,13 +107,14 @@ def _voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
     return (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
 
 
-def _local_support(clusters, points, ref_tri, rast, cams, ref_surface, cfg) -> None:
+def _local_support(clusters, points, ref_tri, ref_images, cams, ref_surface, cfg) -> None:
     """Each cluster's local support (ours): of all the pixels, over every view, in which the
     reference is seen facing the camera inside the cluster's own voxels (side local_voxel),
     the share that confirmed a broken point.  A real defect is confirmed wherever it shows;
     the disagreement of a mesh that is not exactly its reference shows as a thin band in a
-    few views, inside voxels that every other view sees unbroken.  One more pass of the
-    reference's raster, only for meshes with clusters, only over the triangles under them."""
+    few views, inside voxels that every other view sees unbroken.  `ref_images`: the
+    reference's raster of each view, kept from the candidates' pass (rendering a dense
+    reference is detection's largest cost)."""
     keys, owner = [], []
     for i, c in enumerate(clusters):
         k = np.unique(_voxel_keys(points[c.members], cfg.local_voxel))
@@ -125,8 +126,7 @@ def _local_support(clusters, points, ref_tri, rast, cams, ref_surface, cfg) -> N
     under = np.zeros(len(ref_surface.tris) + 1, dtype=bool)  # by raster id (triangle + 1)
     under[np.unique(ref_tri[np.concatenate([c.members for c in clusters])]) + 1] = True
     seen = np.zeros(len(clusters), dtype=np.int64)
-    for cam in cams:
-        rimg = rast.render("ref", cam, cfg.eps_dot)
+    for cam, rimg in zip(cams, ref_images):
         rid = rimg[:, 0].astype(np.int64)
         pix = np.flatnonzero((rid > 0) & under[np.maximum(rid, 0)])
         if len(pix) == 0:
@@ -380,7 +380,8 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
     footprint = np.zeros(len(ref_surface.tris), dtype=np.int64)  # front-facing pixels per ref triangle
     t_setup = time.perf_counter() - t0
 
-    rows = []                       # per view: (origins, dirs, sources, views, seen)
+    rows = []                       # per view: (origins, dirs, sources, views, seen, faces)
+    ref_images = []                 # per view: the reference's raster, for the local support
     t_render = 0.0
     strided = 0
     for cam_index, cam in enumerate(cams):
@@ -389,6 +390,8 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
         rimg = rast.render("ref", cam, cfg.eps_dot) if use_ref_raster else None
         t_render += time.perf_counter() - t
         if rimg is not None:
+            if cfg.support_filter or measure_all:
+                ref_images.append(rimg)
             front = rimg[:, 0] > 0
             footprint += np.bincount(rimg[front, 0].astype(np.int64) - 1, minlength=len(footprint))
         pix, d, src, cut = _view_candidates(cam, img, rimg, mesh_normals, ref_surface, cfg)
@@ -422,7 +425,7 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
     unfiltered = clusters
     weak = [c for c in clusters if c.size < cfg.big_cluster and c.support < cfg.min_support]
     if cfg.support_filter and use_ref_raster and weak:
-        _local_support(weak, points, ref_tri, rast, cams, ref_surface, cfg)
+        _local_support(weak, points, ref_tri, ref_images, cams, ref_surface, cfg)
     if cfg.support_filter:
         clusters = [c for c in clusters if supported(c, cfg)]
     if cfg.facing:
@@ -440,6 +443,6 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
         done = {id(c) for c in weak} if cfg.support_filter else set()
         rest = [c for c in unfiltered if id(c) not in done and c.source == "raster"]
         if rest:
-            _local_support(rest, points, ref_tri, rast, cams, ref_surface, cfg)
+            _local_support(rest, points, ref_tri, ref_images, cams, ref_surface, cfg)
     return Detection(transform, mesh_u, points, source, view, normal, hole, clusters, n_cand, timings,
                      unfiltered, strided)

@@ -5,9 +5,10 @@ eps_ovf of the remaining mesh K = M minus (target and context); otherwise remove
 weld patch vertices within tau_weld of the exposed boundary, append.
 
 Ours, stricter, because an unattended batch must never make a mesh worse: also reject a patch
-that leaves an exposed boundary vertex unused, adds an open or non-manifold edge the mesh did
-not have (an open edge along the reference's own rim excepted: the surface ends there), or has
-a face turned away from the reference where the reference is near.
+of more faces than the face budget (a low-poly mesh stays low-poly), one that leaves an
+exposed boundary vertex unused, adds an open or non-manifold edge the mesh did not have (an
+open edge along the reference's own rim excepted: the surface ends there), or has a face
+turned away from the reference where the reference is near.
 
 Everything here works in the unit-sphere frame.  Faces outside the target are never touched:
 the merged mesh is the kept faces in their file order, then the patches; every input vertex
@@ -163,8 +164,8 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
           reference: ReferenceQueries | None, cfg: GateConfig, seed: int = 0) -> tuple[GateResult, Patch]:
     """Gate one patch against the mesh (all unit-sphere frame).  Returns the verdict and the
     welded patch (what `apply` should merge).  An empty patch is a removal (`_removal`);
-    else the patch must be well formed and then pass each of RULES in order, the first that
-    fails giving the reason."""
+    else the patch must be well formed, within the face budget (`face_budget`), and then pass
+    each of RULES in order, the first that fails giving the reason."""
     target = np.unique(np.asarray(target, dtype=np.int64))
     patch = weld(mesh, target, patch, cfg.tau_weld)
     if len(patch.faces) == 0:

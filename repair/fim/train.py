@@ -149,13 +149,18 @@ def evaluate(model, batches, device, bf16: bool) -> float:
 
 
 def train(model_spec: str, data, steps: int | None = None, out="ckpt.pt", resume=None, log=None,
-          device="cpu", progress=True, overrides: dict | None = None, stop_after: int | None = None) -> dict:
-    """Train (or resume) and return the last step's record.  `overrides`: {"model": {...}, ...};
-    `stop_after`: stop (with a checkpoint) after that many steps of this call, as if killed."""
+          device="cpu", progress=True, overrides: dict | None = None, stop_after: int | None = None,
+          max_seconds: float | None = None) -> dict:
+    """Train (or resume) and return the last step's record.  `overrides`: {"model": {...}, ...}
+    (on resume only "train" settings apply: the model is the checkpoint's);
+    `stop_after`: stop (with a checkpoint) after that many steps of this call, as if killed;
+    `max_seconds`: stop (with a checkpoint) after the step that reaches this much time."""
     device = torch.device(device)
     if resume:
         model, cfgs, ck = load_checkpoint(resume, device)
         start = int(ck["step"])
+        if (overrides or {}).get("train"):
+            cfgs["train"] = cfgs["train"].override(**overrides["train"])
     else:
         cfgs = load_preset(model_spec)
         for k, v in (overrides or {}).items():
@@ -229,6 +234,8 @@ def train(model_spec: str, data, steps: int | None = None, out="ckpt.pt", resume
             if tcfg.ckpt_every and done % tcfg.ckpt_every == 0 and out:
                 save_checkpoint(out, model, opt, done, cfgs)
             last = rec
+            if max_seconds is not None and el >= max_seconds:
+                break
         step = done if last else start
     finally:
         if logf:

@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 
 from bench.cluster import LocalCluster, can_hide
+from configs import RoundsConfig
 from bench.detection_bench import dev_meshes
 from bench.repair_bench import build
 
@@ -53,7 +54,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--data", default="../shared/data")
     ap.add_argument("--meshes", type=int, default=40)
-    ap.add_argument("--repairers", default="meshfim,flip,graft,liepa,regraft,refill,drop")
+    ap.add_argument("--repairers", default=",".join(RoundsConfig().repairers))
     ap.add_argument("--out", default="bench_out/cluster")
     args = ap.parse_args(argv)
     if not can_hide():

@@ -143,7 +143,7 @@ def main(argv=None):
                     help="dense references, one per dev mesh of the same file name (made by "
                          "../shared/tools/dense_refs.py from the dev meshes; default: each clean mesh subdivided)")
     ap.add_argument("--workers", type=int, default=1)
-    ap.add_argument("--repairers", default="meshfim,flip,graft,liepa,regraft,refill,drop")
+    ap.add_argument("--repairers", default=",".join(RoundsConfig().repairers))
     ap.add_argument("--out", default="bench_out/repair")
     ap.add_argument("--weights", default=None, help="MeshFIM checkpoint (default: the shipped weights)")
     ap.add_argument("--sampling", action="append", default=[], metavar="NAME=VALUE",

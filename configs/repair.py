@@ -57,7 +57,11 @@ class GateConfig(Overridable):
 class RoundsConfig(Overridable):
     T: int = 4                    # max rounds (paper)
     tau_fp: int = 2               # at most this many broken points: a likely false positive (paper)
-    repairers: tuple = ("meshfim", "flip", "graft", "liepa", "regraft", "refill", "drop")   # tried in this order (ours)
+    # tried in this order (ours).  MeshFIM after the classical repairers, before drop: on the
+    # 40-mesh repair bench it was tried first on 107 regions, passed the gate on none and took
+    # 785 s of the batch's 1018 (docs/benchmarks.md); behind them it is tried only where they
+    # all fail
+    repairers: tuple = ("flip", "graft", "liepa", "regraft", "refill", "meshfim", "drop")
     K: int = 8                    # MeshFIM candidates per region, judged by the gate
     seal: bool = True             # ... then the same with their cracks closed by Liepa (ours, repair/seal.py)
     liepa: bool = True            # the classical fills (liepa, refill) as a last resort

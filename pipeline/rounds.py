@@ -314,4 +314,4 @@ def _propose(name, mesh_u, target, context, ref_u, ref_queries, gate_cfg, cfg, m
                                 closed=closed) or None
     if name == "drop":
         return drop_candidates(mesh_u, target) or None
-    raise KeyError(f"unknown repairer {name!r} (meshfim, flip, graft, liepa, refill, regraft, drop)")
+    raise KeyError(f"unknown repairer {name!r} (flip, graft, liepa, regraft, refill, meshfim, drop)")

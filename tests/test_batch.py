@@ -529,7 +529,7 @@ def test_at_a_hole_the_fill_is_tried_before_the_flip_back():
     rim = np.flatnonzero([np.isin(f, clean.faces[27]).sum() == 2 for f in damaged.faces])
     assert set(np.flatnonzero(holed)) == set(rim) and len(rim) == 4
     order = RoundsConfig().repairers
-    assert _order(order, True) == ("meshfim", "graft", "liepa", "flip", "regraft", "refill", "drop")
+    assert _order(order, True) == ("graft", "liepa", "flip", "regraft", "refill", "meshfim", "drop")
     assert _order(order, False) == order
     assert _order(("flip", "liepa", "graft"), True) == ("liepa", "graft", "flip")
     assert _order(("liepa", "flip"), True) == ("liepa", "flip")

@@ -192,9 +192,13 @@ def _pictures(rel: str, before, res) -> tuple[list, dict]:
         b_u, a_u = frame.apply_mesh(before), frame.apply_mesh(res.mesh)
         n_b = b_u.face_normals()
         centers_b = b_u.face_centroids()
-        # blue: the input faces the repair replaced, and the faces it made
-        new = np.flatnonzero(res.origin < 0)
-        removed = np.setdiff1d(np.arange(before.n_faces), res.origin[res.origin >= 0])
+        # blue: the input faces the repair took away, and the faces it made (a face a patch
+        # put back as it was, as a fill keeps its target, is neither)
+        key = lambda m: [tuple(f[f >= 0].tolist()) for f in m.faces]      # noqa: E731
+        had, has = key(before), key(res.mesh)
+        had_set, has_set = set(had), set(has)
+        new = np.flatnonzero([f not in had_set for f in has])
+        removed = np.flatnonzero([f not in has_set for f in had])
         k = 0
         for rd in res.rounds:
             for e in rd.get("regions", []):

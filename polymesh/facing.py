@@ -12,13 +12,18 @@ from .rays import RayScene
 from .triangulate import face_widths, triangulate
 
 
-def facing(scene: RayScene, points: np.ndarray, normals: np.ndarray, radius: float, tol: float = 0.003) -> np.ndarray:
+def facing(scene: RayScene, points: np.ndarray, normals: np.ndarray, radius: float, tol: float = 0.003,
+           shell: tuple[float, float] | None = None) -> np.ndarray:
     """Look at the reference from just outside each point (offset `radius` along its normal,
     ray towards -normal) and keep the hits at the point's own depth (within `tol`): +1
     where one of them faces the same way, -1 where they all face the other way (the
     point's face is inside out), 0 where the reference is not there.  Judging hits at the
     point's depth, not the first hit, keeps thin walls and two-sided sheets (coincident
-    opposite faces) from being misread."""
+    opposite faces) from being misread.  With `shell` = (gap, clear): a point inside a thin
+    shell of the reference (a wall facing its way in front of it and one facing the other way
+    behind it, each at least `clear` from it and both within gap / 2) is a single-sided sheet
+    the reference draws as a shell round it, and agrees (which wall lies within `tol` is
+    noise there)."""
     out = np.zeros(len(points), np.int64)
     if len(points) == 0:
         return out
@@ -31,6 +36,14 @@ def facing(scene: RayScene, points: np.ndarray, normals: np.ndarray, radius: flo
     against = np.zeros(len(points), bool)
     agree[ray[at][d > 0]] = True
     against[ray[at][d < 0]] = True
+    if shell is not None:
+        gap, clear = shell
+        d_all = np.einsum("ij,ij->i", scene.normals[tri], normals[ray])
+        front = (t <= radius - clear) & (t >= radius - gap / 2) & (d_all > 0)
+        behind = (t >= radius + clear) & (t <= radius + gap / 2) & (d_all < 0)
+        inside = np.zeros(len(points), bool)
+        inside[np.intersect1d(ray[front], ray[behind])] = True
+        agree |= inside
     # Embree's repeated casts step a little past each hit before looking for the next, and
     # of coincident surfaces it reports one: of a two-sided sheet written as two layers, the
     # point's own layer may never be seen.  Where only the opposite layer was, look for a
@@ -57,12 +70,13 @@ _BARY = np.array([[1 / 3, 1 / 3, 1 / 3], [2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1
 SAMPLES_PER_TRIANGLE = len(_BARY)
 
 
-def inverted_faces(mesh: PolyMesh, scene: RayScene, radius: float, min_width: float = 0.0) -> np.ndarray:
+def inverted_faces(mesh: PolyMesh, scene: RayScene, radius: float, min_width: float = 0.0,
+                   shell: tuple[float, float] | None = None) -> np.ndarray:
     """Faces (boolean per face) where samples seeing the reference turned the other way
     outnumber those seeing it the same way two to one: a face inside out against the
     reference (see `facing`).  Deterministic per face.  A face narrower than `min_width`
     (`triangulate.face_widths`: a sliver, whose normal is noise) is never judged inverted,
-    and no ray is cast for it."""
+    and no ray is cast for it.  `shell`: see `facing`."""
     tris, face_of = triangulate(mesh)
     if min_width > 0:
         wide = (face_widths(mesh) >= min_width)[face_of]
@@ -75,7 +89,7 @@ def inverted_faces(mesh: PolyMesh, scene: RayScene, radius: float, min_width: fl
     m = SAMPLES_PER_TRIANGLE
     pts = (_BARY[None, :, 0, None] * a[:, None] + _BARY[None, :, 1, None] * b[:, None]
            + _BARY[None, :, 2, None] * c[:, None])
-    vote = facing(scene, pts.reshape(-1, 3), np.repeat(n_tri, m, 0), radius).reshape(len(tris), m)
+    vote = facing(scene, pts.reshape(-1, 3), np.repeat(n_tri, m, 0), radius, shell=shell).reshape(len(tris), m)
     agree = np.bincount(face_of, (vote > 0).sum(1), minlength=mesh.n_faces)
     against = np.bincount(face_of, (vote < 0).sum(1), minlength=mesh.n_faces)
     return (against > 0) & (against > 2 * agree)

@@ -142,12 +142,12 @@ def _local_support(clusters, points, ref_tri, ref_images, cams, ref_surface, cfg
         c.local_support = float(min(1.0, c.size / s)) if s else 1.0
 
 
-def _inside_out(mesh_u: PolyMesh, ref_surface: ReferenceSurface, clusters: list[Cluster],
+def _inside_out(mesh_u: PolyMesh, ref_surface: ReferenceSurface, mesh_surface, clusters: list[Cluster],
                 cfg: DetectConfig) -> list[Cluster]:
     """Clusters of the faces the reference sees wound the other way (ours, `cfg.facing`):
     one per connected group of them, not within eps_cls of a raster cluster's points.  Its
     size is the number of facing samples on it (SAMPLES_PER_TRIANGLE, 7, per triangle)."""
-    shell = (cfg.shell_gap, cfg.shell_clear) if cfg.shell_gap > 0 else None
+    shell = (cfg.shell_gap, cfg.shell_clear, mesh_surface()) if cfg.shell_gap > 0 else None
     bad = np.flatnonzero(inverted_faces(mesh_u, ref_surface, cfg.facing_radius, cfg.facing_min_width, shell))
     if len(bad) == 0:
         return []
@@ -311,23 +311,27 @@ def _near_miss(rays: _Rays, ok, loc, tri, mesh_u, mesh_normals, ref_surface, cfg
     return out
 
 
-def _sheet_in_shell(rays: _Rays, ok, ref_surface, mesh_normals, cfg: DetectConfig) -> np.ndarray:
+def _sheet_in_shell(rays: _Rays, ok, ref_surface, mesh_surface, mesh_normals, cfg: DetectConfig) -> np.ndarray:
     """Shell guard (ours, `shell_gap`): the confirmations withdrawn where the back face the
     pixel shows lies inside a thin shell of the reference (walls on both sides of it along its
-    normal, facing away from it, less than shell_gap apart): a single-sided sheet of the mesh,
-    which a dense reference draws as a closed shell round it."""
+    normal, facing away from it, less than shell_gap apart) and where the mesh has nothing
+    ahead of the face within 1.5 times their spacing: a sheet, which a dense reference draws
+    as a closed shell round it (a face flipped on a thin closed solid has the solid's other
+    side ahead of it)."""
     out = np.zeros(len(ok), bool)
     if cfg.shell_gap <= 0 or not ok.any():
         return out
     idx = np.flatnonzero(ok & (rays.source == BACKFACE) & np.isfinite(rays.seen))
     if len(idx):
-        normals = mesh_normals[rays.face[idx]]
-        out[idx[ref_surface.shell_walls(rays.seen_points(idx), normals, cfg.shell_gap,
-                                                  cfg.shell_clear)]] = True
+        pts, normals = rays.seen_points(idx), mesh_normals[rays.face[idx]]
+        width = ref_surface.shell_walls(pts, normals, cfg.shell_gap, cfg.shell_clear)
+        inside = np.isfinite(width)
+        idx, pts, normals, width = idx[inside], pts[inside], normals[inside], width[inside]
+        out[idx[mesh_surface().nothing_ahead(pts, normals, 1.5 * width)]] = True
     return out
 
 
-def _shell_border(rays: _Rays, ok, loc, mesh_u: PolyMesh, ref_surface, cfg: DetectConfig) -> np.ndarray:
+def _shell_border(rays: _Rays, ok, loc, mesh_u: PolyMesh, ref_surface, mesh_surface, cfg: DetectConfig) -> np.ndarray:
     """Shell guard at a sheet's border (ours, `shell_gap`): the coverage confirmations
     withdrawn within shell_gap / 2 of an open edge of the mesh that lies inside a shell of the
     reference (`open_rims.edges_in_shell`): the shell's rounded rim round the sheet's border,
@@ -338,7 +342,7 @@ def _shell_border(rays: _Rays, ok, loc, mesh_u: PolyMesh, ref_surface, cfg: Dete
     idx = np.flatnonzero(ok & (rays.source == COVERAGE))
     if not len(idx):
         return out
-    border = edges_in_shell(mesh_u, ref_surface, cfg)
+    border = edges_in_shell(mesh_u, ref_surface, mesh_surface, cfg)
     if len(border):
         near = np.isfinite(cKDTree(border).query(loc[idx], distance_upper_bound=cfg.shell_gap / 2)[0])
         out[idx[near]] = True
@@ -354,8 +358,8 @@ def _confirmed(rays: _Rays, ref_surface, mesh_surface, mesh_u, mesh_normals, cfg
     ok &= ~_mesh_sheet(rays, ok, mesh_surface, cfg)
     ok &= ~_rim_margin(rays, ok, loc, ref_surface, cfg)
     ok &= ~_near_miss(rays, ok, loc, tri, mesh_u, mesh_normals, ref_surface, cfg)
-    ok &= ~_sheet_in_shell(rays, ok, ref_surface, mesh_normals, cfg)
-    ok &= ~_shell_border(rays, ok, loc, mesh_u, ref_surface, cfg)
+    ok &= ~_sheet_in_shell(rays, ok, ref_surface, mesh_surface, mesh_normals, cfg)
+    ok &= ~_shell_border(rays, ok, loc, mesh_u, ref_surface, mesh_surface, cfg)
     return ok, loc, tri
 
 
@@ -430,7 +434,7 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
     if cfg.support_filter:
         clusters = [c for c in clusters if supported(c, cfg)]
     if cfg.facing:
-        inside = _inside_out(mesh_u, ref_surface, clusters, cfg)
+        inside = _inside_out(mesh_u, ref_surface, mesh_surface, clusters, cfg)
         clusters = clusters + inside
         unfiltered = unfiltered + inside
     if cfg.open_rims:

@@ -13,17 +13,19 @@ from .triangulate import face_widths, triangulate
 
 
 def facing(scene: RayScene, points: np.ndarray, normals: np.ndarray, radius: float, tol: float = 0.003,
-           shell: tuple[float, float] | None = None) -> np.ndarray:
+           shell: tuple | None = None) -> np.ndarray:
     """Look at the reference from just outside each point (offset `radius` along its normal,
     ray towards -normal) and keep the hits at the point's own depth (within `tol`): +1
     where one of them faces the same way, -1 where they all face the other way (the
     point's face is inside out), 0 where the reference is not there.  Judging hits at the
     point's depth, not the first hit, keeps thin walls and two-sided sheets (coincident
-    opposite faces) from being misread.  With `shell` = (gap, clear): a point inside a thin
-    shell of the reference (a wall facing its way in front of it and one facing the other way
-    behind it, each at least `clear` from it and both within gap / 2) is a single-sided sheet
-    the reference draws as a shell round it, and agrees (which wall lies within `tol` is
-    noise there)."""
+    opposite faces) from being misread.  With `shell` = (gap, clear, mesh scene): a point
+    inside a thin shell of the reference (a wall facing its way in front of it and one facing
+    the other way behind it, each at least `clear` from it and both within gap / 2) where the
+    mesh has nothing ahead of it within 1.5 times the walls' spacing (`RayScene.nothing_ahead`)
+    is a sheet the reference draws as a shell round it, and agrees (which wall lies within
+    `tol` is noise there); a face flipped on a thin closed solid has the solid's other side
+    ahead of it."""
     out = np.zeros(len(points), np.int64)
     if len(points) == 0:
         return out
@@ -37,13 +39,18 @@ def facing(scene: RayScene, points: np.ndarray, normals: np.ndarray, radius: flo
     agree[ray[at][d > 0]] = True
     against[ray[at][d < 0]] = True
     if shell is not None:
-        gap, clear = shell
+        gap, clear, own = shell
         d_all = np.einsum("ij,ij->i", scene.normals[tri], normals[ray])
         front = (t <= radius - clear) & (t >= radius - gap / 2) & (d_all > 0)
         behind = (t >= radius + clear) & (t <= radius + gap / 2) & (d_all < 0)
-        inside = np.zeros(len(points), bool)
-        inside[np.intersect1d(ray[front], ray[behind])] = True
-        agree |= inside
+        first = np.full(len(points), np.inf)
+        np.minimum.at(first, ray[front], radius - t[front])
+        second = np.full(len(points), np.inf)
+        np.minimum.at(second, ray[behind], t[behind] - radius)
+        inside = np.flatnonzero(np.isfinite(first) & np.isfinite(second))
+        if len(inside):
+            width = first[inside] + second[inside]
+            agree[inside[own.nothing_ahead(points[inside], normals[inside], 1.5 * width)]] = True
     # Embree's repeated casts step a little past each hit before looking for the next, and
     # of coincident surfaces it reports one: of a two-sided sheet written as two layers, the
     # point's own layer may never be seen.  Where only the opposite layer was, look for a
@@ -71,7 +78,7 @@ SAMPLES_PER_TRIANGLE = len(_BARY)
 
 
 def inverted_faces(mesh: PolyMesh, scene: RayScene, radius: float, min_width: float = 0.0,
-                   shell: tuple[float, float] | None = None) -> np.ndarray:
+                   shell: tuple | None = None) -> np.ndarray:
     """Faces (boolean per face) where samples seeing the reference turned the other way
     outnumber those seeing it the same way two to one: a face inside out against the
     reference (see `facing`).  Deterministic per face.  A face narrower than `min_width`

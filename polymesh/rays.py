@@ -46,22 +46,34 @@ class RayScene:
         return tri >= 0, loc, tri
 
     def shell_walls(self, points: np.ndarray, dirs: np.ndarray, gap: float, clear: float) -> np.ndarray:
-        """Does each point lie inside a thin shell of this surface, between two walls that
-        face away from it: the first hits along -dir and +dir, each facing its ray's way
-        (outward), less than `gap` apart in all, and each at least `clear` from the point
-        (inside the shell, not on its wall)?  A dense reference draws a single-sided sheet as
-        such a shell."""
+        """The width of the thin shell of this surface each point lies inside (inf where it
+        does not): two walls that face away from it, the first hits along -dir and +dir, each
+        facing its ray's way (outward), less than `gap` apart in all, and each at least `clear`
+        from the point (inside the shell, not on its wall).  A dense reference draws a
+        single-sided sheet as such a shell."""
         n = len(points)
-        out = np.zeros(n, bool)
         if n == 0:
-            return out
+            return np.zeros(0)
         both = np.concatenate([-dirs, dirs])
         hit, loc, tri = self.first_hits(np.concatenate([points, points]), both)
         t = np.where(hit, np.linalg.norm(loc - np.concatenate([points, points]), axis=1), np.inf)
         outward = hit & (np.einsum("ij,ij->i", self.normals[np.maximum(tri, 0)], both) > 0)
         near, far = t[:n], t[n:]
         width = near + far
-        return outward[:n] & outward[n:] & (width < gap) & (np.minimum(near, far) >= clear)
+        inside = outward[:n] & outward[n:] & (width < gap) & (np.minimum(near, far) >= clear)
+        return np.where(inside, width, np.inf)
+
+    def nothing_ahead(self, points: np.ndarray, dirs: np.ndarray, gap) -> np.ndarray:
+        """Has this surface nothing within `gap` (one, or one per point) ahead of each point
+        (on it) along `dir`?  A face turned into a thin closed solid has the solid's other
+        side ahead of it; a single-sided sheet, or a face of a thin solid facing out, does not."""
+        n = len(points)
+        if n == 0:
+            return np.zeros(0, bool)
+        o = points + dirs * 1e-5                                      # off the point's own face
+        hit, loc, _ = self.first_hits(o, dirs)
+        t = np.where(hit, np.linalg.norm(loc - o, axis=1), np.inf)
+        return t >= np.broadcast_to(np.asarray(gap, dtype=np.float64), (n,))
 
     def all_hits(self, origins: np.ndarray, dirs: np.ndarray):
         """Every hit of every ray: (locations (m, 3), ray index (m,), triangle (m,))."""

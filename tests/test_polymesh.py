@@ -570,11 +570,11 @@ def test_decimate_on_a_reference_keeps_the_patch_on_it():
 
 
 def test_facing_a_sheet_inside_a_thin_shell_agrees_and_a_flip_on_a_thin_solid_does_not():
-    """A single-sided sheet of random triangles facing up, 0.0006 below the middle of a closed
+    """A single-sided sheet (a jittered grid) facing up, 0.0006 below the middle of a closed
     slab 0.007 thick (a dense reference's shell round it is rarely centred): the wall facing
     the other way lies within the facing test's depth tolerance, so without the shell rule most
-    of its faces read inside out, with it none.  The slab's own top faces flipped lie on a
-    wall, not inside the shell, and are inside out either way."""
+    of its faces read inside out, with it none.  The slab as the mesh, its top faces flipped:
+    the mesh has a second layer there (its bottom), so they are inside out either way."""
     from conftest import box_grid
     from polymesh.facing import inverted_faces
     from polymesh.rays import RayScene
@@ -582,14 +582,13 @@ def test_facing_a_sheet_inside_a_thin_shell_agrees_and_a_flip_on_a_thin_solid_do
     slab = box_grid((1.6, 1.6, 0.007), (8, 8, 1))
     scene = RayScene(slab)
     rng = np.random.default_rng(0)
-    V = np.c_[rng.uniform(-0.7, 0.7, (200, 2)), rng.uniform(-4e-4, 4e-4, 200) - 6e-4]
-    F = np.arange(198).reshape(66, 3)
-    up = np.cross(V[F[:, 1]] - V[F[:, 0]], V[F[:, 2]] - V[F[:, 0]])[:, 2] > 0
-    sheet = PolyMesh(V, np.where(up[:, None], F, F[:, ::-1]))
-    shell = (0.03, 0.001)
+    grid = _dense_square(10)
+    V = (grid[0] - [0.5, 0.5, 0]) * [1.4, 1.4, 0] + np.c_[np.zeros((len(grid[0]), 2)),
+                                                      rng.uniform(-4e-4, 4e-4, len(grid[0])) - 6e-4]
+    sheet = PolyMesh(V, grid[1])
     assert inverted_faces(sheet, scene, 0.01).mean() > 0.5
-    assert not inverted_faces(sheet, scene, 0.01, shell=shell).any()
-    top = np.flatnonzero(slab.face_centroids()[:, 2] > 0)
-    flipped = PolyMesh(slab.vertices, slab.faces[top][:, ::-1])
-    assert inverted_faces(flipped, scene, 0.01, shell=shell).all()
-    assert inverted_faces(flipped, scene, 0.01).all()
+    assert not inverted_faces(sheet, scene, 0.01, shell=(0.03, 0.0002, RayScene(sheet))).any()
+    top = slab.face_centroids()[:, 2] > 0
+    flipped = PolyMesh(slab.vertices, np.where(top[:, None], slab.faces[:, ::-1], slab.faces))
+    for shell in (None, (0.03, 0.0002, RayScene(flipped))):        # its bottom is a second layer
+        assert np.array_equal(inverted_faces(flipped, scene, 0.01, shell=shell), top)

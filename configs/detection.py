@@ -77,6 +77,10 @@ class DetectConfig(Overridable):
     facing: bool = True
     facing_radius: float = FACING_RADIUS   # the gate's own test, the same ray (set each with --set)
     facing_min_width: float = 0.005
+    # ... and seen turned the other way by at least this share of its 7 samples per triangle
+    # (ours; the gate's test has none): against a dense reference most samples of a face at a
+    # rounded crease see no surface at the face's depth, and one or two that do are no verdict
+    facing_min_share: float = 0.5
     # Open rims (ours, detection/open_rims.py): a point of an open edge of the mesh, farther
     # than open_rim_gap from every open edge of the reference, is a hole's rim when, 1 or 3
     # times open_rim_probe beyond it (on arcs about the edge), the reference has surface and

@@ -148,7 +148,8 @@ def _inside_out(mesh_u: PolyMesh, ref_surface: ReferenceSurface, mesh_surface, c
     one per connected group of them, not within eps_cls of a raster cluster's points.  Its
     size is the number of facing samples on it (SAMPLES_PER_TRIANGLE, 7, per triangle)."""
     shell = (cfg.shell_gap, cfg.shell_clear, mesh_surface()) if cfg.shell_gap > 0 else None
-    bad = np.flatnonzero(inverted_faces(mesh_u, ref_surface, cfg.facing_radius, cfg.facing_min_width, shell))
+    bad = np.flatnonzero(inverted_faces(mesh_u, ref_surface, cfg.facing_radius, cfg.facing_min_width, shell,
+                                        cfg.facing_min_share))
     if len(bad) == 0:
         return []
     centroids = mesh_u.face_centroids()

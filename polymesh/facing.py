@@ -78,12 +78,15 @@ SAMPLES_PER_TRIANGLE = len(_BARY)
 
 
 def inverted_faces(mesh: PolyMesh, scene: RayScene, radius: float, min_width: float = 0.0,
-                   shell: tuple | None = None) -> np.ndarray:
+                   shell: tuple | None = None, min_share: float = 0.0) -> np.ndarray:
     """Faces (boolean per face) where samples seeing the reference turned the other way
     outnumber those seeing it the same way two to one: a face inside out against the
     reference (see `facing`).  Deterministic per face.  A face narrower than `min_width`
     (`triangulate.face_widths`: a sliver, whose normal is noise) is never judged inverted,
-    and no ray is cast for it.  `shell`: see `facing`."""
+    and no ray is cast for it.  `shell`: see `facing`.  `min_share`: the samples seeing the
+    reference turned the other way must also be at least this share of the face's samples
+    (where most see no reference at the face's depth, a rounded crease of a dense reference
+    is no verdict)."""
     tris, face_of = triangulate(mesh)
     if min_width > 0:
         wide = (face_widths(mesh) >= min_width)[face_of]
@@ -99,4 +102,5 @@ def inverted_faces(mesh: PolyMesh, scene: RayScene, radius: float, min_width: fl
     vote = facing(scene, pts.reshape(-1, 3), np.repeat(n_tri, m, 0), radius, shell=shell).reshape(len(tris), m)
     agree = np.bincount(face_of, (vote > 0).sum(1), minlength=mesh.n_faces)
     against = np.bincount(face_of, (vote < 0).sum(1), minlength=mesh.n_faces)
-    return (against > 0) & (against > 2 * agree)
+    total = np.bincount(face_of, minlength=mesh.n_faces) * m
+    return (against > 0) & (against > 2 * agree) & (against >= min_share * total)

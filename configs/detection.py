@@ -37,12 +37,12 @@ class DetectConfig(Overridable):
     # cubes of a distance field, as generators make) draws a sheet of the low-poly mesh (a
     # leaf, a sail) as a thin closed shell round it.  A back face seen, or an open edge, of
     # the mesh lying inside such a shell of the reference (walls on both sides along the
-    # face's normal, facing away, less than shell_gap apart, each at least shell_clear from
-    # it) where the mesh has nothing ahead of the face within 1.5 times their spacing is the
-    # sheet as the low-poly draws it, not a defect (a face flipped on a thin closed solid has
-    # the solid's other side ahead of it).
+    # face's normal, facing away, less than shell_gap apart, each at least shell_clear times
+    # their spacing from it: inside, not on a wall as a face of a thin solid is) on a part of
+    # the mesh with an open edge, and with nothing of the mesh ahead of the face within 1.5
+    # times their spacing, is the sheet as the low-poly draws it, not a defect.
     shell_gap: float = 0.03
-    shell_clear: float = 0.0002
+    shell_clear: float = 0.2
     # Rim margin (ours): broken points closer than this to an open edge of the reference
     # are dropped (a jittered or approximate mesh ends a little short of the reference's rims).
     rim_gap: float = 0.01

@@ -38,6 +38,7 @@ from scipy.spatial import cKDTree
 from configs import DetectConfig
 from polymesh import PolyMesh, Similarity, graph
 from polymesh.facing import SAMPLES_PER_TRIANGLE, inverted_faces
+from polymesh.graph import open_parts
 from polymesh.transform import used_vertices
 from polymesh.proximity import within_distance
 from polymesh.triangulate import triangle_normals, triangulate
@@ -312,7 +313,8 @@ def _near_miss(rays: _Rays, ok, loc, tri, mesh_u, mesh_normals, ref_surface, cfg
     return out
 
 
-def _sheet_in_shell(rays: _Rays, ok, ref_surface, mesh_surface, mesh_normals, cfg: DetectConfig) -> np.ndarray:
+def _sheet_in_shell(rays: _Rays, ok, mesh_u: PolyMesh, ref_surface, mesh_surface, mesh_normals,
+                    cfg: DetectConfig) -> np.ndarray:
     """Shell guard (ours, `shell_gap`): the confirmations withdrawn where the back face the
     pixel shows lies inside a thin shell of the reference (walls on both sides of it along its
     normal, facing away from it, less than shell_gap apart) and where the mesh has nothing
@@ -323,6 +325,7 @@ def _sheet_in_shell(rays: _Rays, ok, ref_surface, mesh_surface, mesh_normals, cf
     if cfg.shell_gap <= 0 or not ok.any():
         return out
     idx = np.flatnonzero(ok & (rays.source == BACKFACE) & np.isfinite(rays.seen))
+    idx = idx[open_parts(mesh_u)[triangulate(mesh_u)[1][rays.face[idx]]]]     # a closed part is no sheet
     if len(idx):
         pts, normals = rays.seen_points(idx), mesh_normals[rays.face[idx]]
         width = ref_surface.shell_walls(pts, normals, cfg.shell_gap, cfg.shell_clear)
@@ -359,7 +362,7 @@ def _confirmed(rays: _Rays, ref_surface, mesh_surface, mesh_u, mesh_normals, cfg
     ok &= ~_mesh_sheet(rays, ok, mesh_surface, cfg)
     ok &= ~_rim_margin(rays, ok, loc, ref_surface, cfg)
     ok &= ~_near_miss(rays, ok, loc, tri, mesh_u, mesh_normals, ref_surface, cfg)
-    ok &= ~_sheet_in_shell(rays, ok, ref_surface, mesh_surface, mesh_normals, cfg)
+    ok &= ~_sheet_in_shell(rays, ok, mesh_u, ref_surface, mesh_surface, mesh_normals, cfg)
     ok &= ~_shell_border(rays, ok, loc, mesh_u, ref_surface, mesh_surface, cfg)
     return ok, loc, tri
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from .graph import open_parts
 from .mesh import PolyMesh
 from .proximity import closest_points_on_triangles
 from .rays import RayScene
@@ -19,9 +20,11 @@ def facing(scene: RayScene, points: np.ndarray, normals: np.ndarray, radius: flo
     where one of them faces the same way, -1 where they all face the other way (the
     point's face is inside out), 0 where the reference is not there.  Judging hits at the
     point's depth, not the first hit, keeps thin walls and two-sided sheets (coincident
-    opposite faces) from being misread.  With `shell` = (gap, clear, mesh scene): a point
-    inside a thin shell of the reference (a wall facing its way in front of it and one facing
-    the other way behind it, each at least `clear` from it and both within gap / 2) where the
+    opposite faces) from being misread.  With `shell` = (gap, clear, mesh scene, per point: on
+    a part of the mesh with an open edge, a sheet; a closed part is a solid, never one): such a
+    point inside a thin shell of the reference (a wall facing its way in front of it and one facing
+    the other way behind it, within gap / 2, each at least `clear` times their spacing from it:
+    inside the shell, not on a wall, as a face of a thin solid is) where the
     mesh has nothing ahead of it within 1.5 times the walls' spacing (`RayScene.nothing_ahead`)
     is a sheet the reference draws as a shell round it, and agrees (which wall lies within
     `tol` is noise there); a face flipped on a thin closed solid has the solid's other side
@@ -39,17 +42,18 @@ def facing(scene: RayScene, points: np.ndarray, normals: np.ndarray, radius: flo
     agree[ray[at][d > 0]] = True
     against[ray[at][d < 0]] = True
     if shell is not None:
-        gap, clear, own = shell
+        gap, clear, own, sheet = shell
         d_all = np.einsum("ij,ij->i", scene.normals[tri], normals[ray])
-        front = (t <= radius - clear) & (t >= radius - gap / 2) & (d_all > 0)
-        behind = (t >= radius + clear) & (t <= radius + gap / 2) & (d_all < 0)
+        front = (t < radius) & (t >= radius - gap / 2) & (d_all > 0)
+        behind = (t > radius) & (t <= radius + gap / 2) & (d_all < 0)
         first = np.full(len(points), np.inf)
         np.minimum.at(first, ray[front], radius - t[front])
         second = np.full(len(points), np.inf)
         np.minimum.at(second, ray[behind], t[behind] - radius)
-        inside = np.flatnonzero(np.isfinite(first) & np.isfinite(second))
+        width = first + second
+        inside = np.flatnonzero(np.isfinite(width) & (np.minimum(first, second) >= clear * width) & sheet)
         if len(inside):
-            width = first[inside] + second[inside]
+            width = width[inside]
             agree[inside[own.nothing_ahead(points[inside], normals[inside], 1.5 * width)]] = True
     # Embree's repeated casts step a little past each hit before looking for the next, and
     # of coincident surfaces it reports one: of a two-sided sheet written as two layers, the
@@ -99,6 +103,8 @@ def inverted_faces(mesh: PolyMesh, scene: RayScene, radius: float, min_width: fl
     m = SAMPLES_PER_TRIANGLE
     pts = (_BARY[None, :, 0, None] * a[:, None] + _BARY[None, :, 1, None] * b[:, None]
            + _BARY[None, :, 2, None] * c[:, None])
+    if shell is not None:
+        shell = tuple(shell) + (np.repeat(open_parts(mesh)[face_of], m),)
     vote = facing(scene, pts.reshape(-1, 3), np.repeat(n_tri, m, 0), radius, shell=shell).reshape(len(tris), m)
     agree = np.bincount(face_of, (vote > 0).sum(1), minlength=mesh.n_faces)
     against = np.bincount(face_of, (vote < 0).sum(1), minlength=mesh.n_faces)

@@ -126,6 +126,19 @@ def connected_components(mesh: PolyMesh, faces=None) -> list[np.ndarray]:
     return sorted(groups, key=len, reverse=True)
 
 
+def open_parts(mesh: PolyMesh) -> np.ndarray:
+    """Per face: does its edge-connected part have an open edge (a sheet, an open shell),
+    rather than being closed?"""
+    def build():
+        _, labels = csgraph.connected_components(face_adjacency(mesh), directed=False)
+        _, fo = open_half_edges(mesh)
+        is_open = np.zeros(labels.max() + 1 if len(labels) else 0, bool)
+        is_open[labels[fo]] = True
+        return is_open[labels]
+
+    return mesh.cached("open_parts", build)
+
+
 def is_connected(mesh: PolyMesh, faces) -> bool:
     return len(connected_components(mesh, faces)) == 1
 

@@ -49,7 +49,8 @@ class RayScene:
         """The width of the thin shell of this surface each point lies inside (inf where it
         does not): two walls that face away from it, the first hits along -dir and +dir, each
         facing its ray's way (outward), less than `gap` apart in all, and each at least `clear`
-        from the point (inside the shell, not on its wall).  A dense reference draws a
+        times that width from the point (inside the shell, not on its wall as a face of a thin
+        solid is).  A dense reference draws a
         single-sided sheet as such a shell."""
         n = len(points)
         if n == 0:
@@ -60,7 +61,7 @@ class RayScene:
         outward = hit & (np.einsum("ij,ij->i", self.normals[np.maximum(tri, 0)], both) > 0)
         near, far = t[:n], t[n:]
         width = near + far
-        inside = outward[:n] & outward[n:] & (width < gap) & (np.minimum(near, far) >= clear)
+        inside = outward[:n] & outward[n:] & (width < gap) & (np.minimum(near, far) >= clear * width)
         return np.where(inside, width, np.inf)
 
     def nothing_ahead(self, points: np.ndarray, dirs: np.ndarray, gap) -> np.ndarray:

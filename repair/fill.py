@@ -21,8 +21,8 @@ from polymesh.facing import inverted_faces
 from polymesh.graph import open_half_edges
 from polymesh.sampling import sample_surface
 
-from .fit import FIT_TOLERANCE, PROJECTIONS, decimate_on, fit_fill
-from .gate import Patch, face_budget
+from .fit import FIT_TOLERANCE, PROJECTIONS, decimate_on, decimation_tolerance, fit_fill
+from .gate import Patch, face_budget, faces_equivalent, patch_area
 from .holes import HoleLoop, fill_new_openings, target_loops, with_islands
 
 # interior fill edges longer than one of these times the rim's mean edge are split (up to 3
@@ -112,13 +112,15 @@ def _fill(mesh: PolyMesh, target: np.ndarray, keep: list[HoleLoop], reference, p
     fill = np.concatenate(fills)
     new_v = np.concatenate(news)
     # against a dense reference a fill refined onto it takes its density: decimated into the
-    # face budget, each collapse kept on the reference within half the gap
-    room = face_budget(len(target), gate) - (len(target) if with_target else 0)
+    # face budget, each collapse kept as near the reference as the mesh's own faces there are
+    allv = np.concatenate([mesh.vertices, new_v])
+    area = patch_area(allv, fill) + (patch_area(mesh.vertices, mesh.faces[target]) if with_target else 0.0)
+    room = face_budget(len(target), gate, faces_equivalent(mesh, target, area)) - (len(target) if with_target else 0)
     decimated = reference is not None and len(fill) > room
     if decimated:
-        allv = np.concatenate([mesh.vertices, new_v])
         fixed = np.r_[np.ones(n_v, bool), np.concatenate(pinned)]
-        fill = decimate_on(reference, allv, fill, fixed, room, gate.reference_gap / 2)
+        fill = decimate_on(reference, allv, fill, fixed, room,
+                           decimation_tolerance(reference, mesh, target, gate.reference_gap))
         used = np.unique(fill[fill >= n_v])
         remap = np.arange(len(allv))
         remap[used] = n_v + np.arange(len(used))

@@ -301,3 +301,20 @@ def decimate_on(reference, V: np.ndarray, tris: np.ndarray, fixed: np.ndarray, b
         return bool(reference.index.within(pts, tol, facing=np.tile(n, (4, 1))).all())
 
     return decimate(V, tris, fixed, budget, on_reference)
+
+
+def decimation_tolerance(reference, mesh: PolyMesh, target: np.ndarray, gap: float) -> float:
+    """How far from the reference a decimated patch may lie: as far as the mesh's own faces at
+    the target do (the 90th percentile of their centres' and edge midpoints' distances), at
+    least FIT_TOLERANCE and at most half the gate's gap.  A low-poly mesh is coarser than its
+    dense reference everywhere; a patch held nearer than the mesh around it would need more
+    faces than the mesh has there."""
+    tris, face_of = triangulate(mesh)
+    t = tris[np.isin(face_of, np.asarray(target, dtype=np.int64))]
+    if not len(t):
+        return FIT_TOLERANCE
+    V = mesh.vertices
+    a, b, c = V[t[:, 0]], V[t[:, 1]], V[t[:, 2]]
+    pts = np.concatenate([(a + b + c) / 3, (a + b) / 2, (b + c) / 2, (c + a) / 2])
+    d = reference.distance(pts, gap)
+    return float(np.clip(np.quantile(np.minimum(d, gap), 0.9), FIT_TOLERANCE, gap / 2))

@@ -31,7 +31,7 @@ from polymesh.sampling import sample_surface
 from polymesh.rays import RayScene
 
 from .reference import ReferenceQueries
-from polymesh.triangulate import triangle_normals, triangulate
+from polymesh.triangulate import face_areas, triangle_normals, triangulate
 
 
 @dataclass
@@ -173,7 +173,8 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
     why = _malformed(mesh, patch)
     if why:
         return GateResult(False, why), patch
-    budget = face_budget(len(target), cfg)
+    budget = face_budget(len(target), cfg, faces_equivalent(
+        mesh, target, patch_area(np.concatenate([mesh.vertices, patch.vertices]), patch.faces)))
     if len(patch.faces) > budget:
         return GateResult(False, f"{len(patch.faces)} faces for a {len(target)}-face region (budget {budget})",
                           faces=len(patch.faces)), patch
@@ -195,12 +196,27 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
     return res, patch
 
 
-def face_budget(target_faces: int, cfg: GateConfig) -> int:
-    """The most faces a patch for a region of `target_faces` faces may have (cfg.face_budget;
-    no limit when it is 0)."""
+def face_budget(target_faces: int, cfg: GateConfig, equivalent: float = 0.0) -> int:
+    """The most faces a patch for a region of `target_faces` faces may have: face_budget times
+    the larger of the target's faces and `equivalent` (the patch's area in faces of the
+    mesh's size there, `faces_equivalent`: a hole's lost surface counts, so a sheet rebuilt
+    from its last face may have the sheet's faces), and at least target faces +
+    face_budget_extra.  No limit when cfg.face_budget is 0."""
     if cfg.face_budget <= 0:
         return np.iinfo(np.int64).max
-    return int(max(cfg.face_budget * target_faces, target_faces + cfg.face_budget_extra))
+    return int(max(cfg.face_budget * max(target_faces, equivalent), target_faces + cfg.face_budget_extra))
+
+
+def faces_equivalent(mesh: PolyMesh, target: np.ndarray, area: float) -> float:
+    """`area` in faces of the size the mesh has at the target (its faces' median area)."""
+    a = face_areas(mesh)[np.asarray(target, dtype=np.int64)]
+    a = a[a > 0]
+    return float(area / np.median(a)) if len(a) else 0.0
+
+
+def patch_area(vertices: np.ndarray, faces: np.ndarray) -> float:
+    """The area of a patch's faces (rows of vertex ids into `vertices`, -1 padded)."""
+    return float(face_areas(PolyMesh(vertices, faces)).sum()) if len(faces) else 0.0
 
 
 def _malformed(mesh: PolyMesh, patch: Patch) -> str:

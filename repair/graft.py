@@ -41,8 +41,8 @@ from polymesh.facing import inverted_faces
 from polymesh.graph import face_adjacency, open_half_edges, rim_cycles, triangle_outlines, triangle_pinches
 from polymesh.proximity import TriangleIndex, mesh_index, segment_distance, segments_along
 
-from .fit import FIT_TOLERANCE, decimate_on, fit_strip
-from .gate import Patch, face_budget
+from .fit import FIT_TOLERANCE, decimate_on, decimation_tolerance, fit_strip
+from .gate import Patch, face_budget, faces_equivalent, patch_area
 from .holes import circular_runs, fill_new_openings, loose_piece, target_loops
 from .liepa import triangulate_loop
 
@@ -603,11 +603,12 @@ def _stitch(mesh: PolyMesh, target: np.ndarray, reference, F: np.ndarray, W: np.
         fixed[newid[np.concatenate(open_rim)]] = True
     fill = collapse_flat(allv, fill, fixed, flat_deg)
     # against a dense reference the piece has its density: decimated into the face budget,
-    # each collapse kept on the reference within half the gap
-    room = face_budget(len(target), gate) - (0 if rebuild else len(target))
+    # each collapse kept as near the reference as the mesh's own faces there are
+    area = patch_area(allv, fill) + (0.0 if rebuild else patch_area(mesh.vertices, mesh.faces[target]))
+    room = face_budget(len(target), gate, faces_equivalent(mesh, target, area)) - (0 if rebuild else len(target))
     decimated = len(fill) > room
     if decimated:
-        fill = decimate_on(reference, allv, fill, fixed, room, gap / 2)
+        fill = decimate_on(reference, allv, fill, fixed, room, decimation_tolerance(reference, mesh, target, gap))
     # a grafted vertex where a loop vertex is (the reference's corner under the mesh's) is that
     # vertex, and the strip triangles that then repeat a corner go
     d, j = cKDTree(Vx[ring]).query(allv[base:], distance_upper_bound=gate.tau_weld)

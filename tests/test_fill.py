@@ -322,7 +322,7 @@ def test_a_fill_on_a_curved_reference_is_split_until_its_edges_lie_on_it():
     holed = remove_faces(coarse, grow(coarse, [6 * 3 + 3], 1))
     rim = np.unique(coarse.faces[grow(coarse, [6 * 3 + 3], 1)])
     t = grow(holed, [i for i in range(holed.n_faces) if np.isin(holed.faces[i], rim).any()], 1)
-    p = fill_holes(holed, t, GateConfig(), fine_n)
+    p = fill_holes(holed, t, GateConfig(face_budget=0), fine_n)      # the refinement alone, no budget
     fill = p.faces[len(t):, :3]
     v = np.concatenate([holed.vertices, p.vertices])
     e, cnt = np.unique(np.sort(np.stack([fill, np.roll(fill, -1, 1)], 2).reshape(-1, 2), 1),

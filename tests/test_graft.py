@@ -220,9 +220,12 @@ def test_a_sheet_lost_all_but_a_corner_is_grafted_back_up_to_its_rim(kept):
     rn = ReferenceQueries(ref)
     damaged = remove_faces(sheet, np.setdiff1d(np.arange(16), kept))
     target = np.array([0])
-    cands = graft_candidates(damaged, target, rn, GateConfig())
+    # the piece's outline follows the dense reference's rim, 64 vertices the budget's
+    # decimation keeps (it never moves an outline): the geometry is what is tested here
+    free = GateConfig(face_budget=0)
+    cands = graft_candidates(damaged, target, rn, free)
     assert cands and cands[0].info["at_border"]
-    res, welded = check(damaged, target, np.array([], dtype=np.int64), cands[0], rn, GateConfig())
+    res, welded = check(damaged, target, np.array([], dtype=np.int64), cands[0], rn, free)
     assert res.ok, res.reason
     out = apply(damaged, [(target, welded)])
     assert len(nonmanifold_edges(out)) == 0

@@ -8,7 +8,7 @@ and holes (1-30 faces); every fourth mesh also gives a jittered clean copy.  The
 no open edge the clean mesh does not have, no face wound against the clean mesh, the removed
 surface covered (95% of points sampled on it within 0.01 of the output, unit-sphere frame),
 the input's kept faces unchanged and in order, and the faces made within max(2 x, + 8) the faces
-replaced (the gate's face budget over the whole mesh).  Clean copies must come back byte-identical.
+they replace, a hole's lost faces counted (the gate's face budget over the whole mesh).  Clean copies must come back byte-identical.
 Each damaged copy's ground truth (its clean faces on its jittered vertices: the damage
 undone) is run through the detector too: where the detector flags it, no repair could meet the
 paper's criterion, and the rate is also printed without those meshes.
@@ -116,10 +116,12 @@ def independent_checks(clean: PolyMesh, damaged: PolyMesh, out: PolyMesh, truth:
     dm = {tuple(f): i for i, f in enumerate(damaged.faces.tolist())}
     idx = [dm.get(tuple(f[:damaged.faces.shape[1]]), -1) for f in out.faces[:kept].tolist()]
     res["outside_unchanged"] = all(i >= 0 for i in idx) and idx == sorted(idx)
-    # low-poly stays low-poly: the faces made at most max(2 x, + 8) the faces replaced (the
-    # gate's default face budget, over the whole mesh)
+    # low-poly stays low-poly: the faces made at most max(2 x, + 8) what they replace, the
+    # faces replaced plus, for a hole, the clean faces the damage took (the gate's default face
+    # budget, over the whole mesh)
     replaced, made = damaged.n_faces - kept, out.n_faces - kept
-    res["within_budget"] = made <= max(2 * replaced, replaced + 8)
+    lost = len(removed_faces(clean, damaged)) if truth["kind"] == "hole" else 0
+    res["within_budget"] = made <= max(2 * (replaced + lost), replaced + 8)
     return res
 
 
@@ -167,7 +169,7 @@ def main(argv=None):
     damaged = [n for n, t in truth.items() if t["kind"] != "clean"]
     ok_paper = ok_all = 0
     fails = {"no_new_open": 0, "no_inverted": 0, "covered": 0, "outside_unchanged": 0, "within_budget": 0}
-    growth = []                   # per processed damaged mesh: (faces made, faces replaced)
+    growth = []                   # per processed damaged mesh: (faces made, faces replaced + lost)
     by_kind = {}
     failed_checks = []            # repaired by the paper's criterion, failing an independent check
     gt_flagged = {}               # damaged copies whose damage undone the detector flags
@@ -181,7 +183,8 @@ def main(argv=None):
             out = load(root / "out" / "meshes" / n)
             kept = dmg.n_faces - r.get("faces_changed", 0)
             chk = independent_checks(clean, dmg, out, t, kept)
-            growth.append((out.n_faces - kept, dmg.n_faces - kept))
+            lost = len(removed_faces(clean, dmg)) if t["kind"] == "hole" else 0
+            growth.append((out.n_faces - kept, dmg.n_faces - kept + lost))
             for k, v in chk.items():
                 fails[k] += int(not v)
             good = paper and all(chk.values())
@@ -217,8 +220,9 @@ def main(argv=None):
     print(f"independent check failures among processed: {fails}")
     if growth:
         ratio = sorted(m / max(r, 1) for m, r in growth if r)
-        print(f"faces made per face replaced: median {np.median(ratio):.2f}, max {max(ratio):.2f}; "
-              f"over max(2x, +8): {sum(m > max(2 * r, r + 8) for m, r in growth)} of {len(growth)} meshes")
+        print(f"faces made per face replaced (a hole's lost faces counted): median {np.median(ratio):.2f}, "
+              f"max {max(ratio):.2f}; over max(2x, +8): {sum(m > max(2 * r, r + 8) for m, r in growth)} "
+              f"of {len(growth)} meshes")
     print(f"clean copies byte-identical: {same}/{len(cleans)}; flagged clean copies: "
           f"{sum(recs[n]['status'] != 'clean' for n in cleans)}")
     s = stats["seconds"]

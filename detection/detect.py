@@ -318,7 +318,7 @@ def _sheet_in_shell(rays: _Rays, ok, mesh_u: PolyMesh, ref_surface, mesh_surface
     """Shell guard (ours, `shell_gap`): the confirmations withdrawn where the back face the
     pixel shows lies inside a thin shell of the reference (walls on both sides of it along its
     normal, facing away from it, less than shell_gap apart) and where the mesh has nothing
-    ahead of the face within 1.5 times their spacing: a sheet, which a dense reference draws
+    ahead of the face (`RayScene.sheet_in_shell`): a sheet, which a dense reference draws
     as a closed shell round it (a face flipped on a thin closed solid has the solid's other
     side ahead of it)."""
     out = np.zeros(len(ok), bool)
@@ -327,11 +327,8 @@ def _sheet_in_shell(rays: _Rays, ok, mesh_u: PolyMesh, ref_surface, mesh_surface
     idx = np.flatnonzero(ok & (rays.source == BACKFACE) & np.isfinite(rays.seen))
     idx = idx[open_parts(mesh_u)[triangulate(mesh_u)[1][rays.face[idx]]]]     # a closed part is no sheet
     if len(idx):
-        pts, normals = rays.seen_points(idx), mesh_normals[rays.face[idx]]
-        width = ref_surface.shell_walls(pts, normals, cfg.shell_gap, cfg.shell_clear)
-        inside = np.isfinite(width)
-        idx, pts, normals, width = idx[inside], pts[inside], normals[inside], width[inside]
-        out[idx[mesh_surface().nothing_ahead(pts, normals, 1.5 * width)]] = True
+        out[idx[ref_surface.sheet_in_shell(mesh_surface(), rays.seen_points(idx), mesh_normals[rays.face[idx]],
+                                           cfg.shell_gap, cfg.shell_clear)]] = True
     return out
 
 

@@ -61,8 +61,8 @@ def _rim_probes(pts: np.ndarray, e: np.ndarray, w: np.ndarray, probe: float):
 def edges_in_shell(mesh_u: PolyMesh, ref_surface, mesh_scene, cfg) -> np.ndarray:
     """Points along the open edges of `mesh_u` (every open_rim_probe) that lie inside a thin
     shell of the reference (`RayScene.shell_walls` along their face's normal, a little inside
-    the face) where the mesh has nothing ahead of the face within 1.5 times the walls' spacing
-    (`RayScene.nothing_ahead`; `mesh_scene()` its scene): a sheet's border, which a dense
+    the face) where the mesh has nothing ahead of the face (`RayScene.sheet_in_shell`;
+    `mesh_scene()` its scene): a sheet's border, which a dense
     reference wraps in a closed shell.  Computed once per mesh and reference."""
     def build():
         he, fo = graph.open_half_edges(mesh_u)
@@ -73,10 +73,8 @@ def edges_in_shell(mesh_u: PolyMesh, ref_surface, mesh_scene, cfg) -> np.ndarray
         pts, seg = sample_segments(a, b, cfg.open_rim_probe)
         inward = mesh_u.face_centroids()[fo[seg]] - pts
         inward /= np.maximum(np.linalg.norm(inward, axis=1, keepdims=True), 1e-12)
-        p, n = pts + 1e-3 * inward, mesh_u.face_normals()[fo[seg]]
-        width = ref_surface.shell_walls(p, n, cfg.shell_gap, cfg.shell_clear)
-        inside = np.isfinite(width)
-        inside[inside] = mesh_scene().nothing_ahead(p[inside], n[inside], 1.5 * width[inside])
+        inside = ref_surface.sheet_in_shell(mesh_scene(), pts + 1e-3 * inward, mesh_u.face_normals()[fo[seg]],
+                                            cfg.shell_gap, cfg.shell_clear)
         return pts[inside]
 
     return mesh_u.cached(("edges_in_shell", id(ref_surface), cfg.shell_gap, cfg.shell_clear, cfg.open_rim_probe),
@@ -111,10 +109,8 @@ def open_rim_clusters(mesh_u: PolyMesh, ref_surface, mesh_scene, cfg) -> list[Cl
     pts, seg, e, w = pts[good], seg[good], e[good], w[good] / lw[good, None]
     if cfg.shell_gap > 0 and len(pts):
         # a single-sided sheet's own border inside the reference's shell round it (shell_gap)
-        p, n = pts - 1e-3 * w, mesh_u.face_normals()[fo[seg]]
-        width = ref_surface.shell_walls(p, n, cfg.shell_gap, cfg.shell_clear)
-        inside = np.isfinite(width)
-        inside[inside] = mesh_scene().nothing_ahead(p[inside], n[inside], 1.5 * width[inside])
+        inside = ref_surface.sheet_in_shell(mesh_scene(), pts - 1e-3 * w, mesh_u.face_normals()[fo[seg]],
+                                            cfg.shell_gap, cfg.shell_clear)
         pts, seg, e, w = pts[~inside], seg[~inside], e[~inside], w[~inside]
     if len(pts) == 0:
         return []

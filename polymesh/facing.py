@@ -9,7 +9,7 @@ from scipy.spatial import cKDTree
 from .graph import open_parts
 from .mesh import PolyMesh
 from .proximity import closest_points_on_triangles
-from .rays import RayScene
+from .rays import AHEAD_OF_SHELL, RayScene
 from .triangulate import face_widths, triangulate
 
 
@@ -25,7 +25,7 @@ def facing(scene: RayScene, points: np.ndarray, normals: np.ndarray, radius: flo
     point inside a thin shell of the reference (a wall facing its way in front of it and one facing
     the other way behind it, within gap / 2, each at least `clear` times their spacing from it:
     inside the shell, not on a wall, as a face of a thin solid is) where the
-    mesh has nothing ahead of it within 1.5 times the walls' spacing (`RayScene.nothing_ahead`)
+    mesh has nothing ahead of it within AHEAD_OF_SHELL times the walls' spacing (`RayScene.nothing_ahead`)
     is a sheet the reference draws as a shell round it, and agrees (which wall lies within
     `tol` is noise there); a face flipped on a thin closed solid has the solid's other side
     ahead of it."""
@@ -54,7 +54,7 @@ def facing(scene: RayScene, points: np.ndarray, normals: np.ndarray, radius: flo
         inside = np.flatnonzero(np.isfinite(width) & (np.minimum(first, second) >= clear * width) & sheet)
         if len(inside):
             width = width[inside]
-            agree[inside[own.nothing_ahead(points[inside], normals[inside], 1.5 * width)]] = True
+            agree[inside[own.nothing_ahead(points[inside], normals[inside], AHEAD_OF_SHELL * width)]] = True
     # Embree's repeated casts step a little past each hit before looking for the next, and
     # of coincident surfaces it reports one: of a two-sided sheet written as two layers, the
     # point's own layer may never be seen.  Where only the opposite layer was, look for a

@@ -9,6 +9,11 @@ from .mesh import PolyMesh
 from .triangulate import triangle_normals, triangulate
 
 
+# a sheet inside a reference's shell has nothing of its own mesh ahead of it within this many
+# times the shell's width; a face flipped on a thin closed solid has the solid's other side there
+AHEAD_OF_SHELL = 1.5
+
+
 class EmbreeUnavailable(RuntimeError):
     pass
 
@@ -75,6 +80,16 @@ class RayScene:
         hit, loc, _ = self.first_hits(o, dirs)
         t = np.where(hit, np.linalg.norm(loc - o, axis=1), np.inf)
         return t >= np.broadcast_to(np.asarray(gap, dtype=np.float64), (n,))
+
+    def sheet_in_shell(self, mesh: "RayScene", points: np.ndarray, normals: np.ndarray, gap: float,
+                       clear: float) -> np.ndarray:
+        """Is each point of `mesh` (with its face's normal) a sheet this surface draws as a
+        shell round it: inside one of its thin shells (`shell_walls`) with nothing of the mesh
+        ahead of the face within AHEAD_OF_SHELL times the shell's width (`nothing_ahead`)?"""
+        width = self.shell_walls(points, normals, gap, clear)
+        inside = np.isfinite(width)
+        inside[inside] = mesh.nothing_ahead(points[inside], normals[inside], AHEAD_OF_SHELL * width[inside])
+        return inside
 
     def all_hits(self, origins: np.ndarray, dirs: np.ndarray):
         """Every hit of every ray: (locations (m, 3), ray index (m,), triangle (m,))."""

@@ -205,9 +205,7 @@ def _repair_region(grp, seed: int, cur_u: PolyMesh, frame: Similarity, ref_u: Po
             entry["fixed_by"] = name
             entry["faces_out"] = int(len(accepted[-1][1].faces))
             entry["faces_added"] = entry["faces_out"] - entry["target_faces"]
-            welded = accepted[-1][1]
-            entry["face_budget"] = gate_mod.face_budget(len(target), gate_cfg, gate_mod.faces_equivalent(
-                cur_u, target, gate_mod.patch_area(np.concatenate([cur_u.vertices, welded.vertices]), welded.faces)))
+            entry["face_budget"] = best.face_budget
             break
     return entry
 

@@ -286,6 +286,11 @@ def fit_strip(V: np.ndarray, tris: np.ndarray, reference, reach: float = 0.05):
     return V, tris
 
 
+def _probes(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """Where a triangle is held to the reference: its centre, then its three edge midpoints."""
+    return np.concatenate([(a + b + c) / 3, (a + b) / 2, (b + c) / 2, (c + a) / 2])
+
+
 def decimate_on(reference, V: np.ndarray, tris: np.ndarray, fixed: np.ndarray, budget: int,
                 tol: float) -> np.ndarray:
     """A patch's triangles decimated to at most `budget` (`polymesh.collapse.decimate`: quadric
@@ -296,9 +301,7 @@ def decimate_on(reference, V: np.ndarray, tris: np.ndarray, fixed: np.ndarray, b
     replaces."""
     def on_reference(P: np.ndarray, moved: np.ndarray) -> bool:
         a, b, c = P[moved[:, 0]], P[moved[:, 1]], P[moved[:, 2]]
-        n = np.cross(b - a, c - a)
-        pts = np.concatenate([(a + b + c) / 3, (a + b) / 2, (b + c) / 2, (c + a) / 2])
-        return bool(reference.index.within(pts, tol, facing=np.tile(n, (4, 1))).all())
+        return bool(reference.index.within(_probes(a, b, c), tol, facing=np.tile(np.cross(b - a, c - a), (4, 1))).all())
 
     return decimate(V, tris, fixed, budget, on_reference)
 
@@ -314,7 +317,5 @@ def decimation_tolerance(reference, mesh: PolyMesh, target: np.ndarray, gap: flo
     if not len(t):
         return FIT_TOLERANCE
     V = mesh.vertices
-    a, b, c = V[t[:, 0]], V[t[:, 1]], V[t[:, 2]]
-    pts = np.concatenate([(a + b + c) / 3, (a + b) / 2, (b + c) / 2, (c + a) / 2])
-    d = reference.distance(pts, gap)
+    d = reference.distance(_probes(V[t[:, 0]], V[t[:, 1]], V[t[:, 2]]), gap)
     return float(np.clip(np.quantile(np.minimum(d, gap), 0.9), FIT_TOLERANCE, gap / 2))

@@ -58,6 +58,7 @@ class GateResult:
     inverted: int = 0           # patch faces turned away from the reference
     off_reference: float = 0.0  # share of patch points farther than reference_gap from it
     faces: int = 0              # the patch's faces (the face budget counts them)
+    face_budget: int = 0        # the most faces it may have (`face_budget`)
 
     def to_json(self) -> dict:
         return {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in self.__dict__.items()}
@@ -177,7 +178,7 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
         mesh, target, patch_area(np.concatenate([mesh.vertices, patch.vertices]), patch.faces)))
     if len(patch.faces) > budget:
         return GateResult(False, f"{len(patch.faces)} faces for a {len(target)}-face region (budget {budget})",
-                          faces=len(patch.faces)), patch
+                          faces=len(patch.faces), face_budget=budget), patch
     merged = apply(mesh, [(target, patch)])
     alone = PolyMesh(merged.vertices, merged.faces[mesh.n_faces - len(target):])
     layered = reference if cfg.layered_overflow else None
@@ -186,7 +187,8 @@ def check(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, patch: Patch,
     if measured is None:
         return GateResult(False, "patch has no area"), patch
     overflow, baseline, points = measured
-    res = GateResult(True, "", overflow=overflow, baseline_overflow=baseline, faces=len(patch.faces))
+    res = GateResult(True, "", overflow=overflow, baseline_overflow=baseline, faces=len(patch.faces),
+                     face_budget=budget)
     m = _Merge(mesh, target, context, patch, merged, alone, points, reference, cfg)
     for rule in RULES:
         reason = rule(m, res)

@@ -14,7 +14,11 @@ Rows: `subdivided` (each clean mesh subdivided, as in the other benches) and eac
     .venv/bin/python -m bench.scaling_bench --meshes 10 --refs remesh=refs/remesh \\
         --refs mc256=refs/mc256 --refs mc512=refs/mc512
 
-A mesh runs in a fresh process, so its peak memory is its own; the meshes run one after another.
+Every row takes the same meshes: those of the first `--meshes` dev meshes that every `--refs`
+folder has a reference of (so a folder of references of closed meshes only picks those).  A
+mesh runs in a fresh process, so its peak memory is its own; the meshes run one after another.
+"s per region" is the generation and gate time over the regions the rounds tried: a dense
+reference's false alarms add regions, and this says what each costs.
 """
 from __future__ import annotations
 
@@ -45,22 +49,30 @@ def one(mesh_path: str, ref_path: str) -> dict:
     check = time.perf_counter() - t
     print(json.dumps({"ref_faces": int(ref.n_faces), "read": read, "check": check}), flush=True)  # if the repair times out
     res = repair_mesh(mesh, ref)
-    by = {}
+    by, regions = {}, 0
     for r in res.rounds:
+        regions += len(r["regions"])
         for e in r["regions"]:
             for tr in e["tried"]:
                 by[tr["repairer"]] = by.get(tr["repairer"], 0.0) + tr.get("seconds", 0.0)
     return {"ref_faces": int(ref.n_faces), "read": read, "check": check, "status": res.status,
-            "faces_added": res.faces_added, "seconds": res.seconds, "by_repairer": by,
+            "faces_added": res.faces_added, "seconds": res.seconds, "by_repairer": by, "regions": regions,
             "peak_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2 ** 20}
+
+
+def _per_region(v: list) -> str:
+    """Generation and gate seconds per region tried, over the meshes that tried any."""
+    n = sum(x["regions"] for x in v)
+    work = sum(x["seconds"].get("generate", 0.0) + x["seconds"].get("gate", 0.0) for x in v)
+    return f"{work / n:.2f}" if n else "-"
 
 
 def print_tables(results: dict, rows: list[str]) -> None:
     """The per-row table and the seconds by repairer; unfinished meshes count apart."""
     base = {m: r for m, r in results.get("subdivided", {}).items() if not r.get("unfinished")}
     print("\n| reference | meshes | triangles (median) | read s | check s | repair s (mean) | ratio to subdivided "
-          "| detect s | generate s | gate s | peak GB (max) | repaired |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "| detect s | generate s | gate s | regions | s per region | peak GB (max) | repaired |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name in rows:
         every = list(results.get(name, {}).values())
         rs = {m: r for m, r in results.get(name, {}).items() if not r.get("unfinished")}
@@ -73,7 +85,7 @@ def print_tables(results: dict, rows: list[str]) -> None:
                 f"{np.mean(known('read')):.2f} | {np.mean(known('check')):.2f} | ")
         tail = f" ({unfinished} not finished) |" if unfinished else " |"
         if not rs:
-            print(head + "none finished | | | | | | " + tail.strip())
+            print(head + "none finished | | | | | | | | " + tail.strip())
             continue
         v = list(rs.values())
         same = [m for m in rs if m in base]
@@ -81,7 +93,8 @@ def print_tables(results: dict, rows: list[str]) -> None:
                  max(np.mean([base[m]["seconds"]["total"] for m in same]), 1e-9)) if same else float("nan")
         mean = lambda k: float(np.mean([x["seconds"].get(k, 0.0) for x in v]))  # noqa: E731
         print(head + f"{mean('total'):.1f} | {ratio:.2f} | {mean('detect'):.1f} | {mean('generate'):.1f} | "
-              f"{mean('gate'):.1f} | {max(x['peak_gb'] for x in v):.2f} | "
+              f"{mean('gate'):.1f} | {np.mean([x['regions'] for x in v]):.1f} | "
+              f"{_per_region(v)} | {max(x['peak_gb'] for x in v):.2f} | "
               f"{sum(x['status'] != 'broken' for x in v)}/{len(v)}" + tail)
     reps = sorted({k for r in results.values() for x in r.values() for k in x.get("by_repairer", {})})
     print("\ngeneration seconds by repairer (mean per mesh)\n\n| reference | " + " | ".join(reps) + " |")
@@ -112,6 +125,8 @@ def main(argv=None):
     from bench.repair_bench import build
 
     paths = dev_meshes(Path(args.data), args.meshes)
+    # every row takes the same meshes: those every --refs folder has a reference of
+    paths = [p for p in paths if all((Path(r.split("=", 1)[1]) / Path(p).name).exists() for r in args.refs)]
     if args.list:
         print("\n".join(paths))
         return

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .graph import unique_pairs
+
 
 def collapse_flat(V: np.ndarray, tris: np.ndarray, fixed: np.ndarray, flat_deg: float):
     """Half-edge collapses of the vertices not `fixed` (bool per vertex of V) into a
@@ -99,7 +101,7 @@ def decimate(V: np.ndarray, tris: np.ndarray, fixed: np.ndarray, budget: int, ac
     V = np.asarray(V, dtype=np.float64)
     T = np.asarray(tris, dtype=np.int64)
     e = np.sort(np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]]), 1)
-    uniq, count = np.unique(e, axis=0, return_counts=True)
+    uniq, count = unique_pairs(e, return_counts=True)
     fixed = np.array(fixed, dtype=bool)
     fixed[uniq[count == 1].ravel()] = True              # the outline stays where it is
     Q = _plane_quadrics(V, T)

@@ -9,6 +9,19 @@ from scipy.sparse import csgraph
 from .mesh import PolyMesh, _next_corner_index
 
 
+def unique_pairs(pairs: np.ndarray, return_inverse: bool = False, return_counts: bool = False):
+    """`np.unique(pairs, axis=0, ...)` for non-negative integer pairs (k, 2), the same output
+    in the same (lexicographic) order, through one int64 key per pair: numpy's row-wise unique
+    sorts a structured view, ten times slower on a dense reference's edges."""
+    p = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    n = np.int64(int(p[:, 1].max()) + 1 if len(p) else 1)
+    out = np.unique(p[:, 0] * n + p[:, 1], return_inverse=return_inverse, return_counts=return_counts)
+    if not (return_inverse or return_counts):
+        return np.stack([out // n, out % n], axis=1)
+    key, *rest = out
+    return (np.stack([key // n, key % n], axis=1), *rest)
+
+
 def half_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The half-edges (E, 2) as (from, to) in winding order of a padded face array (-1 for
     missing corners), and the face of each."""
@@ -30,7 +43,7 @@ def edge_groups(mesh: PolyMesh):
     def build():
         he, _ = directed_edges(mesh)
         key = np.sort(he, axis=1)
-        uniq, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+        uniq, inv, counts = unique_pairs(key, return_inverse=True, return_counts=True)
         return uniq, inv.reshape(-1), counts
 
     return mesh.cached("edge_groups", build)
@@ -286,7 +299,7 @@ def misoriented_edges(mesh: PolyMesh) -> np.ndarray:
     key = np.sort(he[:, 0] * n + he[:, 1])               # one int per half-edge: fast to sort
     dup = np.unique(key[1:][key[1:] == key[:-1]])
     e = np.sort(np.stack([dup // n, dup % n], axis=1), axis=1)
-    return np.unique(e, axis=0)
+    return unique_pairs(e)
 
 
 def boundary_loops(mesh: PolyMesh) -> list[np.ndarray]:

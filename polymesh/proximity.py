@@ -5,6 +5,8 @@ import itertools
 
 import numpy as np
 
+from .graph import unique_pairs
+
 
 def closest_points_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray):
     """Closest point of each triangle (a, b, c) to p, all arrays (n, 3) (Ericson, 5.1.5)."""
@@ -205,7 +207,7 @@ def labels_within(points: np.ndarray, vertices: np.ndarray, tris: np.ndarray, la
     if len(points) == 0 or len(tris) == 0:
         return np.zeros(len(points), np.int64)
     found = [np.stack([pi, labels[ti]], 1) for pi, ti in _pairs_within(points, vertices[tris], eps, chunk)]
-    pairs = np.unique(np.concatenate(found), axis=0) if found else np.zeros((0, 2), np.int64)
+    pairs = unique_pairs(np.concatenate(found)) if found else np.zeros((0, 2), np.int64)
     return np.bincount(pairs[:, 0], minlength=len(points))
 
 
@@ -451,7 +453,7 @@ class TriangleIndex:
         """How many distinct `labels` (one per triangle) the triangles within eps of each point carry."""
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         found = [np.stack([pi, labels[ti]], 1) for pi, ti in self.pairs_within(points, eps)]
-        pairs = np.unique(np.concatenate(found), axis=0) if found else np.zeros((0, 2), np.int64)
+        pairs = unique_pairs(np.concatenate(found)) if found else np.zeros((0, 2), np.int64)
         return np.bincount(pairs[:, 0], minlength=len(points)) if len(points) else np.zeros(0, np.int64)
 
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .graph import unique_pairs
+
 
 def split_edges(vertices: np.ndarray, tris: np.ndarray, max_edge: float, levels: int = 3, split_if=None):
     """Red-green refinement of a triangle set: every interior edge longer than `max_edge`
@@ -19,7 +21,7 @@ def split_edges(vertices: np.ndarray, tris: np.ndarray, max_edge: float, levels:
     for _ in range(levels):
         e = np.stack([cur, np.roll(cur, -1, axis=1)], 2).reshape(-1, 2)        # (3T, 2): ab, bc, ca
         key = np.sort(e, 1)
-        uniq, inv, cnt = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+        uniq, inv, cnt = unique_pairs(key, return_inverse=True, return_counts=True)
         inv = inv.reshape(-1)
         if split_if is None:
             split = (cnt >= 2) & (np.linalg.norm(allv[uniq[:, 0]] - allv[uniq[:, 1]], axis=1) > max_edge)

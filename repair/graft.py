@@ -38,7 +38,8 @@ from configs import GateConfig
 from polymesh import PolyMesh
 from polymesh.collapse import collapse_flat
 from polymesh.facing import inverted_faces
-from polymesh.graph import face_adjacency, open_half_edges, rim_cycles, triangle_outlines, triangle_pinches
+from polymesh.graph import (face_adjacency, open_half_edges, rim_cycles, triangle_outlines, triangle_pinches,
+                            unique_pairs)
 from polymesh.proximity import TriangleIndex, mesh_index, segment_distance, segments_along
 
 from .fit import FIT_TOLERANCE, decimate_on, decimation_tolerance, fit_strip
@@ -473,9 +474,9 @@ def _manifold(tris: np.ndarray, chains: list) -> bool:
     """No edge of the triangles used twice the same way or by three, and none of the chains'
     edges (ids, closed) used by two (one face of the mesh has each already)."""
     he = np.stack([tris, np.roll(tris, -1, 1)], 2).reshape(-1, 2)
-    if len(np.unique(he, axis=0)) < len(he):
+    if len(unique_pairs(he)) < len(he):
         return False
-    e, count = np.unique(np.sort(he, 1), axis=0, return_counts=True)
+    e, count = unique_pairs(np.sort(he, 1), return_counts=True)
     if count.max(initial=0) > 2:
         return False
     own = np.sort(np.concatenate([_chain_edges(ids, c) for ids, c in chains]), 1)

@@ -28,7 +28,7 @@ from __future__ import annotations
 import numpy as np
 
 from polymesh import PolyMesh
-from polymesh.graph import edge_groups, half_edges, misoriented_edges, nonmanifold_edges
+from polymesh.graph import edge_groups, half_edges, misoriented_edges, nonmanifold_edges, unique_pairs
 from polymesh.proximity import TriangleLocator
 from polymesh.sampling import barycentric_lattice
 from polymesh.triangulate import triangle_areas, triangulate
@@ -299,4 +299,4 @@ def rim_edges_of(faces: np.ndarray, kept_faces: np.ndarray) -> np.ndarray:
     he_k, _ = half_edges(np.asarray(kept_faces))
     used = np.unique(f[f >= 0])
     on = np.isin(he_k, used).all(1)
-    return np.unique(np.sort(he_k[on], axis=1), axis=0) if on.any() else np.zeros((0, 2), np.int64)
+    return unique_pairs(np.sort(he_k[on], axis=1)) if on.any() else np.zeros((0, 2), np.int64)

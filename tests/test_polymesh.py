@@ -592,3 +592,17 @@ def test_facing_a_sheet_inside_a_thin_shell_agrees_and_a_flip_on_a_thin_solid_do
     flipped = PolyMesh(slab.vertices, np.where(top[:, None], slab.faces[:, ::-1], slab.faces))
     for shell in (None, (0.03, 0.0002, RayScene(flipped))):        # its bottom is a second layer
         assert np.array_equal(inverted_faces(flipped, scene, 0.01, shell=shell), top)
+
+
+@pytest.mark.parametrize("k", [0, 1, 7, 5000])
+def test_unique_pairs_is_numpys_row_unique(k):
+    """The one-key unique gives numpy's row-wise unique exactly: rows, inverse and counts, in
+    the same order (the face graph and every edge table rely on it)."""
+    p = np.random.default_rng(k).integers(0, 40, (k, 2))
+    uniq, inv, cnt = graph.unique_pairs(p, return_inverse=True, return_counts=True)
+    if k:
+        want = np.unique(p, axis=0, return_inverse=True, return_counts=True)
+        assert np.array_equal(uniq, want[0]) and np.array_equal(inv.reshape(-1), want[1].reshape(-1))
+        assert np.array_equal(cnt, want[2])
+        assert np.array_equal(graph.unique_pairs(p), want[0])
+    assert np.array_equal(uniq[inv.reshape(-1)], p.reshape(-1, 2)) and cnt.sum() == k

@@ -2,9 +2,31 @@
 vertex goes only where no face around it turns and the surface stays a manifold."""
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .graph import unique_pairs
+
+
+# 3-vectors as tuples: the collapses below go one vertex at a time, and numpy's per-call cost
+# on 3-vectors (np.cross, np.linalg.norm) was most of their time
+def _sub(p, q):
+    return (p[0] - q[0], p[1] - q[1], p[2] - q[2])
+
+
+def _cross(a, b):
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _tri_normal(P, t):
+    """The unnormalized normal of triangle t (three ids into the tuples P)."""
+    a = P[t[0]]
+    return _cross(_sub(P[t[1]], a), _sub(P[t[2]], a))
 
 
 def collapse_flat(V: np.ndarray, tris: np.ndarray, fixed: np.ndarray, flat_deg: float):
@@ -14,12 +36,13 @@ def collapse_flat(V: np.ndarray, tris: np.ndarray, fixed: np.ndarray, flat_deg: 
     a manifold).  Returns the triangles left."""
     tris = [list(t) for t in np.asarray(tris).tolist()]
     alive = [True] * len(tris)
-    cos = np.cos(np.radians(flat_deg))
+    cos = float(np.cos(np.radians(flat_deg)))
+    P = [tuple(p) for p in np.asarray(V, dtype=np.float64).tolist()]
 
     def normal(t):
-        n = np.cross(V[t[1]] - V[t[0]], V[t[2]] - V[t[0]])
-        ln = np.linalg.norm(n)
-        return n / ln if ln > 0 else None
+        n = _tri_normal(P, t)
+        ln = math.sqrt(_dot(n, n))
+        return (n[0] / ln, n[1] / ln, n[2] / ln) if ln > 0 else None
 
     first = [normal(t) for t in tris]
     around = {}
@@ -32,7 +55,8 @@ def collapse_flat(V: np.ndarray, tris: np.ndarray, fixed: np.ndarray, flat_deg: 
         for u in sorted((v for v in around if not fixed[v]), key=lambda v: len(around[v])):
             fu = [f for f in around[u] if alive[f]]
             ring = {v for f in fu for v in tris[f]} - {u}
-            for v in sorted(ring, key=lambda w: np.linalg.norm(V[w] - V[u])):
+            pu = P[u]
+            for v in sorted(ring, key=lambda w: _dot(_sub(P[w], pu), _sub(P[w], pu))):
                 shared = [f for f in fu if v in tris[f]]
                 rest = [f for f in fu if v not in tris[f]]
                 # link condition: the vertices next to both u and v are the shared faces' third ones
@@ -43,7 +67,7 @@ def collapse_flat(V: np.ndarray, tris: np.ndarray, fixed: np.ndarray, flat_deg: 
                 # a face that was degenerate (a strip triangle along a loop edge the outline
                 # runs on) is judged against the mean of the others round u
                 known = [first[f] for f in fu if first[f] is not None]
-                mean = np.sum(known, 0) if known else None
+                mean = (sum(k[0] for k in known), sum(k[1] for k in known), sum(k[2] for k in known)) if known else None
                 ok = True
                 for f in rest:
                     t = [v if w == u else w for w in tris[f]]
@@ -51,7 +75,7 @@ def collapse_flat(V: np.ndarray, tris: np.ndarray, fixed: np.ndarray, flat_deg: 
                     if n is None and first[f] is None:
                         continue                     # degenerate before and after: no worse
                     ref_n = first[f] if first[f] is not None else mean
-                    if n is None or ref_n is None or n @ ref_n < cos * np.linalg.norm(ref_n):
+                    if n is None or ref_n is None or _dot(n, ref_n) < cos * math.sqrt(_dot(ref_n, ref_n)):
                         ok = False
                         break
                 if not ok:
@@ -112,9 +136,7 @@ def decimate(V: np.ndarray, tris: np.ndarray, fixed: np.ndarray, budget: int, ac
             around.setdefault(v, set()).add(f)
     version = {v: 0 for v in around}
     vh = np.concatenate([V, np.ones((len(V), 1))], 1)
-
-    def normal(t):
-        return np.cross(V[t[1]] - V[t[0]], V[t[2]] - V[t[0]])
+    P = [tuple(p) for p in V.tolist()]
 
     def ring(u):
         return {w for f in around[u] for w in tris[f]} - {u}
@@ -143,9 +165,9 @@ def decimate(V: np.ndarray, tris: np.ndarray, fixed: np.ndarray, budget: int, ac
         moved = [[v if w == u else w for w in tris[f]] for f in rest]
         ok = True
         for f, t in zip(rest, moved):
-            n0, n1 = normal(tris[f]), normal(t)
-            l0, l1 = np.linalg.norm(n0), np.linalg.norm(n1)
-            if l1 <= 1e-12 * max(l0, 1e-30) or (l0 > 0 and n0 @ n1 < min_cos * l0 * l1):
+            n0, n1 = _tri_normal(P, tris[f]), _tri_normal(P, t)
+            l0, l1 = math.sqrt(_dot(n0, n0)), math.sqrt(_dot(n1, n1))
+            if l1 <= 1e-12 * max(l0, 1e-30) or (l0 > 0 and _dot(n0, n1) < min_cos * l0 * l1):
                 ok = False
                 break
         if not ok or (accept is not None and moved and not accept(V, np.asarray(moved, dtype=np.int64))):

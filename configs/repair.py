@@ -49,6 +49,13 @@ class GateConfig(Overridable):
     # mesh low-poly (0 = no budget)
     face_budget: float = 2.0
     face_budget_extra: int = 8
+    # ... and a graft that still has more than this many times the triangles the budget
+    # leaves it once its flat parts are collapsed is refused before its decimation (ours;
+    # 0 = never): against a curved, noisy reference far denser than the mesh the decimation
+    # would have to remove nearly every triangle, each collapse held to the reference, and
+    # its cost grows with the reference (docs/benchmarks.md); the fills make the low-poly
+    # patch there
+    graft_density: float = 8.0
     max_off_reference: float = 0.05   # at most this share of the patch farther than
     reference_gap: float = 0.01       # ... this from the reference (never close an intended opening)
 

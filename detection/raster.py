@@ -87,6 +87,7 @@ class Rasterizer:
         self.fbo = self.ctx.framebuffer(color_attachments=[self.color], depth_attachment=self.depth)
         self.moderngl = moderngl
         self._vaos: dict[str, tuple] = {}
+        self._sources: dict[str, tuple] = {}   # key -> (the mesh uploaded, its face map)
 
     def upload(self, key: str, vertices: np.ndarray, tris: np.ndarray) -> None:
         """Upload triangles (unit-sphere frame) under `key`; triangle i gets id i."""
@@ -102,9 +103,15 @@ class Rasterizer:
         self._vaos[key] = (vao, vbo)
 
     def upload_mesh(self, key: str, mesh: PolyMesh) -> np.ndarray:
-        """Upload a polygon mesh; returns the triangle -> polygon face map."""
+        """Upload a polygon mesh; returns the triangle -> polygon face map.  The same mesh
+        object under the same key again is not uploaded again (a repair's rounds detect
+        against one reference: a 10^6-triangle upload costs a third of a second)."""
+        held = self._sources.get(key)
+        if held is not None and held[0] is mesh and key in self._vaos:
+            return held[1]
         tris, face_of = triangulate(mesh)
         self.upload(key, mesh.vertices, tris)
+        self._sources[key] = (mesh, face_of)
         return face_of
 
     def render(self, key: str, cam: Camera, eps_dot: float) -> np.ndarray:
@@ -121,6 +128,7 @@ class Rasterizer:
         return np.frombuffer(raw, dtype=np.float32).reshape(-1, 2)
 
     def release_mesh(self, key: str) -> None:
+        self._sources.pop(key, None)
         if key in self._vaos:
             for obj in self._vaos.pop(key):
                 obj.release()

@@ -81,6 +81,10 @@ class DetectConfig(Overridable):
     # (ours; the gate's test has none): against a dense reference most samples of a face at a
     # rounded crease see no surface at the face's depth, and one or two that do are no verdict
     facing_min_share: float = 0.5
+    # ... and a sample's verdict only from a reference surface within acos(facing_min_dot) of
+    # parallel to the face (ours; 0 = any): a surface across the face (a rounded crease
+    # beside a face narrower than the reference's resolution) says nothing of its winding
+    facing_min_dot: float = 0.5
     # Open rims (ours, detection/open_rims.py): a point of an open edge of the mesh, farther
     # than open_rim_gap from every open edge of the reference, is a hole's rim when, 1 or 3
     # times open_rim_probe beyond it (on arcs about the edge), the reference has surface and

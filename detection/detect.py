@@ -150,7 +150,7 @@ def _inside_out(mesh_u: PolyMesh, ref_surface: ReferenceSurface, mesh_surface, c
     size is the number of facing samples on it (SAMPLES_PER_TRIANGLE, 7, per triangle)."""
     shell = (cfg.shell_gap, cfg.shell_clear, mesh_surface()) if cfg.shell_gap > 0 else None
     bad = np.flatnonzero(inverted_faces(mesh_u, ref_surface, cfg.facing_radius, cfg.facing_min_width, shell,
-                                        cfg.facing_min_share))
+                                        cfg.facing_min_share, cfg.facing_min_dot))
     if len(bad) == 0:
         return []
     centroids = mesh_u.face_centroids()

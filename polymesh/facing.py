@@ -14,7 +14,7 @@ from .triangulate import face_widths, triangulate
 
 
 def facing(scene: RayScene, points: np.ndarray, normals: np.ndarray, radius: float, tol: float = 0.003,
-           shell: tuple | None = None) -> np.ndarray:
+           shell: tuple | None = None, min_dot: float = 0.0) -> np.ndarray:
     """Look at the reference from just outside each point (offset `radius` along its normal,
     ray towards -normal) and keep the hits at the point's own depth (within `tol`): +1
     where one of them faces the same way, -1 where they all face the other way (the
@@ -28,7 +28,10 @@ def facing(scene: RayScene, points: np.ndarray, normals: np.ndarray, radius: flo
     mesh has nothing ahead of it within AHEAD_OF_SHELL times the walls' spacing (`RayScene.nothing_ahead`)
     is a sheet the reference draws as a shell round it, and agrees (which wall lies within
     `tol` is noise there); a face flipped on a thin closed solid has the solid's other side
-    ahead of it."""
+    ahead of it.  `min_dot`: a hit whose normal is within acos(min_dot) of perpendicular to the
+    point's is no verdict either way (a reference surface across the face, such as a rounded
+    crease of a dense reference beside a face narrower than its resolution, says nothing of
+    the face's winding)."""
     out = np.zeros(len(points), np.int64)
     if len(points) == 0:
         return out
@@ -39,8 +42,8 @@ def facing(scene: RayScene, points: np.ndarray, normals: np.ndarray, radius: flo
     d = np.einsum("ij,ij->i", scene.normals[tri[at]], normals[ray[at]])
     agree = np.zeros(len(points), bool)
     against = np.zeros(len(points), bool)
-    agree[ray[at][d > 0]] = True
-    against[ray[at][d < 0]] = True
+    agree[ray[at][d > min_dot]] = True
+    against[ray[at][d < -min_dot]] = True
     if shell is not None:
         gap, clear, own, sheet = shell
         d_all = np.einsum("ij,ij->i", scene.normals[tri], normals[ray])
@@ -82,7 +85,7 @@ SAMPLES_PER_TRIANGLE = len(_BARY)
 
 
 def inverted_faces(mesh: PolyMesh, scene: RayScene, radius: float, min_width: float = 0.0,
-                   shell: tuple | None = None, min_share: float = 0.0) -> np.ndarray:
+                   shell: tuple | None = None, min_share: float = 0.0, min_dot: float = 0.0) -> np.ndarray:
     """Faces (boolean per face) where samples seeing the reference turned the other way
     outnumber those seeing it the same way two to one: a face inside out against the
     reference (see `facing`).  Deterministic per face.  A face narrower than `min_width`
@@ -90,7 +93,7 @@ def inverted_faces(mesh: PolyMesh, scene: RayScene, radius: float, min_width: fl
     and no ray is cast for it.  `shell`: see `facing`.  `min_share`: the samples seeing the
     reference turned the other way must also be at least this share of the face's samples
     (where most see no reference at the face's depth, a rounded crease of a dense reference
-    is no verdict)."""
+    is no verdict).  `min_dot`: see `facing`."""
     tris, face_of = triangulate(mesh)
     if min_width > 0:
         wide = (face_widths(mesh) >= min_width)[face_of]
@@ -105,7 +108,8 @@ def inverted_faces(mesh: PolyMesh, scene: RayScene, radius: float, min_width: fl
            + _BARY[None, :, 2, None] * c[:, None])
     if shell is not None:
         shell = tuple(shell) + (np.repeat(open_parts(mesh)[face_of], m),)
-    vote = facing(scene, pts.reshape(-1, 3), np.repeat(n_tri, m, 0), radius, shell=shell).reshape(len(tris), m)
+    vote = facing(scene, pts.reshape(-1, 3), np.repeat(n_tri, m, 0), radius, shell=shell,
+                  min_dot=min_dot).reshape(len(tris), m)
     agree = np.bincount(face_of, (vote > 0).sum(1), minlength=mesh.n_faces)
     against = np.bincount(face_of, (vote < 0).sum(1), minlength=mesh.n_faces)
     total = np.bincount(face_of, minlength=mesh.n_faces) * m

@@ -47,3 +47,24 @@ def test_parts_within_counts_parts_not_triangles_and_merges_coincident_corners()
     assert ReferenceQueries(two).parts_within(p, 0.02).tolist() == [1, 0, 1, 0]
     assert ReferenceQueries(two).parts_within(p, 0.3).tolist() == [1, 2, 1, 0]
     assert ReferenceQueries(two).parts_within(p, 0.6).tolist() == [2, 2, 2, 0]
+
+
+@pytest.mark.parametrize("tilt, judged", [(30.0, True), (70.0, False)])
+def test_a_reference_surface_across_a_face_is_no_verdict_on_its_winding(tilt, judged):
+    """A face turned away from a reference plane through it: inside out when the plane is
+    within 60 degrees of parallel to it; with the plane tilted further (a rounded crease
+    beside a face narrower than the reference's resolution), no verdict with min_dot 0.5,
+    though any hit at the face's depth was one with min_dot 0."""
+    from polymesh import PolyMesh
+    from polymesh.facing import inverted_faces
+
+    s = 1e-3                       # small enough that every sample sees the tilted plane at its depth
+    face = PolyMesh(np.array([[-s, -s, 0.0], [-s, s, 0.0], [s, 0.0, 0.0]]), np.array([[0, 1, 2]]))  # normal -z
+    assert np.cross(*(face.vertices[1:] - face.vertices[0]))[2] < 0
+    t = np.radians(tilt)
+    u, v = np.array([1.0, 0.0, 0.0]), np.array([0.0, np.cos(t), np.sin(t)])   # the plane's normal: (0, -sin, cos)
+    corners = np.array([-u - v, u - v, u + v, -u + v])
+    plane = ReferenceQueries(PolyMesh(corners, np.array([[0, 1, 2], [0, 2, 3]])))
+    r = GateConfig().facing_radius
+    assert inverted_faces(face, plane, r, min_dot=0.5)[0] == judged
+    assert inverted_faces(face, plane, r, min_dot=0.0)[0]

@@ -89,6 +89,7 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
     status, fixed = "broken", None
     undo: _Undo | None = None
     banned = set()                  # patches that made the mesh worse (undone): never again
+    suspects = set()                # faces (corner sets) an undone flip-back reversed: never the detector's extras again
     last_prints = set()
     for r in range(1, cfg.T + 2):
         t = time.perf_counter()
@@ -109,6 +110,7 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
             status = "broken"
             bad = _worse_alone(undo, frame, lambda m: detect_points(m)[1])
             banned |= bad or last_prints
+            suspects |= _reversed_by_flips(undo, bad or last_prints)
             rec["barred"] = len(bad or last_prints)
             undo = None
             continue
@@ -122,6 +124,8 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
         cur_u = frame.apply_mesh(cur)
         groups = extract_regions(cur_u, det.clusters, reg_cfg)
         seen = seen_inverted(cur_u, det.clusters, det_cfg.tau_bp)
+        if suspects:
+            seen = np.array([f for f in seen if _corners(cur.faces[f]) not in suspects], dtype=np.int64)
         holed = _hole_faces(cur_u, ref_queries, gate_cfg.reference_gap) if cfg.holes_first else None
         accepted = []
         for gi, grp in enumerate(groups):
@@ -142,6 +146,31 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
     secs["total"] = time.perf_counter() - t_all
     return RepairResult(cur, status, fixed, rounds, {k: round(v, 3) for k, v in secs.items()},
                         faces_changed=n_input - kept_input, faces_added=int((origin < 0).sum()), origin=origin)
+
+
+def _corners(row: np.ndarray) -> tuple:
+    """A face's identity across rounds and windings: its sorted vertex ids (vertex ids never
+    change in a repair; a merged patch's faces get new face ids)."""
+    return tuple(sorted(int(v) for v in row if v >= 0))
+
+
+def _reversed_by_flips(undo: _Undo, prints: set) -> set:
+    """The faces (`_corners`) that the undone flip-backs among `prints` reversed.  A flip-back
+    adds the faces the detector saw from behind (`seen_inverted`) that the facing test cannot
+    judge; where one made the mesh worse, the detector's view of those faces was wrong (a face
+    seen through a flipped neighbour), and later flip-backs no longer add them: their own
+    candidates (the faces the facing test finds inverted, those wound against their
+    neighbours) then get their turn without them."""
+    out = set()
+    for t, w in undo.accepted:
+        if w.repairer != "flip" or _fingerprint(t, w) not in prints:
+            continue
+        t = np.unique(np.asarray(t, dtype=np.int64))
+        rows = undo.mesh.faces[t]
+        k = min(rows.shape[1], w.faces.shape[1])
+        changed = (w.faces[:len(t), :k] != rows[:, :k]).any(1)
+        out |= {_corners(row) for row in rows[changed]}
+    return out
 
 
 def _worse_alone(undo: _Undo, frame: Similarity, broken_points) -> set:

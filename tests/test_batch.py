@@ -817,3 +817,25 @@ def test_a_two_node_cluster_that_shares_no_files_repairs_everything_and_survives
         assert outputs(data / "lost") == outputs(data / "local")    # the lost node's meshes done again
         stats = json.loads((data / "lost" / "stats.json").read_text())
         assert len(stats["meshes"]) == 9 and stats["stats"]["errors"] == 0
+
+
+def test_an_undone_flip_backs_reversed_faces_are_remembered_by_their_corners(sphere):
+    """After a round is undone, the faces its flip-backs reversed are named by their corners
+    (sorted vertex ids: the same face in either winding, whatever id a merge gives it), so the
+    rounds no longer add them to flip-backs as the detector's extras; a patch of another
+    repairer, or one not among the undone, names none."""
+    from pipeline.rounds import _Undo, _corners, _fingerprint, _reversed_by_flips
+    from repair.flip import reversed_faces
+    from repair.gate import Patch
+
+    target = np.array([5, 3, 9])
+    t = np.unique(target)
+    faces = sphere.faces[t].copy()
+    faces[[0, 2]] = reversed_faces(faces[[0, 2]])                 # faces 3 and 9 reversed, 5 kept
+    flip = Patch(np.zeros((0, 3)), faces, "flip", {})
+    other = Patch(np.zeros((0, 3)), reversed_faces(sphere.faces[[7]]), "graft", {})
+    undo = _Undo(sphere, np.arange(sphere.n_faces), 10, [(target, flip), (np.array([7]), other)])
+    every = {_fingerprint(target, flip), _fingerprint(np.array([7]), other)}
+    assert _reversed_by_flips(undo, every) == {_corners(sphere.faces[3]), _corners(sphere.faces[9])}
+    assert _reversed_by_flips(undo, {_fingerprint(np.array([7]), other)}) == set()
+    assert _corners(reversed_faces(sphere.faces[[3]])[0]) == _corners(sphere.faces[3])

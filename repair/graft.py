@@ -366,7 +366,7 @@ def _graft(mesh, target, reference, cover, welded_ref, Vx, chains, keys, rebuild
     chains it may be stitched to, those within reach of the chains."""
     W, T, rim_keys = welded_ref
     gap = gate.reference_gap
-    cen = W[T].mean(1)
+    cen = reference.mesh.cached("graft_centres", lambda: W[T].mean(1))
     segs = [_segments(Vx[ids], c) for ids, c in chains]
     A_all = np.concatenate([a for a, _ in segs])
     B_all = np.concatenate([b for _, b in segs])

@@ -188,6 +188,14 @@ class _Rays:
         return self.origin[idx] + self.dir[idx] * self.seen[idx, None]
 
 
+def seed_reference_cache(cache: dict, transform: Similarity, reference_unit: PolyMesh) -> None:
+    """Put the caller's copy of the reference in `transform`'s frame into a `reference_cache`
+    (see `detect`), so that the detections share its structures (Embree BVH, triangle index)
+    with the caller's own queries of the same mesh object instead of building their own."""
+    cache.clear()
+    cache[(transform.center.tobytes(), transform.scale)] = (reference_unit, ReferenceSurface(reference_unit))
+
+
 def _reference_scene(reference: PolyMesh, transform: Similarity, cache: dict | None):
     """The reference in the unit-sphere frame and its Embree scene, from `cache` when the
     frame is the one it holds."""

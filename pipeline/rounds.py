@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from configs import DetectConfig, GateConfig, RegionConfig, RoundsConfig
-from detection.detect import detect
+from detection.detect import detect, seed_reference_cache
 from detection.regions import extract_regions, seen_inverted
 from polymesh import PolyMesh
 from polymesh.graph import nonmanifold_edges, open_half_edges
@@ -74,7 +74,8 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
     frame = Similarity.unit_sphere(np.concatenate([used_vertices(reference), used_vertices(mesh)]))
     ref_u = frame.apply_mesh(reference)
     ref_queries = ReferenceQueries(ref_u)
-    reference_cache: dict = {}      # detection's copy of the reference, built once per frame
+    reference_cache: dict = {}      # detection's copy of the reference, built once per frame:
+    seed_reference_cache(reference_cache, frame, ref_u)   # ... the rounds' own, in the first round's frame
 
     def detect_points(m: PolyMesh):
         t = time.perf_counter()

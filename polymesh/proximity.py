@@ -8,6 +8,12 @@ import numpy as np
 from .graph import unique_pairs
 
 
+# (point, triangle) pairs measured at once: closest_points_on_triangles holds about twenty
+# (pairs, 3) float64 temporaries, so 2^18 pairs is about 130 MB; 2 x 10^6 was 1.5 GB and, with
+# a 10^6-triangle reference's structures, a repair went over 3 GB
+PAIR_CHUNK = 1 << 18
+
+
 def closest_points_on_triangles(p: np.ndarray, a: np.ndarray, b: np.ndarray, c: np.ndarray):
     """Closest point of each triangle (a, b, c) to p, all arrays (n, 3) (Ericson, 5.1.5)."""
     ab, ac, ap = b - a, c - a, p - a
@@ -51,7 +57,7 @@ def _closest_in_chunks(points: np.ndarray, tv: np.ndarray, chunk: int):
 
 
 def closest_on_triangles(points: np.ndarray, vertices: np.ndarray, tris: np.ndarray,
-                         max_dist: float = np.inf, chunk: int = 2_000_000,
+                         max_dist: float = np.inf, chunk: int = PAIR_CHUNK,
                          facing: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(distance (n,), closest point (n, 3)) from each point to the nearest of the triangles
     (exact).  Triangles whose bounding box is farther than `max_dist` from every point's
@@ -87,10 +93,13 @@ def segment_distance(P: np.ndarray, A: np.ndarray, B: np.ndarray) -> np.ndarray:
     best = np.full(len(P), np.inf)
     d = B - A
     dd = np.maximum((d * d).sum(1), 1e-30)
-    for s in range(0, len(A), 256):                # chunks of segments: (n, 256) at most
-        t = np.clip(np.einsum("nmk,mk->nm", P[:, None] - A[None, s:s + 256], d[s:s + 256]) / dd[s:s + 256], 0, 1)
-        q = A[None, s:s + 256] + t[..., None] * d[None, s:s + 256]
-        best = np.minimum(best, np.linalg.norm(P[:, None] - q, axis=2).min(1))
+    step = 4096                                    # chunks of points too: (4096, 256, 3) at most,
+    for s in range(0, len(A), 256):                # not (n, 256, 3) for a dense reference's n
+        for p in range(0, len(P), step):
+            Pp = P[p:p + step]
+            t = np.clip(np.einsum("nmk,mk->nm", Pp[:, None] - A[None, s:s + 256], d[s:s + 256]) / dd[s:s + 256], 0, 1)
+            q = A[None, s:s + 256] + t[..., None] * d[None, s:s + 256]
+            best[p:p + step] = np.minimum(best[p:p + step], np.linalg.norm(Pp[:, None] - q, axis=2).min(1))
     return best
 
 
@@ -104,7 +113,7 @@ def segments_along(P: np.ndarray, Q: np.ndarray, A: np.ndarray, B: np.ndarray, t
 
 
 def distance_to_triangles(points: np.ndarray, vertices: np.ndarray, tris: np.ndarray,
-                          max_dist: float = np.inf, chunk: int = 2_000_000) -> np.ndarray:
+                          max_dist: float = np.inf, chunk: int = PAIR_CHUNK) -> np.ndarray:
     """Distance from each point to the nearest of the triangles (exact); see
     `closest_on_triangles` for `max_dist`."""
     return closest_on_triangles(points, vertices, tris, max_dist, chunk)[0]
@@ -183,7 +192,7 @@ def _pairs_within(points: np.ndarray, tv: np.ndarray, eps: float, chunk: int, sk
 
 
 def within_distance(points: np.ndarray, vertices: np.ndarray, tris: np.ndarray, eps: float,
-                    chunk: int = 2_000_000, facing: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+                    chunk: int = PAIR_CHUNK, facing: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Whether each point lies within eps of one of the triangles (exact, as
     `distance_to_triangles(...) <= eps`), measuring only the pairs that can be that close.
     With `facing` = (point normals (n, 3), triangle normals (T, 3)), only triangles facing the
@@ -200,7 +209,7 @@ def within_distance(points: np.ndarray, vertices: np.ndarray, tris: np.ndarray, 
 
 
 def labels_within(points: np.ndarray, vertices: np.ndarray, tris: np.ndarray, labels: np.ndarray,
-                  eps: float, chunk: int = 2_000_000) -> np.ndarray:
+                  eps: float, chunk: int = PAIR_CHUNK) -> np.ndarray:
     """How many distinct `labels` (one per triangle, e.g. its connected part) the triangles
     within eps of each point carry (exact distances)."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
@@ -359,7 +368,7 @@ class TriangleIndex:
         return np.linalg.norm(cp - points[pi], axis=1), cp
 
     def closest(self, points: np.ndarray, max_dist: float = np.inf, facing: np.ndarray | None = None,
-                chunk: int = 2_000_000):
+                chunk: int = PAIR_CHUNK):
         """(distance (n,), closest point (n, 3), triangle (n,)) of each point's nearest
         triangle, as `closest_on_triangles`: a point with none within `max_dist` gets inf, NaN
         and -1.  `facing` (n, 3) or (3,): only triangles whose normal has a positive dot
@@ -410,7 +419,7 @@ class TriangleIndex:
         """Distance to the nearest triangle (inf past `max_dist`)."""
         return self.closest(points, max_dist)[0]
 
-    def pairs_within(self, points: np.ndarray, eps: float, chunk: int = 2_000_000):
+    def pairs_within(self, points: np.ndarray, eps: float, chunk: int = PAIR_CHUNK):
         """Chunks of every (point, triangle) pair closer than eps (a pair may come more than once)."""
         points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
         if len(points) == 0 or self.tree is None:
@@ -430,6 +439,11 @@ class TriangleIndex:
             return out
         if facing is not None:
             facing = np.broadcast_to(np.asarray(facing, dtype=np.float64), (n, 3))
+        step = PAIR_CHUNK // 4                       # the first pass measures 4 pairs per point
+        if n > step:
+            for s in range(0, n, step):
+                out[s:s + step] = self.within(points[s:s + step], eps, None if facing is None else facing[s:s + step])
+            return out
 
         def hits(pi, ti):
             ok = self._distances(pi, ti, points)[0] <= eps
@@ -445,7 +459,7 @@ class TriangleIndex:
         pi, slot = np.nonzero(np.isfinite(d))
         out[hits(pi, self.owner[j[pi, slot]])] = True
         rest = np.flatnonzero(~out & np.isfinite(d[:, 0]))
-        for pi, ti in self._pairs(points[rest], np.full(len(rest), eps + self.R), 2_000_000):
+        for pi, ti in self._pairs(points[rest], np.full(len(rest), eps + self.R), PAIR_CHUNK):
             out[hits(rest[pi], ti)] = True
         return out
 

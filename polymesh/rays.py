@@ -32,8 +32,14 @@ class RayScene:
         self.mesh = mesh
         self.tris, self.face_of = triangulate(mesh)
         self.normals = triangle_normals(mesh)
-        self.tm = trimesh.Trimesh(mesh.vertices, self.tris, process=False, validate=False)
-        self.intersector = RayMeshIntersector(self.tm, scale_to_box=False)
+
+        def build():
+            tm = trimesh.Trimesh(mesh.vertices, self.tris, process=False, validate=False)
+            return tm, RayMeshIntersector(tm, scale_to_box=False)
+
+        # one BVH per mesh object, whichever scenes ask for it (a repair's queries and its
+        # detections share the reference's: a few hundred MB at 10^6 triangles)
+        self.tm, self.intersector = mesh.cached("embree_scene", build)
         self._rim_trees: dict = {}  # open-edge samples, by spacing
         self._rim_loops = None
 

@@ -33,10 +33,13 @@ from pipeline.cli import parse_settings
 VARIANTS = [("clean", 0), ("flip", 1), ("flip", "2-10"), ("hole", 1), ("hole", "2-30")]
 
 
-def dev_meshes(data: Path, limit: int | None, max_faces: int = 3000) -> list[str]:
+def dev_meshes(data: Path, limit: int | None, max_faces: int = 3000, closed: bool = False) -> list[str]:
+    """The benches' dev meshes (manifold, consistently wound, at most `max_faces`), the first
+    `limit` in file order; with `closed`, only those made of closed parts (no open edge)."""
     rows = [r for r in csv.DictReader(open(data / "manifest.csv"))
             if r["split"] == "dev" and r["nonmanifold_edges"] == "0" and r["inconsistent_edges"] == "0"
-            and r["dup_faces"] == "0" and int(r["faces"]) <= max_faces]
+            and r["dup_faces"] == "0" and int(r["faces"]) <= max_faces
+            and (not closed or r["boundary_edges"] == "0")]
     rows.sort(key=lambda r: r["out_file"])
     return [str(data / "meshes" / r["out_file"]) for r in rows[:limit]]
 

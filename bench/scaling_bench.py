@@ -8,11 +8,16 @@ Rows: `subdivided` (each clean mesh subdivided, as in the other benches) and eac
 `../shared/tools/dense_refs.py` (its own venv is fine), e.g. for the first 10 dev meshes:
 
     mkdir dev10 && for p in $(.venv/bin/python -m bench.scaling_bench --list --meshes 10); do ln -s "$PWD/$p" dev10/; done
+
     python ../shared/tools/dense_refs.py dev10 refs/remesh --kind remesh
     python ../shared/tools/dense_refs.py dev10 refs/mc256 --kind mc
     python ../shared/tools/dense_refs.py dev10 refs/mc512 --kind mc --res 512 --mc-cap 1000000
     .venv/bin/python -m bench.scaling_bench --meshes 10 --refs remesh=refs/remesh \\
         --refs mc256=refs/mc256 --refs mc512=refs/mc512
+
+`--closed` (with `--list` too): only the dev meshes made of closed parts, whose `mc`
+references have no single-sided sheet for the detector to take for a defect;
+docs/benchmarks.md uses the first 6.
 
 Every row takes the same meshes: those of the first `--meshes` dev meshes that every `--refs`
 folder has a reference of (so a folder of references of closed meshes only picks those).  A
@@ -116,6 +121,8 @@ def main(argv=None):
     ap.add_argument("--out", default="bench_out/scaling")
     ap.add_argument("--timeout", type=float, default=1800, help="seconds per mesh before it counts as not finished")
     ap.add_argument("--list", action="store_true", help="print the dev meshes' paths and stop")
+    ap.add_argument("--closed", action="store_true",
+                    help="only dev meshes made of closed parts (the manifest's boundary_edges = 0)")
     ap.add_argument("--one", nargs=2, metavar=("MESH", "REF"), help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args.one:
@@ -124,7 +131,7 @@ def main(argv=None):
     from bench.detection_bench import dev_meshes
     from bench.repair_bench import build
 
-    paths = dev_meshes(Path(args.data), args.meshes)
+    paths = dev_meshes(Path(args.data), args.meshes, closed=args.closed)
     # every row takes the same meshes: those every --refs folder has a reference of
     paths = [p for p in paths if all((Path(r.split("=", 1)[1]) / Path(p).name).exists() for r in args.refs)]
     if args.list:

@@ -131,13 +131,13 @@ def main(argv=None):
     from bench.detection_bench import dev_meshes
     from bench.repair_bench import build
 
+    rows = [("subdivided", None)] + [tuple(r.split("=", 1)) for r in args.refs]
     paths = dev_meshes(Path(args.data), args.meshes, closed=args.closed)
     # every row takes the same meshes: those every --refs folder has a reference of
-    paths = [p for p in paths if all((Path(r.split("=", 1)[1]) / Path(p).name).exists() for r in args.refs)]
+    paths = [p for p in paths if all((Path(f) / Path(p).name).exists() for _, f in rows[1:])]
     if args.list:
         print("\n".join(paths))
         return
-    rows = [("subdivided", None)] + [tuple(r.split("=", 1)) for r in args.refs]
     root = Path(args.out)
     results = {}
     for name, folder in rows:

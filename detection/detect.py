@@ -193,13 +193,18 @@ def seed_reference_cache(cache: dict, transform: Similarity, reference_unit: Pol
     (see `detect`), so that the detections share its structures (Embree BVH, triangle index)
     with the caller's own queries of the same mesh object instead of building their own."""
     cache.clear()
-    cache[(transform.center.tobytes(), transform.scale)] = (reference_unit, ReferenceSurface(reference_unit))
+    cache[_frame_key(transform)] = (reference_unit, ReferenceSurface(reference_unit))
+
+
+def _frame_key(transform: Similarity) -> tuple:
+    """A `reference_cache` entry's key: the unit-sphere frame it was made in."""
+    return transform.center.tobytes(), transform.scale
 
 
 def _reference_scene(reference: PolyMesh, transform: Similarity, cache: dict | None):
     """The reference in the unit-sphere frame and its Embree scene, from `cache` when the
     frame is the one it holds."""
-    key = (transform.center.tobytes(), transform.scale)
+    key = _frame_key(transform)
     if cache is not None and key in cache:
         return cache[key]
     ref_u = transform.apply_mesh(reference)

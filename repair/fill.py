@@ -22,7 +22,7 @@ from polymesh.graph import open_half_edges
 from polymesh.sampling import sample_surface
 
 from .fit import FIT_TOLERANCE, PROJECTIONS, decimate_on, decimation_tolerance, fit_fill
-from .gate import Patch, face_budget, faces_equivalent, patch_area
+from .gate import Patch, fill_room, patch_area
 from .holes import HoleLoop, fill_new_openings, target_loops, with_islands
 
 # interior fill edges longer than one of these times the rim's mean edge are split (up to 3
@@ -114,8 +114,7 @@ def _fill(mesh: PolyMesh, target: np.ndarray, keep: list[HoleLoop], reference, p
     # against a dense reference a fill refined onto it takes its density: decimated into the
     # face budget, each collapse kept as near the reference as the mesh's own faces there are
     allv = np.concatenate([mesh.vertices, new_v])
-    area = patch_area(allv, fill) + (patch_area(mesh.vertices, mesh.faces[target]) if with_target else 0.0)
-    room = face_budget(len(target), gate, faces_equivalent(mesh, target, area)) - (len(target) if with_target else 0)
+    room = fill_room(mesh, target, patch_area(allv, fill), with_target, gate)
     decimated = reference is not None and len(fill) > room
     if decimated:
         fixed = np.r_[np.ones(n_v, bool), np.concatenate(pinned)]

@@ -209,6 +209,16 @@ def face_budget(target_faces: int, cfg: GateConfig, equivalent: float = 0.0) -> 
     return int(max(cfg.face_budget * max(target_faces, equivalent), target_faces + cfg.face_budget_extra))
 
 
+def fill_room(mesh: PolyMesh, target: np.ndarray, fill_area: float, keeps_target: bool, cfg: GateConfig) -> int:
+    """How many faces a fill of `fill_area` may have within the face budget: the budget of its
+    patch (the fill and, where the patch `keeps_target`'s faces as they are, those faces too)
+    less the target faces it keeps."""
+    kept = len(target) if keeps_target else 0
+    if keeps_target:
+        fill_area += patch_area(mesh.vertices, mesh.faces[target])
+    return face_budget(len(target), cfg, faces_equivalent(mesh, target, fill_area)) - kept
+
+
 def faces_equivalent(mesh: PolyMesh, target: np.ndarray, area: float) -> float:
     """`area` in faces of the size the mesh has at the target (its faces' median area)."""
     a = face_areas(mesh)[np.asarray(target, dtype=np.int64)]

@@ -43,7 +43,7 @@ from polymesh.graph import (face_adjacency, open_half_edges, rim_cycles, triangl
 from polymesh.proximity import TriangleIndex, mesh_index, segment_distance, segments_along
 
 from .fit import FIT_TOLERANCE, decimate_on, decimation_tolerance, fit_strip
-from .gate import Patch, face_budget, faces_equivalent, patch_area
+from .gate import Patch, fill_room, patch_area
 from .holes import circular_runs, fill_new_openings, loose_piece, target_loops
 from .liepa import triangulate_loop
 
@@ -484,14 +484,6 @@ def _manifold(tris: np.ndarray, chains: list) -> bool:
     return not np.isin(own[:, 0] * m + own[:, 1], (e[:, 0] * m + e[:, 1])[count > 1]).any()
 
 
-def _room(mesh: PolyMesh, target: np.ndarray, area: float, rebuild: bool, gate: GateConfig) -> int:
-    """How many triangles a graft's fill of this `area` may have: the face budget of the patch
-    (the fill and, unless it is rebuilt, the target's faces kept) less the target's faces kept."""
-    if not rebuild:
-        area += patch_area(mesh.vertices, mesh.faces[target])
-    return face_budget(len(target), gate, faces_equivalent(mesh, target, area)) - (0 if rebuild else len(target))
-
-
 def _stitch(mesh: PolyMesh, target: np.ndarray, reference, F: np.ndarray, W: np.ndarray, Vx: np.ndarray,
             chains: list, keys: list, rebuild: bool, flat_deg: float, gate: GateConfig, distance=None,
             rim_keys=None, seams=None) -> GraftResult:
@@ -613,7 +605,7 @@ def _stitch(mesh: PolyMesh, target: np.ndarray, reference, F: np.ndarray, W: np.
     fill = collapse_flat(allv, fill, fixed, flat_deg)
     # against a dense reference the piece has its density: decimated into the face budget,
     # each collapse kept as near the reference as the mesh's own faces there are
-    room = _room(mesh, target, patch_area(allv, fill), rebuild, gate)
+    room = fill_room(mesh, target, patch_area(allv, fill), not rebuild, gate)
     if gate.graft_density > 0 and len(fill) > gate.graft_density * max(room, 1):
         return GraftResult.refused(f"the graft has {len(fill)} triangles where it is not flat, over "
                                    f"{gate.graft_density:g} times the {room} the face budget leaves")

@@ -18,6 +18,9 @@ class TokenizerConfig(Overridable):
     bits: int = 8            # coordinate quantization (ours: chosen by bench/tokenizer_bench.py, docs/benchmarks.md)
     frame: str = "region"    # "region": the region's own bounding cube; "mesh": the whole mesh's unit sphere (paper)
     frame_margin: float = 0.05  # region frame: cube half-side = (1 + margin) * half the largest extent
+    order: str = "sorted"    # target face order: "sorted" (paper: bottom to top, each face from its lowest
+                             # vertex) or "front" (ours: an advancing front from the rim, each face starting
+                             # with the front's lowest edge; closed and welded by construction)
 
     @property
     def levels(self) -> int:

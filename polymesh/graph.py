@@ -337,6 +337,16 @@ def region_boundary_vertices(mesh: PolyMesh, region) -> np.ndarray:
     return np.unique(he[_shared_edges(mesh, region)[inv]])
 
 
+def region_rim(mesh: PolyMesh, region) -> np.ndarray:
+    """(R, 2) half-edges (from, to) of `region`'s faces, in their winding order, on an edge
+    shared with a face outside the region: the rim a patch that replaces the region must
+    traverse the same way (edges on the mesh's own border are not in it)."""
+    he, face_of = directed_edges(mesh)
+    _, inv, _ = edge_groups(mesh)
+    inside = _mask(mesh.n_faces, region)[face_of]
+    return he[inside & _shared_edges(mesh, region)[inv]]
+
+
 def _shared_edges(mesh: PolyMesh, region) -> np.ndarray:
     """Per undirected edge (`edge_groups` order): is it used both by a face of `region` and
     by a face outside it?"""

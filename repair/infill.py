@@ -62,7 +62,7 @@ class MeshFIMRepairer:
         self.model, self.cfgs, _ = load_checkpoint(path, device)
         self.model.eval()
         self.sampling = sampling
-        self.sampler = Sampler.from_config(self.model, sampling)
+        self.sampler = Sampler.from_config(self.model, sampling, order=self.cfgs["tokenizer"].order)
         self.device = device
         self.path = path
 
@@ -73,7 +73,7 @@ class MeshFIMRepairer:
         other = object.__new__(MeshFIMRepairer)
         other.__dict__.update(self.__dict__)
         other.sampling = self.sampling.override(**kw)
-        other.sampler = Sampler.from_config(self.model, other.sampling)
+        other.sampler = Sampler.from_config(self.model, other.sampling, order=self.cfgs["tokenizer"].order)
         return other
 
     def _surface(self, mesh: PolyMesh, target, ctx, reference: PolyMesh, r_tris, ex):

@@ -134,20 +134,22 @@ def test_augmentation_moves_context_but_keeps_the_seam_shared():
     assert clouds["pc_gt"].shape == (DataConfig().n_points, 3) and np.abs(clouds["pc_gt"]).max() <= 1.25
 
 
-def one_batch(mesh=None, seed=0, n=1, pointer=True):
+def one_batch(mesh=None, seed=0, n=1, pointer=True, order="sorted"):
     mesh = mesh or cube_sphere(6)
     rng = np.random.default_rng(seed)
     items = []
     while len(items) < n:
-        ex = random_example(mesh, rng, TOK, DATA, SMALL.n_queries, SMALL.max_tgt_faces)
+        ex = random_example(mesh, rng, TOK.override(order=order), DATA, SMALL.n_queries, SMALL.max_tgt_faces)
         if ex is not None:
             items.append(ex)
     return items, collate(items, 128, pointer=pointer)
 
 
-@pytest.mark.parametrize("pointer", [False, True])
-def test_loss_mask_covers_exactly_target_and_eos(pointer):
-    items, b = one_batch(n=3, pointer=pointer)
+@pytest.mark.parametrize("pointer, order", [(False, "sorted"), (True, "sorted"), (True, "front")])
+def test_loss_mask_covers_exactly_target_and_eos(pointer, order):
+    """In front order the grammar decides a face's first two corners, the PAD after a border
+    block's [eos] and the last [eos]: those carry no label."""
+    items, b = one_batch(mesh=grid_plane(5) if order == "front" else None, n=4, pointer=pointer, order=order)
     _, eos = special_tokens(128)
     Ft1 = b["tgt"].shape[1]
     lab = b["labels"].reshape(len(items), Ft1, 12)
@@ -155,15 +157,73 @@ def test_loss_mask_covers_exactly_target_and_eos(pointer):
         ft = len(ex.tgt)
         expect = np.zeros((Ft1, 12), bool)
         expect[:ft] = True
-        expect[ft, 0] = True
+        expect[ft, 0] = order == "sorted"
         if pointer:  # the two slots after a copied vertex's first token are determined by it
             expect[:ft] &= ~(b["copied"][i, :ft] & (np.arange(12) % 3 != 0))
         else:
             assert not b["copied"][i].any()
+        if order == "front":
+            expect[:ft, :6] = False
+            border = ex.tgt[:, 6] == eos
+            expect[:ft, 7:][border] = False
+            assert np.array_equal(lab[i, :ft, 6][border], np.full(border.sum(), eos))
         assert np.array_equal(lab[i] != -100, expect)
-        assert lab[i, ft, 0] == eos
+        if order == "sorted":
+            assert lab[i, ft, 0] == eos
+    if order == "front":
+        assert any((ex.tgt[:, 6] == eos).any() for ex, _ in items)     # border blocks were exercised
         assert np.array_equal(np.where(b["copied"][i, :ft], ex.tgt, lab[i, :ft]) * expect[:ft],
                               ex.tgt * expect[:ft]) or pointer
+
+
+@pytest.mark.parametrize("mesh_kind", ["closed", "open", "triangles"])
+def test_front_order_lays_every_target_face_once_from_the_fronts_lowest_edge(mesh_kind):
+    """Replaying the blocks: each starts with the front's lowest edge (a border block exactly
+    where that edge is on the mesh's own border), the faces are the target's with their
+    winding, and the front is empty after the last block."""
+    from polymesh.graph import grow, region_rim
+    from repair.fim.tokenizer import edge_rank
+
+    mesh = grid_plane(6) if mesh_kind == "open" else cube_sphere(5)
+    if mesh_kind == "triangles":
+        mesh = PolyMesh(mesh.vertices, np.concatenate([mesh.faces[:, [0, 1, 2]], mesh.faces[:, [0, 2, 3]]]))
+    target = grow(mesh, [3 if mesh_kind == "open" else 40], 2)
+    frame = Frame.region(mesh.vertices[np.unique(mesh.faces[target])], TokenizerConfig(bits=8))
+    context = np.concatenate(bfs_rings(mesh, target, 3)[1:])
+    ex = encode(mesh.vertices, mesh.faces[context], mesh.faces[target], region_boundary_vertices(mesh, target),
+                frame, rim=region_rim(mesh, target), order="front")
+    pad, eos = special_tokens(256)
+    tok = [tuple(t) for t in frame.quantize(mesh.vertices).tolist()]
+    used = np.unique(mesh.faces[target])
+    assert len({tok[v] for v in used}) == len(used)        # one triple per vertex: faces compare exactly
+    border = {(tok[a], tok[b]) for f in mesh.faces[target].tolist() for a, b in zip(f, f[1:] + f[:1])}
+    front = {tuple(map(tuple, e)) for e in ex.front.reshape(-1, 2, 3).tolist()}
+    assert len(front) == len(region_rim(mesh, target)) > 0
+    faces, n_border = [], 0
+    for blk in ex.tgt.tolist():
+        vs = [tuple(blk[i:i + 3]) for i in range(0, 12, 3) if blk[i] < pad]
+        assert (vs[0], vs[1]) == min(front, key=edge_rank)
+        if blk[6] == eos:                                  # a border block: no face of the mesh beyond it
+            assert (vs[1], vs[0]) in border and len(vs) == 2 and blk[7:] == [pad] * 5
+            front.discard((vs[0], vs[1]))
+            n_border += 1
+            continue
+        faces.append(vs)
+        for e in zip(vs, vs[1:] + vs[:1]):
+            front.symmetric_difference_update({e} if e in front else {(e[1], e[0])})
+    assert not front
+    assert (n_border > 0) == (mesh_kind == "open")
+    want = [[tok[v] for v in f if v >= 0] for f in mesh.faces[target].tolist()]
+    assert cycles_of(faces) == cycles_of(want)
+
+
+def cycles_of(faces):
+    """Polygons (lists of hashable corners) as rotation-normalized cycles, winding kept, sorted."""
+    out = []
+    for f in faces:
+        k = f.index(min(f))
+        out.append(tuple(f[k:] + f[:k]))
+    return sorted(out)
 
 
 # --- network ----------------------------------------------------------------------------------
@@ -202,12 +262,14 @@ def test_gate_starts_near_sigmoid_minus_4():
     assert float((z_hat - z_gt).abs().max()) < 0.03 * float(z_gt.abs().max())
 
 
-@pytest.mark.parametrize("ctx_tokens, retries, pointer", [(False, 0, True), (True, 0, True), (True, 2, True),
-                                                        (False, 0, False), (False, 2, False)])
-def test_kv_cache_decoding_equals_full_recomputation(ctx_tokens, retries, pointer):
+@pytest.mark.parametrize("ctx_tokens, retries, pointer, order", [
+    (False, 0, True, "sorted"), (True, 0, True, "sorted"), (True, 2, True, "sorted"),
+    (False, 0, False, "sorted"), (False, 2, False, "sorted"), (False, 2, True, "front")])
+def test_kv_cache_decoding_equals_full_recomputation(ctx_tokens, retries, pointer, order):
     """With retries, every face is drawn 3 times (no face can reach a share of 1.01) and the
     token cache is rewritten each time: the draws that stand still equal the full pass.  A
-    model without the pointer (every vertex spelled out) decodes the same way."""
+    model without the pointer (every vertex spelled out) decodes the same way, and so does the
+    front order's grammar."""
     from repair.fim.surface import SurfaceCells
 
     torch.manual_seed(2)
@@ -215,11 +277,11 @@ def test_kv_cache_decoding_equals_full_recomputation(ctx_tokens, retries, pointe
     if pointer:
         with torch.no_grad():
             m.ptr_q.weight.mul_(30)     # make copies likely so the pointer path is exercised too
-    items, b = one_batch(seed=3, n=1)
+    items, b = one_batch(seed=3, n=1, order=order)
     ex, clouds = items[0]
     bt = to_torch(collate(items, 128, with_labels=False, pointer=pointer), "cpu")
     every_cell = SurfaceCells(np.arange(128 ** 3), 128, np.zeros((0, 3)), np.zeros((0, 3), np.int64))
-    r = Sampler(m, face_retries=retries, face_on_share=1.01).generate(
+    r = Sampler(m, face_retries=retries, face_on_share=1.01, order=order).generate(
         bt, k=1, temperature=0.0, max_faces=8, record=True, surface=every_cell if retries else None)[0]
     assert len(r["blocks"]) >= 2
     ex2 = Example(ex.ctx, ex.ctx_bdry, r["blocks"], ex.cand, ex.cand_bdry, ex.ctx_inc, ex.frame, ex.ctx_vid)
@@ -255,6 +317,82 @@ def test_sampled_blocks_obey_the_grammar():
             real = [tuple(v) for v in blk.tolist() if v[0] != pad]
             assert len(real) >= 3 and len(set(real)) == len(real) and real[0] == min(real)
             assert all(v[0] == pad for v in blk.tolist()[len(real):])
+
+
+@pytest.mark.parametrize("mesh_kind", ["closed", "open", "triangles"])
+def test_front_grammar_accepts_the_true_target_token_by_token_and_then_only_eos(mesh_kind):
+    """The sampler's front grammar and the tokenizer's front order agree: every token of the
+    true target (copies through the pointer) is allowed where it comes, the first two corners
+    of each face are the only choice there, and after the last block only [eos] is."""
+    from repair.fim.sample import _Cand
+
+    mesh = grid_plane(6) if mesh_kind == "open" else cube_sphere(6)
+    if mesh_kind == "triangles":
+        mesh = PolyMesh(mesh.vertices, np.concatenate([mesh.faces[:, [0, 1, 2]], mesh.faces[:, [0, 2, 3]]]))
+    items, _ = one_batch(mesh=mesh, seed=7, n=3, order="front")
+    torch.manual_seed(0)
+    sampler = Sampler(MeshFIM(SMALL).eval(), order="front")
+    pad, eos = special_tokens(128)
+    n_border = 0
+    for ex, clouds in items:
+        bt = to_torch(collate([(ex, clouds)], 128, with_labels=False), "cpu")
+        st = sampler._prefill(bt, 1, len(ex.tgt) + 1)
+        c = _Cand(front=set(st.front))
+        for j, blk in enumerate(ex.tgt.tolist()):
+            for slot in range(12):
+                ok = sampler._allowed_front(c, st, None)
+                if slot < 6:
+                    assert ok.sum() == 1                   # the front's lowest edge: no choice
+                if c.forced:
+                    choice = c.forced[0]
+                elif slot % 3 == 0 and blk[slot] < pad and tuple(blk[slot:slot + 3]) in sampler._slots(c, st):
+                    choice = sampler.L + 2 + sampler._slots(c, st)[tuple(blk[slot:slot + 3])]
+                else:
+                    choice = blk[slot]
+                assert ok[choice], (j, slot)
+                sampler._apply(c, choice, st.cand_tok, st.n_ctx, slot)
+            assert c.cur == blk
+            n_border += blk[6] == eos
+            sampler._close_face(st, [c], j)
+        ok = sampler._allowed_front(c, st, None)
+        assert ok[eos] and ok.sum() == 1 and not c.front
+    assert (n_border > 0) == (mesh_kind == "open")
+
+
+def test_front_decoding_ends_only_welded_to_the_rim_and_open_only_at_its_border_blocks():
+    """The shipped model decoded in front order (K = 6, sampled): every patch that ends,
+    with the context around it, traverses no half-edge twice, uses no edge more than twice,
+    and leaves open exactly the edges of its border blocks."""
+    from repair.fim.train import load_checkpoint
+    from repair.infill import DEFAULT_WEIGHTS
+
+    m, cfgs, _ = load_checkpoint(DEFAULT_WEIGHTS)
+    mesh = cube_sphere(6)
+    rng = np.random.default_rng(11)
+    pad, eos = special_tokens(256)
+    sampler = Sampler(m, order="front")
+    ended = 0
+    for _ in range(2):
+        ex, clouds = random_example(mesh, rng, cfgs["tokenizer"].override(order="front"), cfgs["data"], 64, 64)
+        bt = to_torch(collate([(ex, clouds)], 256, with_labels=False), "cpu")
+        ctx = [[tuple(b[i:i + 3]) for i in range(0, 12, 3) if b[i] < pad] for b in ex.ctx.tolist()]
+        rim = [tuple(map(tuple, e)) for e in ex.front.reshape(-1, 2, 3).tolist()]
+        for r in sampler.generate(bt, k=6, temperature=0.8, top_p=0.95, max_faces=2 * len(ex.tgt) + 8, seed=3):
+            if not r["ended"]:
+                continue
+            ended += 1
+            blocks = r["blocks"].tolist()
+            faces = [[tuple(b[i:i + 3]) for i in range(0, 12, 3) if b[i] < pad] for b in blocks if b[6] != eos]
+            border = {frozenset((tuple(b[:3]), tuple(b[3:6]))) for b in blocks if b[6] == eos}
+            he = [e for f in faces for e in zip(f, f[1:] + f[:1])]
+            he_all = he + [e for f in ctx for e in zip(f, f[1:] + f[:1])]
+            assert len(set(he_all)) == len(he_all)                 # wound coherently with the context
+            count: dict = {}
+            for e in he_all:
+                count[frozenset(e)] = count.get(frozenset(e), 0) + 1
+            assert all(n <= 2 for n in count.values())
+            assert {frozenset(e) for e in he + rim if count[frozenset(e)] == 1} == border
+    assert ended >= 3
 
 
 def eos_hungry():
@@ -371,6 +509,11 @@ def test_resuming_from_exported_weights_warms_the_learning_rate_up_again(tmp_pat
     want = [lr_at(s, cfg, 9) * min(1.0, (s - 4 + 1) / 2) for s in range(4, 9)]
     assert np.allclose([r["lr"] for r in recs], want, rtol=1e-12)
     assert recs[0]["lr"] < lr_at(4, cfg, 9) and recs[-1]["lr"] == lr_at(8, cfg, 9)
+    # the same weights go on in the front order (the model's shape is the checkpoint's)
+    train(None, data, steps=6, resume=tmp_path / "w.pt", out=tmp_path / "c.pt", progress=False,
+          overrides={"tokenizer": {"order": "front", "bits": 5}})
+    cfgs = configs_from_dict(torch.load(tmp_path / "c.pt", weights_only=True)["configs"])
+    assert cfgs["tokenizer"].order == "front" and cfgs["tokenizer"].bits == 7
 
 
 def test_exported_weights_are_the_fp16_rounding_and_load_into_the_model(small_ckpt, tmp_path):

@@ -9,7 +9,7 @@ from polymesh.collapse import collapse_flat
 from polymesh.graph import boundary_edges, nonmanifold_edges, triangle_outlines
 from polymesh.triangulate import face_areas, triangle_normals, triangulate
 
-from conftest import SAMPLES, box_grid, remove_faces
+from conftest import SAMPLES, box_grid, grid_plane, remove_faces
 
 
 def mixed_mesh():
@@ -606,3 +606,14 @@ def test_unique_pairs_is_numpys_row_unique(k):
         assert np.array_equal(cnt, want[2])
         assert np.array_equal(graph.unique_pairs(p), want[0])
     assert np.array_equal(uniq[inv.reshape(-1)], p.reshape(-1, 2)) and cnt.sum() == k
+
+
+def test_region_rim_is_the_regions_half_edges_whose_other_side_is_outside():
+    from polymesh.graph import half_edges, region_rim
+    mesh = grid_plane(5)
+    target = np.array([6, 7, 11, 12, 0])         # a 2 x 2 block inside, and a corner face on the border
+    rim = {tuple(e) for e in region_rim(mesh, target).tolist()}
+    inside = {tuple(e) for e in half_edges(mesh.faces[target])[0].tolist()}
+    outside = {tuple(e) for e in half_edges(np.delete(mesh.faces, target, 0))[0].tolist()}
+    assert rim == {e for e in inside if (e[1], e[0]) in outside}
+    assert len(rim) == 8 + 2                      # the block's loop, and the corner face's two inner edges

@@ -19,7 +19,7 @@ import numpy as np
 
 from configs import DataConfig, TokenizerConfig
 from polymesh import PolyMesh
-from polymesh.graph import bfs_rings, face_adjacency, region_boundary_vertices
+from polymesh.graph import bfs_rings, face_adjacency, region_boundary_vertices, region_rim
 from polymesh.io import load
 from polymesh.sampling import sample_surface
 from polymesh.transform import Similarity
@@ -149,7 +149,8 @@ def build_example(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, tcfg:
         V = V.copy()
         V[cv] += rng.uniform(-dcfg.delta, dcfg.delta, size=(len(cv), 3))
     bdry = region_boundary_vertices(mesh, target)
-    ex = encode(V, mesh.faces[context], mesh.faces[target] if with_target else None, bdry, frame)
+    ex = encode(V, mesh.faces[context], mesh.faces[target] if with_target else None, bdry, frame,
+                rim=region_rim(mesh, target), order=tcfg.order)
     ref = reference if reference is not None else mesh
     keep = np.ones(mesh.n_faces, bool)
     keep[target] = False
@@ -182,7 +183,10 @@ def collate(items: list[tuple[Example, dict]], levels: int, with_labels: bool = 
 
     Labels: the token (or n_vocab + candidate index where the vertex is a copy) at every target
     position and at the [eos] slot; -100 elsewhere and at the two slots after a copy, which
-    the copy determines."""
+    the copy determines.  In front order (`Example.order`) the grammar decides each face's
+    first two corners (the front's lowest edge), the PAD after a border block's [eos] and the
+    last [eos] (the front is empty): no label.
+    `front` (B, R, 6) / `front_valid` (B, R): the rim in tokens (the front's start)."""
     pad, eos = special_tokens(levels)
     n_vocab = levels + 2
     B = len(items)
@@ -201,6 +205,8 @@ def collate(items: list[tuple[Example, dict]], levels: int, with_labels: bool = 
         cand=np.zeros((B, Nc, 3), np.int64), cand_bdry=np.zeros((B, Nc), bool),
         cand_valid=np.zeros((B, Nc), bool), inc=np.zeros((B, Nc, Fc), np.float32),
         new_tok=np.zeros((B, Nt, 3), np.int64), new_face=np.zeros((B, Nt), np.int64),
+        front=np.zeros((B, max(max(len(e.front) for e, _ in items), 1), 6), np.int64),
+        front_valid=np.zeros((B, max(max(len(e.front) for e, _ in items), 1)), bool),
         new_valid=np.zeros((B, Nt), bool),
         labels=np.full((B, Ft1, SLOTS), -100, np.int64),
     )
@@ -214,6 +220,7 @@ def collate(items: list[tuple[Example, dict]], levels: int, with_labels: bool = 
         out["n_tgt"][i] = ft
         nc = len(e.cand)
         out["cand"][i, :nc], out["cand_bdry"][i, :nc], out["cand_valid"][i, :nc] = e.cand, e.cand_bdry, True
+        out["front"][i, :len(e.front)], out["front_valid"][i, :len(e.front)] = e.front, True
         if nc:
             out["inc"][i, e.ctx_inc[0], e.ctx_inc[1]] = 1.0
         # new target vertices, in order of first appearance
@@ -232,6 +239,10 @@ def collate(items: list[tuple[Example, dict]], levels: int, with_labels: bool = 
             lab[cj, 3 * s + 1] = -100
             lab[cj, 3 * s + 2] = -100
             out["copied"][i, cj, 3 * s:3 * s + 3] = True
+        if e.order == "front":
+            lab[:ft, :6] = -100
+            lab[:ft, 7:][e.tgt[:, 6] == eos] = -100      # a border block: PAD after its [eos]
+            lab[ft, 0] = -100
     rs = out["inc"].sum(2, keepdims=True)
     out["inc"] = out["inc"] / np.maximum(rs, 1)
     out["labels"] = out["labels"].reshape(B, Ft1 * SLOTS)

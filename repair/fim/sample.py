@@ -20,6 +20,15 @@ sequences:
   traverse that edge against the face already on it, so the patch is manifold and wound like
   the rim by construction;
 - with `surface` (repair/fim/surface.py), a new vertex only in a cell the reference crosses.
+
+In front order (a model trained with TokenizerConfig.order = "front") the grammar is the
+advancing front's instead (`_allowed_front`): each face's first two corners are the front's
+lowest edge, copied; its other corners are front vertices or new ones, with every
+edge either on the front (it leaves the front) or no edge of the mesh yet (it joins the front
+reversed); [eos] in the third corner's place leaves the edge open (a border block: the edge
+leaves the front); the last [eos] exactly when the front is empty.  A patch that ends is
+manifold along its edges, welded to the rim and wound like it by construction, and closed
+where no border block opened it.
 """
 from __future__ import annotations
 
@@ -29,6 +38,7 @@ import numpy as np
 import torch
 
 from .model import SLOTS, MeshFIM
+from .tokenizer import edge_rank
 
 NEG = float("-inf")
 
@@ -51,6 +61,7 @@ class _Cand:
     done: bool = False
     ended: bool = False                            # reached [eos] (not cut by the face cap)
     stuck: bool = False                            # stopped where the grammar allowed nothing
+    front: set = field(default_factory=set)        # front order: directed edges still to be matched
 
     def face_state(self) -> "_FaceState":
         """What drawing one face changes (the finished blocks and the vertex lists change only
@@ -94,6 +105,8 @@ class _Decoding:
     bdry: frozenset
     rim: frozenset
     ctx_edges: tuple | None
+    front: frozenset = frozenset()      # front order: the rim as the patch traverses it
+    slot_of: dict = field(default_factory=dict)     # context triple -> its pointer slot
 
 
 def _block_edges(blk, pad: int, boundary=None) -> list:
@@ -138,7 +151,12 @@ def _lex_ge(a, b, strict=False) -> bool:
 class Sampler:
     def __init__(self, model: MeshFIM, cover_boundary: bool = False, strict_order: bool = True,
                  stop_when_closed: bool = False, face_retries: int = 0, face_on_share: float = 0.75, retry_temperature: float = 0.8,
-                 manifold: bool = False):
+                 manifold: bool = False, order: str = "sorted"):
+        if order not in ("sorted", "front"):
+            raise ValueError(f"unknown face order {order!r} (sorted, front)")
+        if order == "front" and not model.cfg.pointer:
+            raise ValueError("front order names front vertices by the pointer: a pointer model is needed")
+        self.front = order == "front"
         self.cover_boundary, self.strict_order = cover_boundary, strict_order
         self.manifold = manifold and model.cfg.pointer
         # a finished face with less than face_on_share of its lattice points on (or next to)
@@ -152,11 +170,13 @@ class Sampler:
         self.PAD, self.EOS = model.PAD, model.EOS
 
     @classmethod
-    def from_config(cls, model: MeshFIM, sc) -> "Sampler":
-        """A sampler with the grammar switches of a `configs.SamplingConfig`."""
+    def from_config(cls, model: MeshFIM, sc, order: str = "sorted") -> "Sampler":
+        """A sampler with the grammar switches of a `configs.SamplingConfig`, for a model
+        trained in `order` (its TokenizerConfig.order)."""
         return cls(model, cover_boundary=sc.cover_boundary, strict_order=sc.strict_order,
                    stop_when_closed=sc.stop_when_closed, face_retries=sc.face_retries,
-                   face_on_share=sc.face_on_share, retry_temperature=sc.temperature, manifold=sc.manifold)
+                   face_on_share=sc.face_on_share, retry_temperature=sc.temperature, manifold=sc.manifold,
+                   order=order)
 
     # --- caches -------------------------------------------------------------------------
     @staticmethod
@@ -266,6 +286,65 @@ class Sampler:
                 ok[L + 2 + a] = True
         return ok
 
+    def _allowed_front(self, c: _Cand, st: "_Decoding", surface):
+        """The advancing front's grammar at the next slot (same mask layout as `_allowed`)."""
+        L, PAD, EOS = self.L, self.PAD, self.EOS
+        n_slots = st.n_slots
+        s = len(c.cur)
+        ok = np.zeros(L + 2 + n_slots, bool)
+        if c.forced:
+            ok[c.forced[0]] = True
+            return ok
+        if s == 0 and not c.front:
+            ok[EOS] = True                  # the front is closed: the patch is whole
+            return ok
+        v, k = divmod(s, 3)
+        if s in (0, 3):                     # the front's lowest edge: its two ends, copied
+            slot = self._slots(c, st).get(min(c.front, key=edge_rank)[v])
+            if slot is not None and slot < n_slots:
+                ok[L + 2 + slot] = True
+            return ok                       # (nothing allowed: a front vertex the pointer cannot name)
+        n = st.ctx_edges[1]
+
+        def edge_ok(a, b) -> bool:          # on the front, or no edge of the mesh yet
+            e = frozenset((a, b))
+            return (a, b) in c.front or (n.get(e, 0) == 0 and c.edges.get(e, 0) == 0)
+
+        face_verts = [tuple(c.cur[3 * i:3 * i + 3]) for i in range(s // 3)]
+        part = c.cur[3 * v:s]
+        coords = np.ones(L, bool)
+        if k == 2:                          # a new vertex is none of the vertices the pointer names
+            bad = set(face_verts) | set(self._slots(c, st))
+            for t in bad:
+                if tuple(t[:2]) == tuple(part):
+                    coords[t[2]] = False
+        if surface is not None:
+            coords &= surface.allowed(part)
+        ok[:L] = coords
+        if s == 6:
+            ok[EOS] = True                  # no face on this edge: a border of the patch
+        if s == 9:                          # a triangle: its closing edge back to the first corner
+            ok[PAD] = edge_ok(face_verts[2], face_verts[0])
+        if k == 0:
+            on_front = {t for e in c.front for t in e}
+            for t, a in self._slots(c, st).items():
+                if a >= n_slots or t not in on_front or t in face_verts or not edge_ok(face_verts[-1], t):
+                    continue
+                if v == 3 and not edge_ok(t, face_verts[0]):
+                    continue
+                ok[L + 2 + a] = True
+        return ok
+
+    @staticmethod
+    def _slots(c: _Cand, st: "_Decoding") -> dict:
+        """Vertex triple -> pointer slot of every vertex the pointer can name now: the context's
+        and the new vertices of finished faces."""
+        out = dict(st.slot_of)
+        for i, (t, f) in enumerate(zip(c.new, c.new_face)):
+            if f < len(c.blocks):
+                out[t] = st.n_ctx + i
+        return out
+
     # --- decoding -----------------------------------------------------------------------
     @torch.no_grad()
     def generate(self, b: dict, k: int = 1, temperature: float = 0.0, top_p: float = 1.0,
@@ -282,7 +361,7 @@ class Sampler:
         gen = torch.Generator(device="cpu").manual_seed(seed)
         max_faces = min(max_faces or self.cfg.max_tgt_faces, self.cfg.max_tgt_faces)
         st = self._prefill(b, k, max_faces)
-        cands = [_Cand() for _ in range(k)]
+        cands = [_Cand(front=set(st.front)) for _ in range(k)]
         logs = [[] for _ in range(k)]
         retries = self.face_retries if surface is not None else 0     # redraws need the cells
         for j in range(max_faces + 1):
@@ -353,14 +432,19 @@ class Sampler:
         all_tok = b["cand"][0, :nc_all].cpu().numpy()
         n_ctx = nc_all if cfg.pointer else 0
         rim = self._rim(b) if self.stop_when_closed else frozenset()
-        ctx_edges = self._ctx_edges(b) if self.manifold else None
+        ctx_edges = self._ctx_edges(b) if self.manifold or self.front else None
+        front = frozenset()
+        if self.front:
+            fr = b["front"][0][b["front_valid"][0]].cpu().numpy().reshape(-1, 2, 3).tolist()
+            front = frozenset((tuple(a), tuple(b_)) for a, b_ in fr if a != b_)
         bdry = frozenset(tuple(int(x) for x in t) for t in all_tok[b["cand_bdry"][0, :nc_all].cpu().numpy()])
         n_slots = n_ctx + 4 * max_faces if cfg.pointer else 0   # pointer choices after the L + 2 tokens
         keys = torch.zeros(k, n_slots, cfg.d_tok, device=dev, dtype=dtype)
         if cfg.pointer and n_ctx:
             keys[:, :n_ctx] = ctx_keys[0, :n_ctx]
+        slot_of = {tuple(int(x) for x in t): i for i, t in enumerate(all_tok[:n_ctx].tolist())}
         return _Decoding(dev, dtype, Fc, fc, tc, fvalid, tvalid, tpos, zk, h_last, keys, all_tok[:n_ctx], n_ctx,
-                         n_slots, bdry, rim, ctx_edges)
+                         n_slots, bdry, rim, ctx_edges, front, slot_of)
 
     def _draw_face(self, st: "_Decoding", up, cands: list, kept: list, logs: list, temp: float, top_p: float,
                    gen, surface, record: bool) -> list:
@@ -393,7 +477,8 @@ class Sampler:
                 if c.done:
                     chosen.append((self.PAD, False))
                     continue
-                ok = self._allowed(c, st.cand_tok, st.n_ctx, st.n_slots, st.bdry, surface, st.ctx_edges)
+                ok = (self._allowed_front(c, st, surface) if self.front else
+                      self._allowed(c, st.cand_tok, st.n_ctx, st.n_slots, st.bdry, surface, st.ctx_edges))
                 if s % 3 != 0 or not cfg.pointer:
                     ok[self.L + 2:] = False
                 lg = logits[i].float().masked_fill(~torch.from_numpy(ok).to(dev), NEG)
@@ -422,7 +507,7 @@ class Sampler:
         other row keeps its draw (fed the same tokens again, so the token cache they share is
         rewritten as it was).  Whether any is drawn again."""
         again = [i for i, c in enumerate(cands) if kept[i] is None and not c.done and len(c.cur) == SLOTS
-                 and surface.face_share(self._corners(c)) < self.face_on_share]
+                 and c.cur[6] != self.EOS and surface.face_share(self._corners(c)) < self.face_on_share]
         if not again:
             return False
         for i in range(len(cands)):
@@ -454,6 +539,12 @@ class Sampler:
         for i, c in enumerate(cands):
             if c.done or len(c.cur) != SLOTS:
                 continue
+            if self.front and c.cur[6] == self.EOS:      # a border block: its edge leaves the front
+                c.blocks.append(list(c.cur))
+                c.front.discard((tuple(c.cur[0:3]), tuple(c.cur[3:6])))
+                c.closed = not c.front
+                c.cur, c.copied = [], []
+                continue
             c.blocks.append(list(c.cur))
             c.used.update(tuple(c.cur[3 * vi:3 * vi + 3]) for vi in range(4))
             c.facesets.add(frozenset(tuple(c.cur[3 * vi:3 * vi + 3]) for vi in range(4)
@@ -461,7 +552,14 @@ class Sampler:
             for e in _block_edges(c.cur, self.PAD):
                 c.edges[e] = c.edges.get(e, 0) + 1
             c.dedges.update(_block_dedges(c.cur, self.PAD))
-            if self.stop_when_closed:
+            if self.front:
+                for a, b_ in _block_dedges(c.cur, self.PAD):
+                    if (a, b_) in c.front:
+                        c.front.discard((a, b_))
+                    else:
+                        c.front.add((b_, a))
+                c.closed = not c.front
+            elif self.stop_when_closed:
                 c.closed = closes_hole(c.edges, st.rim)
             for vi in range(4):
                 t = tuple(c.cur[3 * vi:3 * vi + 3])
@@ -521,6 +619,11 @@ class Sampler:
             c.cur.append(tok)
             c.copied.append(c.copied[-1] if c.copied else False)
             return tok, c.copied[-1]
+        if t == EOS and self.front and s == 6:     # a border block: [eos], then PAD to its end
+            c.cur.append(EOS)
+            c.copied.append(False)
+            c.forced = [PAD] * (SLOTS - 1 - s)
+            return EOS, False
         if t == EOS:
             c.done = c.ended = True
             return EOS, False

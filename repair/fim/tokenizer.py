@@ -10,6 +10,14 @@ j+1 never sorts before the block of face j.  The FIM sequence is
 where the sentinels live at the face level of the hourglass and [eos] is the first token
 of the block after the last target face.
 
+With `order="front"` (TokenizerConfig.order) the target is an advancing front from the rim
+instead: the front starts as the rim (the region's half-edges shared with the context, as the
+patch must traverse them); each face starts with the front's lowest edge (`edge_rank`), so its
+first two corners are known before it is drawn; the face's edges that are on the front leave
+it and its other edges join it reversed; the front is empty exactly after the last face.  A
+front edge no face takes (the mesh's own border) is a border block: the edge's two corners,
+then [eos] where the third corner would be; the edge leaves the front.
+
 Weld in token space: a generated vertex whose three tokens equal a context vertex's tokens
 IS that context vertex (its exact input coordinates are kept), so the seam is exact even
 when the input is not on the quantization grid.  The pointer targets follow the same rule:
@@ -17,7 +25,7 @@ a target vertex equal to an earlier vertex (context, or earlier in the target) i
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -143,6 +151,78 @@ def face_blocks(vtok: np.ndarray, faces4: np.ndarray, levels: int):
     return blocks[srt], rot[srt], kept[srt]
 
 
+def edge_rank(edge) -> tuple:
+    """The front's order of a directed edge (a, b) of vertex triples: by its lower end, then
+    its higher one (YXZ), then its direction.  The front's lowest edge starts the next face."""
+    a, b = edge
+    return (a, b, 0) if a <= b else (b, a, 1)
+
+
+def front_blocks(vtok: np.ndarray, faces4: np.ndarray, rim: np.ndarray, levels: int, named=frozenset()):
+    """Token blocks of target faces in advancing-front order from the rim: vtok (V, 3) vertex
+    tokens, faces4 (G, 4), rim (R, 2) half-edges (vertex ids) the patch traverses -> (blocks
+    (G', 12), vertex id of each block corner (G', 4)), each block starting at its front edge
+    (a border block where no face takes it); None where the target is no patch the front can
+    lay from the rim (a face wound against its neighbour, a non-manifold edge, a face the
+    front never reaches, a corner that is an existing vertex off the front: `named`, the
+    context's triples, and earlier faces' corners are existing).
+
+    Corners that quantize onto an earlier corner of the same face are merged; a face left with
+    fewer than 3 distinct vertices is dropped, as in `face_blocks`."""
+    pad, eos = special_tokens(levels)
+    trip = [tuple(t) for t in np.asarray(vtok).tolist()]
+    polys = []
+    for f in np.asarray(faces4).tolist():
+        vs, seen = [], set()
+        for v in f:
+            if v >= 0 and trip[v] not in seen:
+                seen.add(trip[v])
+                vs.append(v)
+        if len(vs) >= 3:
+            polys.append(vs)
+    owner: dict = {}
+    for i, vs in enumerate(polys):
+        for a, b in zip(vs, vs[1:] + vs[:1]):
+            owner.setdefault((trip[a], trip[b]), []).append(i)
+    front = {(trip[a], trip[b]) for a, b in np.asarray(rim).reshape(-1, 2).tolist() if trip[a] != trip[b]}
+    done: set = set()                      # undirected edges with both their faces
+    seen_before: set = set()               # corners of the faces laid so far
+    used = [False] * len(polys)
+    blocks, ids = [], []
+    while front:
+        e = min(front, key=edge_rank)
+        i = next((i for i in owner.get(e, ()) if not used[i]), None)
+        if i is None:                      # no face on this side: a border of the patch
+            front.discard(e)
+            done.add(frozenset(e))
+            blocks.append(list(e[0]) + list(e[1]) + [eos] + [pad] * 5)
+            ids.append([-1] * VERTS)
+            continue
+        used[i] = True
+        vs = polys[i]
+        r = next(k for k in range(len(vs)) if (trip[vs[k]], trip[vs[(k + 1) % len(vs)]]) == e)
+        vs = vs[r:] + vs[:r]
+        on_front = {t for edge in front for t in edge}
+        if any(trip[v] not in on_front and (trip[v] in named or trip[v] in seen_before) for v in vs[2:]):
+            return None
+        seen_before.update(trip[v] for v in vs)
+        for a, b in zip(vs, vs[1:] + vs[:1]):
+            ta, tb = trip[a], trip[b]
+            if (ta, tb) in front:
+                front.discard((ta, tb))
+                done.add(frozenset((ta, tb)))
+            elif (tb, ta) in front or frozenset((ta, tb)) in done:
+                return None
+            else:
+                front.add((tb, ta))
+        blk = [x for v in vs for x in trip[v]] + [pad] * (3 * (VERTS - len(vs)))
+        blocks.append(blk)
+        ids.append(vs + [-1] * (VERTS - len(vs)))
+    if not all(used):
+        return None
+    return np.array(blocks, np.int64).reshape(-1, SLOTS), np.array(ids, np.int64).reshape(-1, VERTS)
+
+
 @dataclass
 class Example:
     """One FIM example in tokens, plus what the pointer and the decoder need.
@@ -151,7 +231,8 @@ class Example:
     boundary vertices; cand (Nc, 3) the distinct context vertex triples in order of first
     appearance (pointer candidates); cand_bdry (Nc,) boundary flag; ctx_inc (2, n) pairs
     (candidate, context face) for key pooling; frame; ctx_vid (Nc,) one input vertex id per
-    candidate (for welding back)."""
+    candidate (for welding back); front (R, 6) the rim in tokens, each half-edge as the patch
+    traverses it (the advancing front's start); order: the target's face order."""
 
     ctx: np.ndarray
     ctx_bdry: np.ndarray
@@ -161,14 +242,20 @@ class Example:
     ctx_inc: np.ndarray
     frame: Frame
     ctx_vid: np.ndarray
+    front: np.ndarray = field(default_factory=lambda: np.zeros((0, 6), np.int64))
+    order: str = "sorted"
 
 
 def encode(vertices: np.ndarray, ctx_faces: np.ndarray, tgt_faces: np.ndarray,
-           boundary: np.ndarray, frame: Frame, ctx_vertices: np.ndarray | None = None) -> Example:
+           boundary: np.ndarray, frame: Frame, ctx_vertices: np.ndarray | None = None,
+           rim: np.ndarray | None = None, order: str = "sorted") -> Example:
     """Tokenize a context (faces (Fc, k)) and a target (faces (Ft, k), may be empty) over one
     vertex array.  `boundary` holds the vertex ids of the exposed boundary.  `ctx_vertices`
     (optional) gives the context's coordinates (context augmentation) while the target keeps
-    the exact ones."""
+    the exact ones.  `rim` (R, 2): the half-edges the patch traverses (`graph.region_rim`);
+    `order` "front" lays the target from it (no target blocks where it cannot)."""
+    if order not in ("sorted", "front"):
+        raise ValueError(f"unknown face order {order!r} (sorted, front)")
     L = frame.levels
     vtok = frame.quantize(vertices)
     ctok = vtok if ctx_vertices is None else frame.quantize(ctx_vertices)
@@ -198,11 +285,16 @@ def encode(vertices: np.ndarray, ctx_faces: np.ndarray, tgt_faces: np.ndarray,
     pref = np.argsort(~isb, kind="stable")[::-1]             # boundary corners written last
     cand_vid[corner_cand[pref]] = vids[pref]
     inc = np.unique(np.stack([corner_cand, faceof]), axis=1) if n else np.zeros((2, 0), np.int64)
+    rim = np.zeros((0, 2), np.int64) if rim is None else np.asarray(rim, np.int64).reshape(-1, 2)
+    front = ctok[rim].reshape(-1, 6)
+    tgt = np.zeros((0, SLOTS), np.int64)
     if tgt_faces is not None and len(tgt_faces):
-        tgt, _, _ = face_blocks(vtok, split_faces(tgt_faces)[0], L)
-    else:
-        tgt = np.zeros((0, SLOTS), np.int64)
-    return Example(ctx, ctx_bdry, tgt, cand, cand_bdry, inc, frame, cand_vid)
+        if order == "front":
+            laid = front_blocks(vtok, split_faces(tgt_faces)[0], rim, L, {tuple(t) for t in cand.tolist()})
+            tgt = laid[0] if laid is not None else tgt
+        else:
+            tgt, _, _ = face_blocks(vtok, split_faces(tgt_faces)[0], L)
+    return Example(ctx, ctx_bdry, tgt, cand, cand_bdry, inc, frame, cand_vid, front, order)
 
 
 def pointer_targets(ex: Example, levels: int) -> np.ndarray:
@@ -220,7 +312,7 @@ def pointer_targets(ex: Example, levels: int) -> np.ndarray:
         intro = []
         for s in range(VERTS):
             t = tuple(trip[j, s].tolist())
-            if t[0] == pad:
+            if t[0] >= pad:                # padding, or the [eos] of a border block
                 continue
             if t in lut:
                 out[j, s] = lut[t]

@@ -152,7 +152,8 @@ def train(model_spec: str, data, steps: int | None = None, out="ckpt.pt", resume
           device="cpu", progress=True, overrides: dict | None = None, stop_after: int | None = None,
           max_seconds: float | None = None) -> dict:
     """Train (or resume) and return the last step's record.  `overrides`: {"model": {...}, ...}
-    (on resume only "train" settings apply: the model is the checkpoint's);
+    (on resume only "train" settings and the tokenizer's face `order` apply: the model is the
+    checkpoint's, and the order changes what it is taught, not its shape);
     `stop_after`: stop (with a checkpoint) after that many steps of this call, as if killed;
     `max_seconds`: stop (with a checkpoint) after the step that reaches this much time."""
     device = torch.device(device)
@@ -161,6 +162,8 @@ def train(model_spec: str, data, steps: int | None = None, out="ckpt.pt", resume
         start = int(ck["step"])
         if (overrides or {}).get("train"):
             cfgs["train"] = cfgs["train"].override(**overrides["train"])
+        if "order" in (overrides or {}).get("tokenizer", {}):
+            cfgs["tokenizer"] = cfgs["tokenizer"].override(order=overrides["tokenizer"]["order"])
     else:
         cfgs = load_preset(model_spec)
         for k, v in (overrides or {}).items():

@@ -22,8 +22,9 @@ def test_the_gpu_run_trains_from_a_checkpoint_by_the_clock_and_resumes(small_ckp
     assert (out / "meshfim-tiny.pt").is_file() and len((out / "log.jsonl").read_text().splitlines()) == 1
     again = ["--out", str(out), "--from", str(out / "ckpt.pt"), "--minutes", "0", "--steps", str(start + 50),
              "--data", str(data), "--device", "cpu", "--workers", "0"]
-    assert main(again) == 0
-    assert json.loads((out / "summary.json").read_text())["end_step"] == start + 2
+    assert main(again + ["--order", "front"]) == 0
+    second = json.loads((out / "summary.json").read_text())
+    assert second["end_step"] == start + 2 and (first["order"], second["order"]) == ("sorted", "front")
     ck = torch.load(out / "ckpt.pt", map_location="cpu", weights_only=True)
     assert ck["opt"] is not None and ck["step"] == start + 2
 

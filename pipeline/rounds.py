@@ -127,7 +127,7 @@ def repair_mesh(mesh: PolyMesh, reference: PolyMesh, det_cfg: DetectConfig = Det
         seen = seen_inverted(cur_u, det.clusters, det_cfg.tau_bp)
         if suspects:
             seen = np.array([f for f in seen if _corners(cur.faces[f]) not in suspects], dtype=np.int64)
-        holed = _hole_faces(cur_u, ref_queries, gate_cfg.reference_gap) if cfg.holes_first else None
+        holed = hole_faces(cur_u, ref_queries, gate_cfg.reference_gap) if cfg.holes_first else None
         accepted = []
         for gi, grp in enumerate(groups):
             rec["regions"].append(_repair_region(grp, _round_seed(cfg.seed, r, gi), cur_u, frame, ref_u, ref_queries,
@@ -202,7 +202,7 @@ def _repair_region(grp, seed: int, cur_u: PolyMesh, frame: Similarity, ref_u: Po
         if name in ("liepa", "refill") and not cfg.liepa:
             continue
         t = time.perf_counter()
-        patches = _propose(name, cur_u, target, context, ref_u, ref_queries, gate_cfg, cfg, meshfim, seed, seen,
+        patches = propose(name, cur_u, target, context, ref_u, ref_queries, gate_cfg, cfg, meshfim, seed, seen,
                            closed)
         made = time.perf_counter() - t
         secs["generate"] += made
@@ -257,7 +257,7 @@ def _defer_rebuilds(accepted: list, regions: list) -> list:
     return [(t, w) for t, w in accepted if w.repairer not in REBUILDS]
 
 
-def _hole_faces(mesh_u: PolyMesh, ref_queries, gap: float) -> np.ndarray:
+def hole_faces(mesh_u: PolyMesh, ref_queries, gap: float) -> np.ndarray:
     """Per face: does it border a hole (an open edge the reference does not share)?"""
     he, fo = open_half_edges(mesh_u)
     out = np.zeros(mesh_u.n_faces, bool)
@@ -321,7 +321,7 @@ def _clashes(mesh_u, accepted, target, welded) -> bool:
     return bool(key(nonmanifold_edges(both)) - key(nonmanifold_edges(mesh_u)))
 
 
-def _propose(name, mesh_u, target, context, ref_u, ref_queries, gate_cfg, cfg, meshfim, seed, seen=None,
+def propose(name, mesh_u, target, context, ref_u, ref_queries, gate_cfg, cfg, meshfim, seed, seen=None,
              closed=None):
     """Candidate patches of one repairer, best first; None when it does not apply.  `seen`:
     faces the detector saw turned away (flip-back tries reversing them too, first);

@@ -515,17 +515,17 @@ def test_repair_takes_alg2_region_settings(tmp_path):
 
 
 def test_at_a_hole_the_fill_is_tried_before_the_flip_back():
-    """`_hole_faces` marks the faces along a hole's rim and not those along the mesh's own
+    """`hole_faces` marks the faces along a hole's rim and not those along the mesh's own
     outline (which the reference shares); a region holding them tries the hole fills (graft,
     Liepa, in their own order) before the flip-back, and every other region keeps the
     configured order."""
     from conftest import grid_plane, remove_faces
-    from pipeline.rounds import _hole_faces, _order
+    from pipeline.rounds import hole_faces, _order
     from repair.reference import ReferenceQueries
 
     clean = grid_plane(8)
     damaged = remove_faces(clean, [27])
-    holed = _hole_faces(damaged, ReferenceQueries(clean), 0.01)
+    holed = hole_faces(damaged, ReferenceQueries(clean), 0.01)
     rim = np.flatnonzero([np.isin(f, clean.faces[27]).sum() == 2 for f in damaged.faces])
     assert set(np.flatnonzero(holed)) == set(rim) and len(rim) == 4
     order = RoundsConfig().repairers

@@ -97,6 +97,7 @@ def main(argv=None) -> int:
                 if welded is not None:
                     rec["faces"] = int(len(welded.faces))
                     rec["chamfer"] = chamfer(mesh_u, welded, ref_q, seed)
+                    rec["seal_faces"] = int(welded.info.get("seal_faces", 0))   # MeshFIM's cracks closed by Liepa
                 results.append(rec)
                 if out:
                     out.write(json.dumps(rec) + "\n")
@@ -119,8 +120,9 @@ def main(argv=None) -> int:
     for name in rows:
         both = [(r, graft[key(r)]) for r in by[name] if r["passed"] and key(r) in graft]
         wins = sum(m["chamfer"] < g["chamfer"] and m["faces"] <= g["faces"] for m, g in both)
+        sealed = sum(r.get("seal_faces", 0) > 0 for r in by[name] if r["passed"])
         print(f"{name}: where it and the graft both pass ({len(both)} regions), nearer the reference with no more "
-              f"faces on {wins}")
+              f"faces on {wins}; {sealed} of its passing patches have cracks sealed by Liepa's fill (repair/seal.py)")
         reasons = {}
         for r in by[name]:
             if not r["passed"]:

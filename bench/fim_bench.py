@@ -44,17 +44,19 @@ def chamfer(mesh_u: PolyMesh, patch, ref_q: ReferenceQueries, seed: int) -> floa
 
 
 def first_passing(name, mesh_u, grp, ref_u, ref_q, gate_cfg, cfg, meshfim, seed):
-    """(patch that passed or None, reason of the first refusal, seconds)."""
+    """(patch that passed or None, reason of the first refusal, seconds, MeshFIM candidates
+    that reached [eos])."""
     t = time.perf_counter()
     target, context = np.asarray(grp.target), np.asarray(grp.context)
     patches = propose(name, mesh_u, target, context, ref_u, ref_q, gate_cfg, cfg, meshfim, seed) or []
+    ended = sum(bool(p.info.get("ended")) for p in patches if "seal_faces" not in p.info)
     reason = "no candidate" if not patches else None
     for p in patches:
         res, welded = gate_mod.check(mesh_u, target, context, p, ref_q, gate_cfg, seed=seed)
         if res.ok:
-            return welded, None, time.perf_counter() - t
+            return welded, None, time.perf_counter() - t, ended
         reason = reason or res.reason
-    return None, reason, time.perf_counter() - t
+    return None, reason, time.perf_counter() - t, ended
 
 
 def main(argv=None) -> int:
@@ -90,10 +92,12 @@ def main(argv=None) -> int:
             seed = 1000 * i + gi
             for name in [*CLASSICAL, *rows]:
                 fim = rows.get(name)
-                welded, reason, secs = first_passing("meshfim" if fim else name, mesh_u, grp, ref_u, ref_q,
+                welded, reason, secs, ended = first_passing("meshfim" if fim else name, mesh_u, grp, ref_u, ref_q,
                                                      gate_cfg, cfg, fim, seed)
                 rec = {"mesh": n, "region": gi, "repairer": name, "target_faces": int(len(grp.target)),
                        "passed": welded is not None, "reason": reason, "seconds": round(secs, 2)}
+                if fim:
+                    rec["ended"] = ended
                 if welded is not None:
                     rec["faces"] = int(len(welded.faces))
                     rec["chamfer"] = chamfer(mesh_u, welded, ref_q, seed)
@@ -121,6 +125,8 @@ def main(argv=None) -> int:
         both = [(r, graft[key(r)]) for r in by[name] if r["passed"] and key(r) in graft]
         wins = sum(m["chamfer"] < g["chamfer"] and m["faces"] <= g["faces"] for m, g in both)
         sealed = sum(r.get("seal_faces", 0) > 0 for r in by[name] if r["passed"])
+        print(f"{name}: candidates that reached [eos]: {sum(r['ended'] for r in by[name])} of "
+              f"{cfg.K * len(by[name])} ({cfg.K} per region)")
         print(f"{name}: where it and the graft both pass ({len(both)} regions), nearer the reference with no more "
               f"faces on {wins}; {sealed} of its passing patches have cracks sealed by Liepa's fill (repair/seal.py)")
         reasons = {}

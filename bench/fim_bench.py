@@ -6,7 +6,8 @@ through the gate as the rounds would; the first that passes stands for its repai
 
 Printed per repairer: the regions it fixes, its faces per target face, its one-way Chamfer
 distance (mean distance of 2,000 points on the patch to the reference, unit-sphere frame) and
-its seconds per region; then, per MeshFIM row, on the regions where MeshFIM and the graft
+its seconds per region (MeshFIM's target: the region's faces along the hole and
+`RoundsConfig.fim_hole_rings` rings, as the rounds give it); then, per MeshFIM row, on the regions where MeshFIM and the graft
 both pass: where MeshFIM's patch is nearer the reference with no more faces.
 
     .venv/bin/python -m bench.fim_bench --set bench_out/repair/set [--meshes N]
@@ -31,6 +32,7 @@ from polymesh import PolyMesh, load
 from polymesh.sampling import sample_surface
 from polymesh.transform import Similarity, used_vertices
 from repair import gate as gate_mod
+from repair.infill import hole_target
 from repair.reference import ReferenceQueries
 
 CLASSICAL = ("graft", "liepa")
@@ -43,11 +45,10 @@ def chamfer(mesh_u: PolyMesh, patch, ref_q: ReferenceQueries, seed: int) -> floa
     return float(ref_q.distance(pts, 1.0).mean()) if len(pts) else float("nan")
 
 
-def first_passing(name, mesh_u, grp, ref_u, ref_q, gate_cfg, cfg, meshfim, seed):
+def first_passing(name, mesh_u, target, context, ref_u, ref_q, gate_cfg, cfg, meshfim, seed):
     """(patch that passed or None, reason of the first refusal, seconds, MeshFIM candidates
     that reached [eos])."""
     t = time.perf_counter()
-    target, context = np.asarray(grp.target), np.asarray(grp.context)
     patches = propose(name, mesh_u, target, context, ref_u, ref_q, gate_cfg, cfg, meshfim, seed) or []
     ended = sum(bool(p.info.get("ended")) for p in patches if "seal_faces" not in p.info)
     reason = "no candidate" if not patches else None
@@ -65,6 +66,8 @@ def main(argv=None) -> int:
     ap.add_argument("--meshes", type=int, default=0, help="the first N hole meshes (0: all)")
     ap.add_argument("--compare", action="append", default=[], metavar="LABEL=CKPT")
     ap.add_argument("--out", type=Path, default=None, help="one JSON line per region and repairer")
+    ap.add_argument("--hole-rings", type=int, default=RoundsConfig().fim_hole_rings,
+                    help="MeshFIM's target at a hole: the faces along it and this many rings (-1: the region)")
     args = ap.parse_args(argv)
     from repair.infill import DEFAULT_WEIGHTS, MeshFIMRepairer
 
@@ -72,7 +75,8 @@ def main(argv=None) -> int:
     for item in args.compare or [f"shipped={DEFAULT_WEIGHTS}"]:
         label, _, ckpt = item.partition("=")
         rows[f"meshfim {label}"] = MeshFIMRepairer(ckpt)
-    det_cfg, reg_cfg, gate_cfg, cfg = DetectConfig(), RegionConfig(), GateConfig(), RoundsConfig()
+    det_cfg, reg_cfg, gate_cfg = DetectConfig(), RegionConfig(), GateConfig()
+    cfg = RoundsConfig(fim_hole_rings=args.hole_rings)
     truth = json.loads((args.set / "truth.json").read_text())
     names = [n for n, t in truth.items() if t["kind"] == "hole"]
     names = names[:args.meshes] if args.meshes else names
@@ -90,11 +94,16 @@ def main(argv=None) -> int:
             if not holed[np.asarray(grp.target)].any():
                 continue
             seed = 1000 * i + gi
+            region, region_ctx = np.asarray(grp.target), np.asarray(grp.context)
             for name in [*CLASSICAL, *rows]:
                 fim = rows.get(name)
-                welded, reason, secs, ended = first_passing("meshfim" if fim else name, mesh_u, grp, ref_u, ref_q,
-                                                     gate_cfg, cfg, fim, seed)
-                rec = {"mesh": n, "region": gi, "repairer": name, "target_faces": int(len(grp.target)),
+                target, context = region, region_ctx
+                if fim:                    # the rounds' MeshFIM target at a hole (RoundsConfig.fim_hole_rings)
+                    target = hole_target(mesh_u, region, holed, cfg.fim_hole_rings)
+                    context = np.union1d(region_ctx, np.setdiff1d(region, target))
+                welded, reason, secs, ended = first_passing("meshfim" if fim else name, mesh_u, target, context,
+                                                            ref_u, ref_q, gate_cfg, cfg, fim, seed)
+                rec = {"mesh": n, "region": gi, "repairer": name, "target_faces": int(len(target)),
                        "passed": welded is not None, "reason": reason, "seconds": round(secs, 2)}
                 if fim:
                     rec["ended"] = ended
@@ -123,11 +132,12 @@ def main(argv=None) -> int:
     graft = {key(r): r for r in by.get("graft", []) if r["passed"]}
     for name in rows:
         both = [(r, graft[key(r)]) for r in by[name] if r["passed"] and key(r) in graft]
-        wins = sum(m["chamfer"] < g["chamfer"] and m["faces"] <= g["faces"] for m, g in both)
+        wins = sum(m["chamfer"] < g["chamfer"] and m["faces"] - m["target_faces"] <= g["faces"] - g["target_faces"]
+                   for m, g in both)
         sealed = sum(r.get("seal_faces", 0) > 0 for r in by[name] if r["passed"])
         print(f"{name}: candidates that reached [eos]: {sum(r['ended'] for r in by[name])} of "
               f"{cfg.K * len(by[name])} ({cfg.K} per region)")
-        print(f"{name}: where it and the graft both pass ({len(both)} regions), nearer the reference with no more "
+        print(f"{name}: where it and the graft both pass ({len(both)} regions), nearer the reference adding no more "
               f"faces on {wins}; {sealed} of its passing patches have cracks sealed by Liepa's fill (repair/seal.py)")
         reasons = {}
         for r in by[name]:

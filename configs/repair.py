@@ -70,6 +70,9 @@ class RoundsConfig(Overridable):
     # all fail
     repairers: tuple = ("flip", "graft", "liepa", "regraft", "refill", "meshfim", "drop")
     K: int = 8                    # MeshFIM candidates per region, judged by the gate
+    fim_hole_rings: int = 1       # MeshFIM's target at a hole: the region's faces along the hole and this many
+                                  # rings around them (ours: the tiny model learned 3-32-face targets, a hole's
+                                  # 3-ring region has up to hundreds); -1: the whole region (the paper's)
     seal: bool = True             # ... then the same with their cracks closed by Liepa (ours, repair/seal.py)
     liepa: bool = True            # the classical fills (liepa, refill) as a last resort
     defer_rebuilds: bool = True   # in a round where a flip-back or a hole fill is accepted, the

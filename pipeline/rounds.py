@@ -34,6 +34,7 @@ from repair.drop import drop_candidates
 from repair.flip import flip_candidates
 from repair.fill import fill_candidates, refill_candidates
 from repair.graft import graft_candidates
+from repair.infill import hole_target
 from repair.reference import ReferenceQueries
 from repair.seal import seal
 
@@ -198,12 +199,19 @@ def _repair_region(grp, seed: int, cur_u: PolyMesh, frame: Similarity, ref_u: Po
     entry = {"target_faces": int(len(target)), "center": frame.invert(
         cur_u.face_centroids()[target].mean(0)).tolist(), "tried": [], "fixed_by": None}
     closed = {lp for _, w in accepted for lp in w.info.get("loops", ())}   # holes closed this round
-    for name in _order(cfg.repairers, holed is not None and holed[target].any()):
+    region, region_ctx = target, context
+    for name in _order(cfg.repairers, holed is not None and holed[region].any()):
         if name in ("liepa", "refill") and not cfg.liepa:
             continue
+        target, context = region, region_ctx
+        if name == "meshfim" and holed is not None:     # at a hole, a target the size the model learned
+            target = hole_target(cur_u, region, holed, cfg.fim_hole_rings)
+            context = np.union1d(region_ctx, np.setdiff1d(region, target))
+            if len(target) < len(region):
+                entry["meshfim_target_faces"] = int(len(target))
         t = time.perf_counter()
         patches = propose(name, cur_u, target, context, ref_u, ref_queries, gate_cfg, cfg, meshfim, seed, seen,
-                           closed)
+                          closed)
         made = time.perf_counter() - t
         secs["generate"] += made
         if patches is None:
@@ -234,7 +242,7 @@ def _repair_region(grp, seed: int, cur_u: PolyMesh, frame: Similarity, ref_u: Po
         if best is not None and best.ok:
             entry["fixed_by"] = name
             entry["faces_out"] = int(len(accepted[-1][1].faces))
-            entry["faces_added"] = entry["faces_out"] - entry["target_faces"]
+            entry["faces_added"] = entry["faces_out"] - int(len(target))
             entry["face_budget"] = best.face_budget
             break
     return entry

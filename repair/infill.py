@@ -188,6 +188,22 @@ class MeshFIMRepairer:
         return Scored(patch, matched, boundary, ovf, ch, ovf > gate_cfg.theta_ovf)
 
 
+def hole_target(mesh: PolyMesh, target: np.ndarray, holed: np.ndarray, rings: int) -> np.ndarray:
+    """MeshFIM's target in a region at a hole (ours): the region's faces along the hole
+    (`holed`, per face) and `rings` BFS rings around them within the region; the whole region
+    where none of its faces is along a hole, or with rings = -1.  The rest of the region
+    becomes context the patch is welded to."""
+    from polymesh.graph import bfs_rings
+
+    target = np.asarray(target, dtype=np.int64)
+    seeds = target[np.asarray(holed)[target]]
+    if rings < 0 or len(seeds) == 0:
+        return target
+    inside = np.zeros(mesh.n_faces, bool)
+    inside[target] = True
+    return np.sort(np.concatenate(bfs_rings(mesh, seeds, rings, within=inside)))
+
+
 class InfillError(ValueError):
     """A target that cannot be infilled (one line, for the command's exit code 2)."""
 

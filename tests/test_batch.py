@@ -536,6 +536,29 @@ def test_at_a_hole_the_fill_is_tried_before_the_flip_back():
     assert _order(("flip", "drop"), True) == ("flip", "drop")
 
 
+def test_meshfims_target_at_a_hole_is_the_regions_faces_along_it_and_rings_around_them():
+    """`hole_target`: the faces along the hole plus `rings` rings, never outside the region;
+    the whole region with rings = -1 or where no face of it is along a hole."""
+    from conftest import grid_plane, remove_faces
+    from polymesh.graph import grow
+    from pipeline.rounds import hole_faces
+    from repair.infill import hole_target
+    from repair.reference import ReferenceQueries
+
+    clean = grid_plane(10)
+    damaged = remove_faces(clean, [44])                 # one face out of the sheet's middle
+    holed = hole_faces(damaged, ReferenceQueries(clean), 0.01)
+    rim = np.flatnonzero(holed)
+    region = grow(damaged, rim, 3)
+    assert np.array_equal(hole_target(damaged, region, holed, 0), rim)
+    one = hole_target(damaged, region, holed, 1)
+    assert np.array_equal(one, grow(damaged, rim, 1)) and len(rim) < len(one) < len(region)
+    assert np.array_equal(hole_target(damaged, one, holed, 4), one)          # never beyond the region
+    assert np.array_equal(hole_target(damaged, region, holed, -1), region)
+    far = np.setdiff1d(np.arange(damaged.n_faces), grow(damaged, rim, 4))[:6]
+    assert np.array_equal(hole_target(damaged, far, holed, 1), far)
+
+
 def test_a_round_with_a_fix_defers_its_region_rebuilds():
     """Where a flip-back or a hole fill (graft, Liepa) is accepted, the round's refills,
     regrafts and drops wait (a region may only look broken through the defect being fixed);

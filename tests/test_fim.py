@@ -392,6 +392,7 @@ def test_front_decoding_ends_only_welded_to_the_rim_and_open_only_at_its_border_
                 count[frozenset(e)] = count.get(frozenset(e), 0) + 1
             assert all(n <= 2 for n in count.values())
             assert {frozenset(e) for e in he + rim if count[frozenset(e)] == 1} == border
+            assert border.isdisjoint({frozenset(e) for e in rim})    # a rim edge is never left open
     assert ended >= 3
 
 

@@ -26,7 +26,8 @@ advancing front's instead (`_allowed_front`): each face's first two corners are 
 lowest edge, copied; its other corners are front vertices or new ones, with every
 edge either on the front (it leaves the front) or no edge of the mesh yet (it joins the front
 reversed); [eos] in the third corner's place leaves the edge open (a border block: the edge
-leaves the front); the last [eos] exactly when the front is empty.  A patch that ends is
+leaves the front; never a rim edge, which a target face always takes); the last [eos] exactly
+when the front is empty.  A patch that ends is
 manifold along its edges, welded to the rim and wound like it by construction, and closed
 where no border block opened it.
 """
@@ -321,8 +322,8 @@ class Sampler:
         if surface is not None:
             coords &= surface.allowed(part)
         ok[:L] = coords
-        if s == 6:
-            ok[EOS] = True                  # no face on this edge: a border of the patch
+        if s == 6:                          # no face on this edge: a border of the patch, never on
+            ok[EOS] = (face_verts[0], face_verts[1]) not in st.front     # the rim (a context face is there)
         if s == 9:                          # a triangle: its closing edge back to the first corner
             ok[PAD] = edge_ok(face_verts[2], face_verts[0])
         if k == 0:

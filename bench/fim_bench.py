@@ -99,8 +99,7 @@ def main(argv=None) -> int:
                 fim = rows.get(name)
                 target, context = region, region_ctx
                 if fim:                    # the rounds' MeshFIM target at a hole (RoundsConfig.fim_hole_rings)
-                    target = hole_target(mesh_u, region, holed, cfg.fim_hole_rings)
-                    context = np.union1d(region_ctx, np.setdiff1d(region, target))
+                    target, context = hole_target(mesh_u, region, region_ctx, holed, cfg.fim_hole_rings)
                 welded, reason, secs, ended = first_passing("meshfim" if fim else name, mesh_u, target, context,
                                                             ref_u, ref_q, gate_cfg, cfg, fim, seed)
                 rec = {"mesh": n, "region": gi, "repairer": name, "target_faces": int(len(target)),

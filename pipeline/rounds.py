@@ -205,8 +205,7 @@ def _repair_region(grp, seed: int, cur_u: PolyMesh, frame: Similarity, ref_u: Po
             continue
         target, context = region, region_ctx
         if name == "meshfim" and holed is not None:     # at a hole, a target the size the model learned
-            target = hole_target(cur_u, region, holed, cfg.fim_hole_rings)
-            context = np.union1d(region_ctx, np.setdiff1d(region, target))
+            target, context = hole_target(cur_u, region, region_ctx, holed, cfg.fim_hole_rings)
             if len(target) < len(region):
                 entry["meshfim_target_faces"] = int(len(target))
         t = time.perf_counter()

@@ -188,20 +188,22 @@ class MeshFIMRepairer:
         return Scored(patch, matched, boundary, ovf, ch, ovf > gate_cfg.theta_ovf)
 
 
-def hole_target(mesh: PolyMesh, target: np.ndarray, holed: np.ndarray, rings: int) -> np.ndarray:
-    """MeshFIM's target in a region at a hole (ours): the region's faces along the hole
-    (`holed`, per face) and `rings` BFS rings around them within the region; the whole region
-    where none of its faces is along a hole, or with rings = -1.  The rest of the region
-    becomes context the patch is welded to."""
-    from polymesh.graph import bfs_rings
+def hole_target(mesh: PolyMesh, target: np.ndarray, context: np.ndarray, holed: np.ndarray,
+                rings: int) -> tuple[np.ndarray, np.ndarray]:
+    """MeshFIM's (target, context) in a region at a hole (ours): the region's faces along the
+    hole (`holed`, per face) and `rings` BFS rings around them within the region, with the
+    rest of the region added to the context the patch is welded to; the region as it is where
+    none of its faces is along a hole, or with rings = -1."""
+    from polymesh.graph import grow
 
     target = np.asarray(target, dtype=np.int64)
     seeds = target[np.asarray(holed)[target]]
     if rings < 0 or len(seeds) == 0:
-        return target
+        return target, np.asarray(context, dtype=np.int64)
     inside = np.zeros(mesh.n_faces, bool)
     inside[target] = True
-    return np.sort(np.concatenate(bfs_rings(mesh, seeds, rings, within=inside)))
+    sub = grow(mesh, seeds, rings, within=inside)
+    return sub, np.union1d(context, np.setdiff1d(target, sub))
 
 
 class InfillError(ValueError):

@@ -537,8 +537,9 @@ def test_at_a_hole_the_fill_is_tried_before_the_flip_back():
 
 
 def test_meshfims_target_at_a_hole_is_the_regions_faces_along_it_and_rings_around_them():
-    """`hole_target`: the faces along the hole plus `rings` rings, never outside the region;
-    the whole region with rings = -1 or where no face of it is along a hole."""
+    """`hole_target`: the faces along the hole plus `rings` rings, never outside the region,
+    the rest of the region context; the whole region with rings = -1 or where no face of it is
+    along a hole."""
     from conftest import grid_plane, remove_faces
     from polymesh.graph import grow
     from pipeline.rounds import hole_faces
@@ -550,13 +551,15 @@ def test_meshfims_target_at_a_hole_is_the_regions_faces_along_it_and_rings_aroun
     holed = hole_faces(damaged, ReferenceQueries(clean), 0.01)
     rim = np.flatnonzero(holed)
     region = grow(damaged, rim, 3)
-    assert np.array_equal(hole_target(damaged, region, holed, 0), rim)
-    one = hole_target(damaged, region, holed, 1)
+    ctx = np.setdiff1d(grow(damaged, region, 1), region)
+    assert np.array_equal(hole_target(damaged, region, ctx, holed, 0)[0], rim)
+    one, one_ctx = hole_target(damaged, region, ctx, holed, 1)
     assert np.array_equal(one, grow(damaged, rim, 1)) and len(rim) < len(one) < len(region)
-    assert np.array_equal(hole_target(damaged, one, holed, 4), one)          # never beyond the region
-    assert np.array_equal(hole_target(damaged, region, holed, -1), region)
+    assert np.array_equal(one_ctx, np.union1d(ctx, np.setdiff1d(region, one)))   # the rest of the region
+    assert np.array_equal(hole_target(damaged, one, ctx, holed, 4)[0], one)    # never beyond the region
+    assert np.array_equal(hole_target(damaged, region, ctx, holed, -1)[0], region)
     far = np.setdiff1d(np.arange(damaged.n_faces), grow(damaged, rim, 4))[:6]
-    assert np.array_equal(hole_target(damaged, far, holed, 1), far)
+    assert np.array_equal(hole_target(damaged, far, ctx, holed, 1)[0], far)
 
 
 def test_a_round_with_a_fix_defers_its_region_rebuilds():

@@ -197,6 +197,7 @@ def collate(items: list[tuple[Example, dict]], levels: int, with_labels: bool = 
     if not pointer:  # every vertex spelled out in tokens; no candidates
         ptrs = [np.where(p == -2, -2, -1) for p in ptrs]
     Nt = max(int((p == -1).sum()) for p in ptrs)
+    R = max(max(len(e.front) for e, _ in items), 1)
     out = dict(
         ctx=np.full((B, Fc, SLOTS), pad, np.int64), ctx_bdry=np.zeros((B, Fc, SLOTS), bool),
         ctx_valid=np.zeros((B, Fc), bool),
@@ -205,8 +206,7 @@ def collate(items: list[tuple[Example, dict]], levels: int, with_labels: bool = 
         cand=np.zeros((B, Nc, 3), np.int64), cand_bdry=np.zeros((B, Nc), bool),
         cand_valid=np.zeros((B, Nc), bool), inc=np.zeros((B, Nc, Fc), np.float32),
         new_tok=np.zeros((B, Nt, 3), np.int64), new_face=np.zeros((B, Nt), np.int64),
-        front=np.zeros((B, max(max(len(e.front) for e, _ in items), 1), 6), np.int64),
-        front_valid=np.zeros((B, max(max(len(e.front) for e, _ in items), 1)), bool),
+        front=np.zeros((B, R, 6), np.int64), front_valid=np.zeros((B, R), bool),
         new_valid=np.zeros((B, Nt), bool),
         labels=np.full((B, Ft1, SLOTS), -100, np.int64),
     )

@@ -300,8 +300,9 @@ class Sampler:
             ok[EOS] = True                  # the front is closed: the patch is whole
             return ok
         v, k = divmod(s, 3)
+        slots = self._slots(c, st)
         if s in (0, 3):                     # the front's lowest edge: its two ends, copied
-            slot = self._slots(c, st).get(min(c.front, key=edge_rank)[v])
+            slot = slots.get(min(c.front, key=edge_rank)[v])
             if slot is not None and slot < n_slots:
                 ok[L + 2 + slot] = True
             return ok                       # (nothing allowed: a front vertex the pointer cannot name)
@@ -315,7 +316,7 @@ class Sampler:
         part = c.cur[3 * v:s]
         coords = np.ones(L, bool)
         if k == 2:                          # a new vertex is none of the vertices the pointer names
-            bad = set(face_verts) | set(self._slots(c, st))
+            bad = set(face_verts) | set(slots)
             for t in bad:
                 if tuple(t[:2]) == tuple(part):
                     coords[t[2]] = False
@@ -328,7 +329,7 @@ class Sampler:
             ok[PAD] = edge_ok(face_verts[2], face_verts[0])
         if k == 0:
             on_front = {t for e in c.front for t in e}
-            for t, a in self._slots(c, st).items():
+            for t, a in slots.items():
                 if a >= n_slots or t not in on_front or t in face_verts or not edge_ok(face_verts[-1], t):
                     continue
                 if v == 3 and not edge_ok(t, face_verts[0]):
@@ -432,7 +433,7 @@ class Sampler:
         nc_all = int(b["cand_valid"][0].sum())              # distinct context triples (pointer or not)
         all_tok = b["cand"][0, :nc_all].cpu().numpy()
         n_ctx = nc_all if cfg.pointer else 0
-        rim = self._rim(b) if self.stop_when_closed else frozenset()
+        rim = self._rim(b) if self.stop_when_closed and not self.front else frozenset()
         ctx_edges = self._ctx_edges(b) if self.manifold or self.front else None
         front = frozenset()
         if self.front:
@@ -552,9 +553,10 @@ class Sampler:
                                      if c.cur[3 * vi] != self.PAD))
             for e in _block_edges(c.cur, self.PAD):
                 c.edges[e] = c.edges.get(e, 0) + 1
-            c.dedges.update(_block_dedges(c.cur, self.PAD))
+            dedges = _block_dedges(c.cur, self.PAD)
+            c.dedges.update(dedges)
             if self.front:
-                for a, b_ in _block_dedges(c.cur, self.PAD):
+                for a, b_ in dedges:
                     if (a, b_) in c.front:
                         c.front.discard((a, b_))
                     else:

@@ -88,12 +88,17 @@ class DetectConfig(Overridable):
     # Open rims (ours, detection/open_rims.py): a point of an open edge of the mesh, farther
     # than open_rim_gap from every open edge of the reference, is a hole's rim when, 1 or 3
     # times open_rim_probe beyond it (on arcs about the edge), the reference has surface and
-    # the mesh has none; one hole cluster per connected group of at least open_rim_min such
-    # points, beside any raster cluster of the same hole (Alg. 2 merges their groups).
+    # the mesh has none, and its edge does not run within open_rim_seam of another face's
+    # edge (a seam or a fin); one hole cluster per connected group of at least open_rim_min
+    # such distinct points (a lone vertex, a sharp tip, only farther than open_rim_tip from
+    # the reference's open edges: a dense reference rounds tips off), beside any raster
+    # cluster of the same hole (Alg. 2 merges their groups).
     open_rims: bool = True
     open_rim_gap: float = 0.0075
     open_rim_probe: float = 0.005
     open_rim_min: int = 2
+    open_rim_seam: float = 0.0025
+    open_rim_tip: float = 0.015
     # Coverage test (beyond the paper): the reference is seen at a pixel where the mesh shows
     # nothing, or shows a surface more than `coverage_gap` farther than the reference.
     coverage: bool = True

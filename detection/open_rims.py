@@ -8,10 +8,16 @@ open edge of the mesh is on a hole's rim when
   end there: the mesh's own rims, which the reference shares, are not holes), and
 - at one of the probes 1 and 3 times `open_rim_probe` beyond the edge, on arcs about it from
   -90 to 90 degrees off its face's plane, the reference has surface and the mesh has none (an
-  unwelded seam, whose other side covers the probe, is not a hole).
+  unwelded seam, whose other side covers the probe, is not a hole), and
+- its edge does not run along an edge of another face of the mesh (`open_rim_seam`): an
+  unwelded seam or a fin (a face hinged on another part's edge at any angle), where the
+  surface goes on through the other faces; a welded dense reference goes on there too.
 
 Points are sampled along the open edges; each connected group of qualifying edges (sharing a
-vertex) is one hole cluster, on the rim itself, where Alg. 2's nearest faces are the hole's
+vertex) with at least `open_rim_min` distinct points is one hole cluster; a group that is one
+vertex (the two edges at a sharp tip share it) only where that vertex lies farther than
+`open_rim_tip` from the reference's open edges (a dense reference rounds a sharp tip off by
+about its resolution, and that tip is no hole), on the rim itself, where Alg. 2's nearest faces are the hole's
 neighbours.
 """
 from __future__ import annotations
@@ -39,6 +45,7 @@ def _covered(scene: RayScene, points: np.ndarray, normals: np.ndarray, half: flo
 
 PROBE_ANGLES = np.radians([-90.0, -60.0, -30.0, 0.0, 30.0, 60.0, 90.0])  # about the edge, 0 = in the face's plane
 PROBE_STEPS = (1.0, 3.0)                                     # times open_rim_probe beyond the edge
+BACK_TO_BACK = -0.9                  # cos between face normals: the other side of a two-sided sheet
 
 
 def _rim_probes(pts: np.ndarray, e: np.ndarray, w: np.ndarray, probe: float):
@@ -56,6 +63,48 @@ def _rim_probes(pts: np.ndarray, e: np.ndarray, w: np.ndarray, probe: float):
             owner.append(np.arange(len(pts)))
     return np.concatenate(out), np.concatenate(normals), np.concatenate(owner), \
         np.repeat(np.asarray(PROBE_STEPS) * probe / 2, len(PROBE_ANGLES) * len(pts))
+
+
+def along_other_faces(mesh_u: PolyMesh, he: np.ndarray, fo: np.ndarray, tol: float,
+                      min_cos: float = 0.985) -> np.ndarray:
+    """For each half-edge he[i] of face fo[i]: does it run along an edge of another face
+    (its points at 1/4, 1/2 and 3/4 within `tol` of one edge of a face other than fo[i],
+    within acos(min_cos) of parallel, not behind the edge on fo[i]'s side, not turned back
+    to back with fo[i])?  An unwelded seam, a T-junction or a fin: the surface goes on
+    beyond the edge through the other faces, and the edge is no end of it.  The faces of a
+    two-sided sheet's other side run along every edge of it, and a hole in one side is
+    still a hole: a face facing within BACK_TO_BACK of the opposite way does not count, nor
+    one whose centroid lies more than `tol` behind the edge (it overlaps fo[i])."""
+    out = np.zeros(len(he), dtype=bool)
+    if len(he) == 0:
+        return out
+    v = mesh_u.vertices
+    all_he, all_fo = graph.directed_edges(mesh_u)
+    A, B = v[all_he[:, 0]], v[all_he[:, 1]]
+    D = B - A
+    DL = np.maximum(np.linalg.norm(D, axis=1), 1e-12)
+    fn, cen = mesh_u.face_normals(), mesh_u.face_centroids()
+    a, b = v[he[:, 0]], v[he[:, 1]]
+    d = b - a
+    d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-12)
+    for i in range(len(he)):
+        mid = (a[i] + b[i]) / 2
+        w = mid - cen[fo[i]]
+        w -= (w @ d[i]) * d[i]                         # outward from fo[i], across the edge
+        w /= max(np.linalg.norm(w), 1e-12)
+        cand = np.nonzero((np.abs(D @ d[i]) >= min_cos * DL) & (all_fo != fo[i])
+                          & (fn[all_fo] @ fn[fo[i]] > BACK_TO_BACK) & ((cen[all_fo] - mid) @ w >= -tol))[0]
+        if len(cand) == 0:
+            continue
+        ok = True
+        for t in (0.25, 0.5, 0.75):
+            p = a[i] + t * (b[i] - a[i])
+            s = np.clip(np.einsum("ij,ij->i", p - A[cand], D[cand]) / DL[cand] ** 2, 0, 1)
+            if np.linalg.norm(A[cand] + s[:, None] * D[cand] - p, axis=1).min() > tol:
+                ok = False
+                break
+        out[i] = ok
+    return out
 
 
 def edges_in_shell(mesh_u: PolyMesh, ref_surface, mesh_scene, cfg) -> np.ndarray:
@@ -121,6 +170,11 @@ def open_rim_clusters(mesh_u: PolyMesh, ref_surface, mesh_scene, cfg) -> list[Cl
     if len(q):                                       # ... and the mesh does not
         hole[owner[~_covered(mesh_scene(), q, qn, half)]] = True
     pts, seg = pts[hole], seg[hole]
+    if cfg.open_rim_seam > 0 and len(pts):
+        edges = np.unique(seg)
+        attached = edges[along_other_faces(mesh_u, he[edges], fo[edges], cfg.open_rim_seam)]
+        keep = ~np.isin(seg, attached)
+        pts, seg = pts[keep], seg[keep]
     if len(pts) < cfg.open_rim_min:
         return []
     # connected groups of qualifying edges (sharing a vertex)
@@ -135,6 +189,10 @@ def open_rim_clusters(mesh_u: PolyMesh, ref_surface, mesh_scene, cfg) -> list[Cl
     for g in np.unique(point_lab):
         p = pts[point_lab == g]
         if len(p) < cfg.open_rim_min:
+            continue
+        distinct = len(np.unique(np.round(p / 1e-6), axis=0))             # a shared vertex is one point
+        if distinct < cfg.open_rim_min and not (
+                distinct == 1 and ref_surface.rim_distance(p[:1], cfg.open_rim_probe / 2)[0] > cfg.open_rim_tip):
             continue
         out.append(Cluster(len(p), p.mean(0), p, np.ones(len(p)), np.zeros(0, dtype=np.int64), None,
                            np.ones(len(p), dtype=bool), source="rim"))

@@ -77,3 +77,63 @@ def test_a_hole_at_a_right_angle_bend_is_found_on_every_rim_edge():
     for axis in (0, 1):
         for side in (-1, 1):   # every one of the 4 rim edges has points
             assert np.any(np.isclose(c.points[:, axis], side * mu.vertices[:, axis].max()))
+
+
+def test_a_fin_on_another_faces_edge_is_not_a_hole():
+    """A fin standing on a sheet with its own vertices on the sheet's edges (a face hinged on
+    another part): the fin's hinge is an open edge of the mesh, and a welded reference that
+    goes on through the sheet below it disagrees with the mesh beyond it, yet the surface
+    goes on there through the sheet's faces."""
+    sheet = grid_plane(8)                                   # x = 0 is a line of its edges
+    hinge = np.array([[0.0, -0.2, 0.0], [0.0, 0.2, 0.0]])
+    top = hinge[::-1] + [0.0, 0.0, 0.4]
+    fin = PolyMesh(np.concatenate([sheet.vertices, hinge, top]),
+                   np.concatenate([sheet.faces, [[81, 82, 83, 84]]]))
+    through = PolyMesh(np.concatenate([sheet.vertices, hinge - [0, 0, 0.4], top]),
+                       np.concatenate([sheet.faces, [[81, 82, 83, 84]]]))
+    mu, ru, rims = rims_of(fin, subdivide_reference(through))
+    assert rims == []
+    # the seam rule is what keeps it: without it the hinge is one rim cluster, on the hinge
+    mu, ru, rims = rims_of(fin, subdivide_reference(through), DetectConfig(open_rim_seam=0))
+    (c,) = rims
+    assert np.allclose(c.points[:, [0, 2]], mu.vertices[81, [0, 2]])
+    # a hole beside the fin is still found: its rim runs along no other face's edge
+    holed = remove_faces(fin, [0])
+    assert len(rims_of(holed, subdivide_reference(through))[2]) == 1
+
+
+def test_a_sharp_tip_the_reference_rounds_is_not_a_hole():
+    """A thin leaf whose tip the reference cuts short, between two other leaves of the
+    reference: only the tip vertex is far from the reference's rim with surface beside it,
+    one point shared by the tip's two edges, no stretch of rim."""
+    tip = PolyMesh(np.array([[-0.8, -0.1, 0.0], [0.8, 0.0, 0.0], [-0.8, 0.1, 0.0]]), np.array([[0, 1, 2]]))
+    c = 0.008                                               # the reference's tip cut 0.008 short
+    y = 0.1 * c / 1.6
+    leaves = []
+    for s in (1, -1):
+        leaves.append([[0.78, s * 0.009, 0.0], [0.85, s * 0.009, 0.0], [0.85, s * 0.05, 0.0], [0.78, s * 0.05, 0.0]])
+    v = np.concatenate([[[-0.8, -0.1, 0.0], [0.8 - c, -y, 0.0], [0.8 - c, y, 0.0], [-0.8, 0.1, 0.0]],
+                        np.reshape(leaves, (-1, 3))])
+    ref = PolyMesh(v, np.array([[0, 1, 2, 3], [4, 5, 6, 7], [11, 10, 9, 8]]))
+    assert rims_of(tip, subdivide_reference(ref))[2] == []
+    # one distinct point is what it takes to drop it: it is a cluster when one point is enough
+    (one,) = rims_of(tip, subdivide_reference(ref), DetectConfig(open_rim_min=1))[2]
+    assert np.allclose(one.points, one.points[0], atol=1e-6) and one.size == 2
+    # a lone vertex farther than open_rim_tip from the reference's rim is kept
+    (kept,) = rims_of(tip, subdivide_reference(ref), DetectConfig(open_rim_tip=0.005))[2]
+    assert np.allclose(kept.points, one.points)
+
+
+def test_a_hole_in_one_side_of_a_two_sided_sheet_is_found():
+    """Every rim edge of the hole runs along an edge of the sheet's other side, which faces
+    the other way: that is no seam, and the hole stays a hole."""
+    sheet = grid_plane(8)
+    n = sheet.n_vertices
+    two = PolyMesh(np.concatenate([sheet.vertices, sheet.vertices]),
+                   np.concatenate([sheet.faces, sheet.faces[:, ::-1] + n]))
+    holed = jitter(remove_faces(two, [27]), 1e-3, np.random.default_rng(0))
+    ref = subdivide_reference(two)
+    (c,) = rims_of(holed, ref)[2]
+    lo, hi = two.vertices[two.faces[27]].min(0), two.vertices[two.faces[27]].max(0)
+    pts = Similarity.unit_sphere(np.concatenate([ref.vertices, holed.vertices])).invert(c.points)
+    assert np.all((pts[:, :2] >= lo[:2] - 0.01) & (pts[:, :2] <= hi[:2] + 0.01))

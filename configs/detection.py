@@ -53,6 +53,11 @@ class DetectConfig(Overridable):
     # behind it.  A missing surface is farther than that from the mesh except in a band along
     # its rim; a flip shows its surface at the point's depth, and is not guarded.
     near_miss_gap: float = 0.003
+    # ... and on the reference (ours; 0 disables): a confirmed point where the mesh surface
+    # seen lies in front of the reference's hit, but the reference has a surface within
+    # ref_near_miss_gap of it along its face's normal: the ray grazed past the reference (a
+    # thin sheet seen edge-on, its dense reference a little off the face) and met its far side.
+    ref_near_miss_gap: float = 0.005
     # A broken point lies this much nearer the camera than the mesh surface its pixel shows
     # (or the pixel shows none): the mesh surface is missing there (a hole), else the mesh is
     # there facing the wrong way (a flip); the near-miss guard's "well behind" is the same.
@@ -89,10 +94,10 @@ class DetectConfig(Overridable):
     # than open_rim_gap from every open edge of the reference, is a hole's rim when, 1 or 3
     # times open_rim_probe beyond it (on arcs about the edge), the reference has surface and
     # the mesh has none, and its edge does not run within open_rim_seam of another face's
-    # edge (a seam or a fin); one hole cluster per connected group of at least open_rim_min
-    # such distinct points (a lone vertex, a sharp tip, only farther than open_rim_tip from
-    # the reference's open edges: a dense reference rounds tips off), beside any raster
-    # cluster of the same hole (Alg. 2 merges their groups).
+    # edge (a seam or a fin); within open_rim_tip of a sharp tip of the mesh's rim, which a
+    # dense reference rounds off, a point must be farther than open_rim_tip from the
+    # reference's open edges; one hole cluster per connected group of at least open_rim_min
+    # such points, beside any raster cluster of the same hole (Alg. 2 merges their groups).
     open_rims: bool = True
     open_rim_gap: float = 0.0075
     open_rim_probe: float = 0.005

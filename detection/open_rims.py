@@ -5,7 +5,9 @@ tau_bp, but it always leaves open edges where the reference surface goes on.  A 
 open edge of the mesh is on a hole's rim when
 
 - no open edge of the reference passes within `open_rim_gap` of it (the reference does not
-  end there: the mesh's own rims, which the reference shares, are not holes), and
+  end there: the mesh's own rims, which the reference shares, are not holes), nor within
+  `open_rim_tip` where the point is that near a sharp tip of the mesh's rim (a leaf's point,
+  which a dense reference rounds off by about its resolution), and
 - at one of the probes 1 and 3 times `open_rim_probe` beyond the edge, on arcs about it from
   -90 to 90 degrees off its face's plane, the reference has surface and the mesh has none (an
   unwelded seam, whose other side covers the probe, is not a hole), and
@@ -14,10 +16,7 @@ open edge of the mesh is on a hole's rim when
   surface goes on through the other faces; a welded dense reference goes on there too.
 
 Points are sampled along the open edges; each connected group of qualifying edges (sharing a
-vertex) with at least `open_rim_min` distinct points is one hole cluster; a group that is one
-vertex (the two edges at a sharp tip share it) only where that vertex lies farther than
-`open_rim_tip` from the reference's open edges (a dense reference rounds a sharp tip off by
-about its resolution, and that tip is no hole), on the rim itself, where Alg. 2's nearest faces are the hole's
+vertex) with at least `open_rim_min` points is one hole cluster, on the rim itself, where Alg. 2's nearest faces are the hole's
 neighbours.
 """
 from __future__ import annotations
@@ -25,6 +24,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from polymesh import PolyMesh, graph
 from polymesh.rays import RayScene
@@ -46,6 +46,7 @@ def _covered(scene: RayScene, points: np.ndarray, normals: np.ndarray, half: flo
 PROBE_ANGLES = np.radians([-90.0, -60.0, -30.0, 0.0, 30.0, 60.0, 90.0])  # about the edge, 0 = in the face's plane
 PROBE_STEPS = (1.0, 3.0)                                     # times open_rim_probe beyond the edge
 BACK_TO_BACK = -0.9                  # cos between face normals: the other side of a two-sided sheet
+TIP_DEG = 45.0                       # a rim's corner sharper than this is a tip a dense reference rounds
 
 
 def _rim_probes(pts: np.ndarray, e: np.ndarray, w: np.ndarray, probe: float):
@@ -63,6 +64,21 @@ def _rim_probes(pts: np.ndarray, e: np.ndarray, w: np.ndarray, probe: float):
             owner.append(np.arange(len(pts)))
     return np.concatenate(out), np.concatenate(normals), np.concatenate(owner), \
         np.repeat(np.asarray(PROBE_STEPS) * probe / 2, len(PROBE_ANGLES) * len(pts))
+
+
+def sharp_tips(mesh_u: PolyMesh, he: np.ndarray) -> np.ndarray:
+    """The vertices where the open half-edges `he` make a sharp tip: one leaves and one
+    enters the vertex, at less than TIP_DEG between them (a leaf's point, a blade's)."""
+    v = mesh_u.vertices
+    n = mesh_u.n_vertices
+    out_of, into = np.bincount(he[:, 0], minlength=n), np.bincount(he[:, 1], minlength=n)
+    one = (out_of == 1) & (into == 1)
+    nxt, prv = np.full(n, -1), np.full(n, -1)
+    nxt[he[:, 0]], prv[he[:, 1]] = he[:, 1], he[:, 0]
+    k = np.flatnonzero(one)
+    u1, u2 = v[nxt[k]] - v[k], v[prv[k]] - v[k]
+    cos = np.einsum("ij,ij->i", u1, u2) / np.maximum(np.linalg.norm(u1, axis=1) * np.linalg.norm(u2, axis=1), 1e-30)
+    return k[cos > np.cos(np.radians(TIP_DEG))]
 
 
 def along_other_faces(mesh_u: PolyMesh, he: np.ndarray, fo: np.ndarray, tol: float,
@@ -143,7 +159,14 @@ def open_rim_clusters(mesh_u: PolyMesh, ref_surface, mesh_scene, cfg) -> list[Cl
     v = mesh_u.vertices
     a, b = v[he[:, 0]], v[he[:, 1]]
     pts, seg = sample_segments(a, b, cfg.open_rim_probe)
-    far = ref_surface.rim_distance(pts, cfg.open_rim_probe / 2) > cfg.open_rim_gap
+    gap = ref_surface.rim_distance(pts, cfg.open_rim_probe / 2)
+    far = gap > cfg.open_rim_gap
+    if far.any() and cfg.open_rim_tip > cfg.open_rim_gap:
+        # near a sharp tip of the mesh's rim, which a dense reference rounds off, farther
+        tips = sharp_tips(mesh_u, he)
+        if len(tips):
+            near = cKDTree(v[tips]).query(pts[far], distance_upper_bound=cfg.open_rim_tip)[0] < np.inf
+            far[np.flatnonzero(far)[near & (gap[far] <= cfg.open_rim_tip)]] = False
     if not far.any():
         return []
     pts, seg = pts[far], seg[far]
@@ -189,10 +212,6 @@ def open_rim_clusters(mesh_u: PolyMesh, ref_surface, mesh_scene, cfg) -> list[Cl
     for g in np.unique(point_lab):
         p = pts[point_lab == g]
         if len(p) < cfg.open_rim_min:
-            continue
-        distinct = len(np.unique(np.round(p / 1e-6), axis=0))             # a shared vertex is one point
-        if distinct < cfg.open_rim_min and not (
-                distinct == 1 and ref_surface.rim_distance(p[:1], cfg.open_rim_probe / 2)[0] > cfg.open_rim_tip):
             continue
         out.append(Cluster(len(p), p.mean(0), p, np.ones(len(p)), np.zeros(0, dtype=np.int64), None,
                            np.ones(len(p), dtype=bool), source="rim"))

@@ -6,7 +6,7 @@ from bench.inject import jitter, subdivide_reference
 from configs import DetectConfig
 from detection.confirm import ReferenceSurface
 from detection.detect import detect
-from detection.open_rims import open_rim_clusters
+from detection.open_rims import open_rim_clusters, sharp_tips
 from detection.regions import extract_regions
 from polymesh import PolyMesh, Similarity, graph
 
@@ -104,8 +104,8 @@ def test_a_fin_on_another_faces_edge_is_not_a_hole():
 
 def test_a_sharp_tip_the_reference_rounds_is_not_a_hole():
     """A thin leaf whose tip the reference cuts short, between two other leaves of the
-    reference: only the tip vertex is far from the reference's rim with surface beside it,
-    one point shared by the tip's two edges, no stretch of rim."""
+    reference: near the tip the mesh's rim is farther than open_rim_gap from the reference's
+    and the reference has surface beside it, but a dense reference rounds sharp tips off."""
     tip = PolyMesh(np.array([[-0.8, -0.1, 0.0], [0.8, 0.0, 0.0], [-0.8, 0.1, 0.0]]), np.array([[0, 1, 2]]))
     c = 0.008                                               # the reference's tip cut 0.008 short
     y = 0.1 * c / 1.6
@@ -114,14 +114,19 @@ def test_a_sharp_tip_the_reference_rounds_is_not_a_hole():
         leaves.append([[0.78, s * 0.009, 0.0], [0.85, s * 0.009, 0.0], [0.85, s * 0.05, 0.0], [0.78, s * 0.05, 0.0]])
     v = np.concatenate([[[-0.8, -0.1, 0.0], [0.8 - c, -y, 0.0], [0.8 - c, y, 0.0], [-0.8, 0.1, 0.0]],
                         np.reshape(leaves, (-1, 3))])
-    ref = PolyMesh(v, np.array([[0, 1, 2, 3], [4, 5, 6, 7], [11, 10, 9, 8]]))
-    assert rims_of(tip, subdivide_reference(ref))[2] == []
-    # one distinct point is what it takes to drop it: it is a cluster when one point is enough
-    (one,) = rims_of(tip, subdivide_reference(ref), DetectConfig(open_rim_min=1))[2]
-    assert np.allclose(one.points, one.points[0], atol=1e-6) and one.size == 2
-    # a lone vertex farther than open_rim_tip from the reference's rim is kept
-    (kept,) = rims_of(tip, subdivide_reference(ref), DetectConfig(open_rim_tip=0.005))[2]
-    assert np.allclose(kept.points, one.points)
+    ref = subdivide_reference(PolyMesh(v, np.array([[0, 1, 2, 3], [4, 5, 6, 7], [11, 10, 9, 8]])))
+    mu = rims_of(tip, ref)[0]
+    assert len(sharp_tips(mu, graph.open_half_edges(mu)[0])) == 1
+    assert rims_of(tip, ref)[2] == []
+    # the tip rule is what drops it: with open_rim_tip at open_rim_gap the tip is a cluster
+    (one,) = rims_of(tip, ref, DetectConfig(open_rim_tip=DetectConfig().open_rim_gap))[2]
+    assert np.linalg.norm(one.points - mu.vertices[1], axis=1).max() < DetectConfig().open_rim_tip
+    # a tip the reference lacks by more than open_rim_tip is still a hole's rim
+    c = 0.05
+    v[1:3] = [[0.8 - c, -0.1 * c / 1.6, 0.0], [0.8 - c, 0.1 * c / 1.6, 0.0]]
+    short = subdivide_reference(PolyMesh(v, np.array([[0, 1, 2, 3], [4, 5, 6, 7], [11, 10, 9, 8]])))
+    (lost,) = rims_of(tip, short)[2]                       # on the tip the reference lacks
+    assert np.linalg.norm(lost.points - mu.vertices[1], axis=1).max() < c
 
 
 def test_a_hole_in_one_side_of_a_two_sided_sheet_is_found():

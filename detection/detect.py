@@ -326,6 +326,30 @@ def _near_miss(rays: _Rays, ok, loc, tri, mesh_u, mesh_normals, ref_surface, cfg
     return out
 
 
+def _reference_near_miss(rays: _Rays, ok, loc, ref_surface, mesh_normals, cfg: DetectConfig) -> np.ndarray:
+    """Near-miss guard on the reference (ours, `ref_near_miss_gap`): the confirmations
+    withdrawn where the mesh surface seen lies in front of the reference's hit (by more than
+    agree_gap) yet the reference has a surface within ref_near_miss_gap of it along the
+    face's normal: the ray only grazed past the reference there (a thin sheet seen edge-on,
+    whose dense reference lies a little off the mesh's face) and met the reference's far side
+    behind.  A flip shows its surface at the reference's depth and a hole behind it: neither
+    is guarded."""
+    out = np.zeros(len(ok), bool)
+    if cfg.ref_near_miss_gap <= 0 or not ok.any():
+        return out
+    ahead = rays.seen < np.linalg.norm(loc - rays.origin, axis=1) - cfg.agree_gap
+    idx = np.flatnonzero(ok & ahead & (rays.face >= 0))
+    if len(idx):
+        gap = cfg.ref_near_miss_gap
+        pts, n = rays.seen_points(idx), mesh_normals[rays.face[idx]]
+        o = pts + n * gap
+        hit, hl, _ = ref_surface.first_hits(o, -n)
+        near = np.zeros(len(idx), bool)
+        near[hit] = np.linalg.norm(hl[hit] - o[hit], axis=1) <= 2 * gap
+        out[idx[near]] = True
+    return out
+
+
 def _sheet_in_shell(rays: _Rays, ok, mesh_u: PolyMesh, ref_surface, mesh_surface, mesh_normals,
                     cfg: DetectConfig) -> np.ndarray:
     """Shell guard (ours, `shell_gap`): the confirmations withdrawn where the back face the
@@ -372,6 +396,7 @@ def _confirmed(rays: _Rays, ref_surface, mesh_surface, mesh_u, mesh_normals, cfg
     ok &= ~_mesh_sheet(rays, ok, mesh_surface, cfg)
     ok &= ~_rim_margin(rays, ok, loc, ref_surface, cfg)
     ok &= ~_near_miss(rays, ok, loc, tri, mesh_u, mesh_normals, ref_surface, cfg)
+    ok &= ~_reference_near_miss(rays, ok, loc, ref_surface, mesh_normals, cfg)
     ok &= ~_sheet_in_shell(rays, ok, mesh_u, ref_surface, mesh_surface, mesh_normals, cfg)
     ok &= ~_shell_border(rays, ok, loc, mesh_u, ref_surface, mesh_surface, cfg)
     return ok, loc, tri

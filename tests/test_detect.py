@@ -281,3 +281,24 @@ def test_a_flip_on_a_thin_solid_is_still_found_beside_the_shell_rule():
     det = detect(flip_faces(slab, [top]), subdivide_reference(slab))
     (g,) = groups_of(det)
     assert top in g.target
+
+
+def test_the_reference_near_miss_guard_drops_only_rays_that_grazed_past_the_reference():
+    """Three confirmations, each a mesh face (z = 0, facing +z) seen in front of the
+    reference's hit: where the reference lies 0.003 under the face, the ray only grazed past
+    it (withdrawn); where the reference has nothing under the face, or where the mesh is seen
+    behind the reference's hit (a hole), the point stays."""
+    from detection.confirm import ReferenceSurface
+    from detection.detect import BACKFACE, _Rays, _reference_near_miss
+
+    sheet = grid_plane(4)                                    # [-0.8, 0.8]^2, z = 0
+    ref = ReferenceSurface(type(sheet)(sheet.vertices * [0.5, 0.5, 1] - [0.4, 0, 0.003], sheet.faces))
+    origin = np.array([[-0.4, 0.0, 1.0], [0.6, 0.0, 1.0], [-0.4, 0.0, 1.0]])
+    d = np.array([[0.0, 0.0, -1.0]] * 3)
+    seen = np.array([1.0, 1.0, 1.6])                         # the mesh point: z = 0, 0, -0.6
+    loc = origin + d * 1.5                                   # the reference's hit: z = -0.5
+    rays = _Rays(origin, d, np.full(3, BACKFACE), np.zeros(3, int), seen, np.zeros(3, int))
+    normals = np.array([[0.0, 0.0, 1.0]])
+    out = _reference_near_miss(rays, np.ones(3, bool), loc, ref, normals, DetectConfig())
+    assert out.tolist() == [True, False, False]
+    assert not _reference_near_miss(rays, np.ones(3, bool), loc, ref, normals, DetectConfig(ref_near_miss_gap=0)).any()

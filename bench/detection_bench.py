@@ -6,7 +6,10 @@ flipped region of 2-10 faces, a single-face hole and a hole of 2-30 faces.  It r
 and prints recall by defect kind and size, the fraction of clean meshes flagged, spurious
 clusters on damaged meshes, and the median seconds per mesh split into rendering, ray casting
 and clustering, with the coverage test on and off (the off figures recluster the back-face
-points of the same run, which is exactly what coverage=False computes).
+points of the same run, which is exactly what coverage=False computes).  A clean copy that is
+not clean (a closed part of the source wound inside out, `polymesh.orient.inside_out_parts`,
+which a reference oriented outward rightly flags; or sliver triangles the jitter turned over)
+is counted in the flagged rate and also shown apart, with the rate of the others.
 
     python -m bench.detection_bench --data ../shared/data --limit 180 --workers 2 --out bench_out/detection.jsonl
     python -m bench.detection_bench --limit 40 --refs REFS/remesh --out bench_out/detection-remesh.jsonl
@@ -96,8 +99,15 @@ def run_mesh(args):
     from detection.cluster import cluster_points
     from detection.detect import BACKFACE, detect
 
+    from polymesh.orient import inside_out_parts
+    from polymesh.triangulate import triangle_normals
+
     out = []
     for kind, n, clean, ref, mesh, defect in variants(index, path, sigma, refs):
+        # a clean copy that is not clean: a closed part of the source wound inside out, or
+        # triangles (slivers) the jitter turned over; a flag there is no false alarm
+        source = len(inside_out_parts(clean)) if kind == "clean" else 0
+        turned = int(((triangle_normals(clean) * triangle_normals(mesh)).sum(1) < 0).sum()) if kind == "clean" else 0
         for name, overrides in configs.items():
             cfg = DetectConfig().override(**overrides)
             det = detect(mesh, ref, cfg, measure_all=True)
@@ -113,6 +123,7 @@ def run_mesh(args):
             for vname, clusters in results.items():
                 h = hits(det, clusters, defect)
                 out.append({"mesh": Path(path).name, "faces": clean.n_faces, "kind": kind, "size": n,
+                            "source_inside_out": source, "jitter_turned": turned,
                             "config": vname, "flagged": bool(clusters), "detected": bool(any(h)),
                             "spurious": int(len(h) - sum(h)),
                             # per cluster: points, distinct views, reaches the defect, support,
@@ -147,6 +158,14 @@ def report(rows: list[dict]) -> str:
         sp = np.mean([r["spurious"] > 0 for r in dmg]) if dmg else float("nan")
         lines.append(f"\n== {cfg}: recall {rec:.1%} over {len(dmg)} defects; clean flagged {fa:.1%} "
                      f"of {len(clean)}; damaged meshes with a spurious cluster {sp:.1%}")
+        src = [r for r in clean if r.get("source_inside_out")]
+        jit = [r for r in clean if r.get("jitter_turned") and not r.get("source_inside_out")]
+        if src or jit:
+            good = [r["flagged"] for r in clean if not (r.get("source_inside_out") or r.get("jitter_turned"))]
+            lines.append(f"  clean copies that are not clean: {len(src)} with a closed part of the source wound inside "
+                         f"out (flagged {sum(r['flagged'] for r in src)}), {len(jit)} with triangles the jitter turned "
+                         f"over (flagged {sum(r['flagged'] for r in jit)}); the others flagged "
+                         f"{np.mean(good) if good else float('nan'):.1%} of {len(good)}")
         lines.append(f"  {'kind':<5} {'size':>6} {'n':>5} {'recall':>8}")
         for kind in ("flip", "hole"):
             for b in ("1", "2-5", "6-10", "11-30"):

@@ -80,3 +80,21 @@ def orient_coherently(faces: np.ndarray, fixed_faces: np.ndarray) -> tuple[np.nd
         - np.bincount(lab[G:], weights=vote, minlength=lab.max() + 1)
     flip = (lab[:G] != lab[G:]) & (score[lab[G:]] > score[lab[:G]])
     return reversed_faces(f, flip), flip
+
+
+def inside_out_parts(mesh) -> list[np.ndarray]:
+    """The closed parts of `mesh` (connected by edges, no open edge) wound inside out: their
+    signed volume is negative, so their faces' normals point inwards.  A defect of the mesh
+    itself that no edge test shows (every edge is coherent); the faces of each such part."""
+    from .graph import connected_components, edge_groups
+    from .triangulate import triangulate
+
+    _, inv, counts = edge_groups(mesh)
+    he_face = half_edges(mesh.faces)[1]
+    open_face = np.zeros(mesh.n_faces, bool)
+    open_face[he_face[counts[inv] == 1]] = True
+    tris, face_of = triangulate(mesh)
+    v = mesh.vertices
+    vol = np.einsum("ij,ij->i", v[tris[:, 0]], np.cross(v[tris[:, 1]], v[tris[:, 2]])) / 6.0
+    per_face = np.bincount(face_of, vol, minlength=mesh.n_faces)
+    return [c for c in connected_components(mesh) if not open_face[c].any() and per_face[c].sum() < 0]

@@ -617,3 +617,18 @@ def test_region_rim_is_the_regions_half_edges_whose_other_side_is_outside():
     outside = {tuple(e) for e in half_edges(np.delete(mesh.faces, target, 0))[0].tolist()}
     assert rim == {e for e in inside if (e[1], e[0]) in outside}
     assert len(rim) == 8 + 2                      # the block's loop, and the corner face's two inner edges
+
+
+def test_inside_out_parts_are_the_closed_parts_with_negative_volume():
+    from polymesh.orient import inside_out_parts
+
+    v = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=float)
+    quads = np.array([[0, 1, 3, 2], [4, 6, 7, 5], [0, 4, 5, 1], [2, 3, 7, 6], [0, 2, 6, 4], [1, 5, 7, 3]])
+    box = PolyMesh(v, quads)                                 # wound outward
+    assert inside_out_parts(box) == []
+    # two boxes, the second turned inside out: only its faces
+    two = PolyMesh(np.concatenate([v, v + [5, 0, 0]]), np.concatenate([quads, quads[:, ::-1] + 8]))
+    (bad,) = inside_out_parts(two)
+    assert sorted(bad.tolist()) == list(range(6, 12))
+    # an open box turned inside out has no volume to judge: not counted
+    assert inside_out_parts(PolyMesh(v, quads[:5, ::-1])) == []

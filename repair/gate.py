@@ -220,10 +220,13 @@ def fill_room(mesh: PolyMesh, target: np.ndarray, fill_area: float, keeps_target
 
 
 def faces_equivalent(mesh: PolyMesh, target: np.ndarray, area: float) -> float:
-    """`area` in faces of the size the mesh has at the target (its faces' median area)."""
+    """`area` in faces of the size the mesh has at the target (its faces' mean area, so that
+    the target's own area counts as its faces: a median below the mean, where a few large
+    faces hold most of the area, counted a hole's lost faces 1.5-16x over on the remesh
+    bench)."""
     a = face_areas(mesh)[np.asarray(target, dtype=np.int64)]
     a = a[a > 0]
-    return float(area / np.median(a)) if len(a) else 0.0
+    return float(area / a.mean()) if len(a) else 0.0
 
 
 def patch_area(vertices: np.ndarray, faces: np.ndarray) -> float:

@@ -11,7 +11,7 @@ from repair.fill import fill_candidates
 from repair.gate import Patch, apply, check
 from repair.reference import ReferenceQueries
 
-from conftest import flip_faces, region, remove_faces
+from conftest import flip_faces, grid_plane, region, remove_faces
 
 
 def test_the_unchanged_target_passes(ref, normals):
@@ -372,3 +372,21 @@ def test_a_patch_over_the_face_budget_is_refused_whatever_else_it_does(ref, norm
     res, _ = check(ref, t, c, patch, normals, cfg.override(face_budget=0))
     assert "faces for a" not in res.reason
     assert face_budget(3, cfg) == 11
+
+
+def test_a_targets_own_area_counts_as_its_faces_in_the_face_budget():
+    """faces_equivalent measures area in the target's mean face: the target itself is worth
+    exactly its faces, however unequal they are, and a hole of the area of its two largest
+    faces adds what their area is worth, not what the smallest faces would make of it."""
+    from repair.gate import face_areas, faces_equivalent
+
+    sheet = grid_plane(5)
+    v = sheet.vertices.copy()
+    v[:, 0] = np.sign(v[:, 0]) * v[:, 0] ** 2                # columns of unequal width
+    mesh = PolyMesh(v, sheet.faces)
+    t = np.arange(mesh.n_faces)
+    a = face_areas(mesh)
+    assert faces_equivalent(mesh, t, a.sum()) == pytest.approx(len(t))
+    big = np.argsort(a)[-2:]
+    assert faces_equivalent(mesh, t, a.sum() + a[big].sum()) == pytest.approx(len(t) + a[big].sum() / a.mean())
+    assert a[big].sum() / a.mean() < a[big].sum() / np.median(a)

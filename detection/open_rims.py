@@ -16,8 +16,8 @@ open edge of the mesh is on a hole's rim when
   surface goes on through the other faces; a welded dense reference goes on there too.
 
 Points are sampled along the open edges; each connected group of qualifying edges (sharing a
-vertex) with at least `open_rim_min` points is one hole cluster, on the rim itself, where Alg. 2's nearest faces are the hole's
-neighbours.
+vertex) with at least `open_rim_min` points is one hole cluster, on the rim itself, where
+Alg. 2's nearest faces are the hole's neighbours.
 """
 from __future__ import annotations
 
@@ -27,6 +27,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from polymesh import PolyMesh, graph
+from polymesh.proximity import segment_distance
 from polymesh.rays import RayScene
 from polymesh.sampling import sample_segments
 
@@ -110,16 +111,9 @@ def along_other_faces(mesh_u: PolyMesh, he: np.ndarray, fo: np.ndarray, tol: flo
         w /= max(np.linalg.norm(w), 1e-12)
         cand = np.nonzero((np.abs(D @ d[i]) >= min_cos * DL) & (all_fo != fo[i])
                           & (fn[all_fo] @ fn[fo[i]] > BACK_TO_BACK) & ((cen[all_fo] - mid) @ w >= -tol))[0]
-        if len(cand) == 0:
-            continue
-        ok = True
-        for t in (0.25, 0.5, 0.75):
-            p = a[i] + t * (b[i] - a[i])
-            s = np.clip(np.einsum("ij,ij->i", p - A[cand], D[cand]) / DL[cand] ** 2, 0, 1)
-            if np.linalg.norm(A[cand] + s[:, None] * D[cand] - p, axis=1).min() > tol:
-                ok = False
-                break
-        out[i] = ok
+        if len(cand):
+            p = a[i] + np.array([0.25, 0.5, 0.75])[:, None] * (b[i] - a[i])
+            out[i] = bool((segment_distance(p, A[cand], B[cand]) <= tol).all())
     return out
 
 

@@ -86,13 +86,11 @@ def inside_out_parts(mesh) -> list[np.ndarray]:
     """The closed parts of `mesh` (connected by edges, no open edge) wound inside out: their
     signed volume is negative, so their faces' normals point inwards.  A defect of the mesh
     itself that no edge test shows (every edge is coherent); the faces of each such part."""
-    from .graph import connected_components, edge_groups
+    from .graph import connected_components, open_half_edges
     from .triangulate import triangulate
 
-    _, inv, counts = edge_groups(mesh)
-    he_face = half_edges(mesh.faces)[1]
     open_face = np.zeros(mesh.n_faces, bool)
-    open_face[he_face[counts[inv] == 1]] = True
+    open_face[open_half_edges(mesh)[1]] = True
     tris, face_of = triangulate(mesh)
     v = mesh.vertices
     vol = np.einsum("ij,ij->i", v[tris[:, 0]], np.cross(v[tris[:, 1]], v[tris[:, 2]])) / 6.0

@@ -69,7 +69,7 @@ def _fill(mesh: PolyMesh, target: np.ndarray, keep: list[HoleLoop], reference, p
           gate: GateConfig, with_target: bool = True, name: str = "liepa") -> Patch | None:
     """fill_holes on loops already found (`target_loops`); the patch is the target's faces
     and the fills, or (with_target False) the fills alone."""
-    fills, news, pinned, n_new, skipped = [], [], [], 0, 0
+    fills, news, pinned, n_new, skipped, plain = [], [], [], 0, 0, 0
     n_v = mesh.n_vertices
 
     def off(Vx, new_v, f) -> bool:
@@ -103,6 +103,7 @@ def _fill(mesh: PolyMesh, target: np.ndarray, keep: list[HoleLoop], reference, p
                 skipped += 1
                 continue
         done.append(frozenset(lp))
+        plain += len(t)
         fills.append(np.where(f >= n_v, f + n_new, f))
         news.append(np.concatenate([extra, new_v]))
         pinned.append(np.r_[np.ones(len(extra), bool), np.zeros(len(new_v), bool)])   # rim points stay
@@ -111,10 +112,11 @@ def _fill(mesh: PolyMesh, target: np.ndarray, keep: list[HoleLoop], reference, p
         return None
     fill = np.concatenate(fills)
     new_v = np.concatenate(news)
-    # against a dense reference a fill refined onto it takes its density: decimated into the
-    # face budget, each collapse kept as near the reference as the mesh's own faces there are
+    # against a dense reference a fill refined onto it takes its density: decimated toward the
+    # face budget of what it replaces (the loops' own faces counted by their outline), each
+    # collapse kept as near the reference as the mesh's own faces there are
     allv = np.concatenate([mesh.vertices, new_v])
-    room = fill_room(mesh, target, patch_area(allv, fill), with_target, gate)
+    room = fill_room(mesh, target, patch_area(allv, fill), with_target, gate, plain)
     decimated = reference is not None and len(fill) > room
     if decimated:
         fixed = np.r_[np.ones(n_v, bool), np.concatenate(pinned)]

@@ -209,14 +209,21 @@ def face_budget(target_faces: int, cfg: GateConfig, equivalent: float = 0.0) -> 
     return int(max(cfg.face_budget * max(target_faces, equivalent), target_faces + cfg.face_budget_extra))
 
 
-def fill_room(mesh: PolyMesh, target: np.ndarray, fill_area: float, keeps_target: bool, cfg: GateConfig) -> int:
+def fill_room(mesh: PolyMesh, target: np.ndarray, fill_area: float, keeps_target: bool, cfg: GateConfig,
+              outline_faces: int | None = None) -> int:
     """How many faces a fill of `fill_area` may have within the face budget: the budget of its
     patch (the fill and, where the patch `keeps_target`'s faces as they are, those faces too)
-    less the target faces it keeps."""
+    less the target faces it keeps.  With `outline_faces` (the faces the fill's loops take with
+    no new vertex: Liepa's plain triangulation), the fill counts as at most that many faces: a
+    hole's outline says how many faces it lost, where its area in the target's mean face
+    counts faces larger than the target's several times over."""
     kept = len(target) if keeps_target else 0
     if keeps_target:
         fill_area += patch_area(mesh.vertices, mesh.faces[target])
-    return face_budget(len(target), cfg, faces_equivalent(mesh, target, fill_area)) - kept
+    equivalent = faces_equivalent(mesh, target, fill_area)
+    if outline_faces is not None:
+        equivalent = min(equivalent, kept + outline_faces)
+    return face_budget(len(target), cfg, equivalent) - kept
 
 
 def faces_equivalent(mesh: PolyMesh, target: np.ndarray, area: float) -> float:

@@ -390,3 +390,20 @@ def test_a_targets_own_area_counts_as_its_faces_in_the_face_budget():
     big = np.argsort(a)[-2:]
     assert faces_equivalent(mesh, t, a.sum() + a[big].sum()) == pytest.approx(len(t) + a[big].sum() / a.mean())
     assert a[big].sum() / a.mean() < a[big].sum() / np.median(a)
+
+
+def test_a_fill_is_sized_by_its_loops_outline_where_its_area_counts_more_faces():
+    """fill_room with outline_faces: a hole whose area is worth many of the target's faces but
+    whose loops close with few triangles (it lost a few large faces) gets the budget of the
+    target plus those few, never more room than its area alone would give."""
+    from repair.gate import face_areas, face_budget, fill_room
+
+    mesh = grid_plane(6)
+    t = np.arange(mesh.n_faces)
+    cfg = GateConfig()
+    hole = 30 * face_areas(mesh).mean()                  # 30 faces' worth of lost surface
+    wide = fill_room(mesh, t, hole, True, cfg)
+    assert wide == face_budget(len(t), cfg, len(t) + 30) - len(t)
+    assert fill_room(mesh, t, hole, True, cfg, 4) == face_budget(len(t), cfg, len(t) + 4) - len(t) < wide
+    assert fill_room(mesh, t, hole, True, cfg, 100) == wide            # the area caps it
+    assert fill_room(mesh, t, hole, False, cfg, 4) == face_budget(len(t), cfg)   # a rebuild: the target's own

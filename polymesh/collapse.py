@@ -107,8 +107,18 @@ def _plane_quadrics(V: np.ndarray, tris: np.ndarray) -> np.ndarray:
     return Q
 
 
+def _outline_neighbours(tris: list, faces, u: int) -> list:
+    """The vertices next to u along the outline: those of edges at u that one face uses."""
+    count: dict = {}
+    for f in faces:
+        for w in tris[f]:
+            if w != u:
+                count[w] = count.get(w, 0) + 1
+    return [w for w, c in count.items() if c == 1]
+
+
 def decimate(V: np.ndarray, tris: np.ndarray, fixed: np.ndarray, budget: int, accept=None,
-             min_cos: float = 0.5) -> np.ndarray:
+             min_cos: float = 0.5, slide: np.ndarray | None = None, along=None) -> np.ndarray:
     """Half-edge collapses (a vertex not `fixed` moved onto a neighbour, so every vertex left
     is one of V's), cheapest first by the quadric error of the triangles it came from
     (Garland-Heckbert), until at most `budget` triangles are left or no collapse is allowed.
@@ -116,7 +126,10 @@ def decimate(V: np.ndarray, tris: np.ndarray, fixed: np.ndarray, budget: int, ac
     triangle moved turns by more than acos(min_cos) or degenerates, and `accept(V, moved
     triangles) -> bool`, when given, agrees (the caller's test against a reference).
     Returns the triangles left; the fixed vertices and the outline (a patch's rim) are never
-    moved."""
+    moved, except the outline vertices `slide` marks (bool per vertex of V; with `along`): such a
+    vertex may collapse onto a neighbour along the outline, where `along(P, Q) -> bool` (the
+    caller's test of a segment) agrees that the outline edge it leaves, P -> Q, still lies
+    where the outline should (a sheet's rim left open along the reference's rim)."""
     import heapq
 
     tris = [list(t) for t in np.asarray(tris, dtype=np.int64).reshape(-1, 3).tolist()]
@@ -127,7 +140,13 @@ def decimate(V: np.ndarray, tris: np.ndarray, fixed: np.ndarray, budget: int, ac
     e = np.sort(np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]]), 1)
     uniq, count = unique_pairs(e, return_counts=True)
     fixed = np.array(fixed, dtype=bool)
-    fixed[uniq[count == 1].ravel()] = True              # the outline stays where it is
+    outline = np.zeros(len(V), bool)
+    outline[uniq[count == 1].ravel()] = True
+    if slide is not None and along is not None:
+        outline &= ~(np.asarray(slide, dtype=bool) & ~fixed)   # the outline vertices that may slide along it
+    fixed[outline] = True                              # the rest of the outline stays where it is
+    on_outline = np.zeros(len(V), bool)
+    on_outline[uniq[count == 1].ravel()] = True
     Q = _plane_quadrics(V, T)
     alive = [True] * len(tris)
     around: dict = {}
@@ -160,7 +179,18 @@ def decimate(V: np.ndarray, tris: np.ndarray, fixed: np.ndarray, budget: int, ac
         shared = [f for f in fu if v in tris[f]]
         rest = [f for f in fu if v not in tris[f]]
         third = {w for f in shared for w in tris[f]} - {u, v}
-        if len(shared) != 2 or (ring(u) & ring(v)) != third:
+        if on_outline[u]:
+            # a vertex of the outline goes only along it, onto the next outline vertex, and the
+            # outline edge left from the one before it must still lie where the outline should
+            if len(shared) != 1 or (ring(u) & ring(v)) != third:
+                continue
+            ends = _outline_neighbours(tris, around[u], u)
+            if v not in ends or len(ends) != 2:
+                continue
+            w = ends[0] if ends[1] == v else ends[1]
+            if w == v or not along(V[[w]], V[[v]]):
+                continue
+        elif len(shared) != 2 or (ring(u) & ring(v)) != third:
             continue                                   # link condition
         moved = [[v if w == u else w for w in tris[f]] for f in rest]
         ok = True

@@ -23,7 +23,7 @@ from __future__ import annotations
 import numpy as np
 
 from polymesh import PolyMesh
-from polymesh.proximity import TriangleLocator
+from polymesh.proximity import TriangleLocator, segments_along
 from polymesh.sampling import barycentric_lattice
 from polymesh.collapse import decimate
 from polymesh.split import split_edges
@@ -292,18 +292,28 @@ def _probes(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
 
 
 def decimate_on(reference, V: np.ndarray, tris: np.ndarray, fixed: np.ndarray, budget: int,
-                tol: float) -> np.ndarray:
+                tol: float, slide: np.ndarray | None = None, rim: tuple | None = None) -> np.ndarray:
     """A patch's triangles decimated to at most `budget` (`polymesh.collapse.decimate`: quadric
     half-edge collapses, the rim and `fixed` vertices never moved), each collapse kept only
-    where every triangle it moves still lies on the reference: its centre and edge midpoints
-    within `tol` of reference triangles facing its way.  Against a dense reference the fills
+    where the triangles it moves still lie on the reference: their centres and edge midpoints
+    (90% of them) within `tol` of reference triangles facing their way, and all within 2 tol:
+    the statistic `decimation_tolerance` measures the mesh's own faces by, so that the noise of
+    a dense reference (a probe now and then beyond tol) does not stop every collapse.  Against a dense reference the fills
     and the graft take its density; this brings the patch back to the size of what it
-    replaces."""
+    replaces.  `slide` (bool per vertex of V) marks outline vertices that may go along the
+    outline where it is left open along the reference's rim, `rim` (starts, ends: its
+    segments): the outline edge left must lie within `tol` of them at its ends and at its
+    quarter points."""
     def on_reference(P: np.ndarray, moved: np.ndarray) -> bool:
         a, b, c = P[moved[:, 0]], P[moved[:, 1]], P[moved[:, 2]]
-        return bool(reference.index.within(_probes(a, b, c), tol, facing=np.tile(np.cross(b - a, c - a), (4, 1))).all())
+        d = reference.index.closest(_probes(a, b, c), 2 * tol, facing=np.tile(np.cross(b - a, c - a), (4, 1)))[0]
+        return bool(np.isfinite(d).all() and np.quantile(d, 0.9) <= tol)
 
-    return decimate(V, tris, fixed, budget, on_reference)
+    def along_rim(P: np.ndarray, Q: np.ndarray) -> bool:
+        M = (P + Q) / 2
+        return bool(segments_along(np.r_[P, M], np.r_[M, Q], rim[0], rim[1], tol).all())
+
+    return decimate(V, tris, fixed, budget, on_reference, slide=slide, along=along_rim if rim is not None else None)
 
 
 def decimation_tolerance(reference, mesh: PolyMesh, target: np.ndarray, gap: float) -> float:

@@ -14,13 +14,16 @@ reference's rim):
    in connected pieces (reference vertices welded by position), and the pieces that reach
    the loop kept;
 2. pieces of covered reference enclosed by them (a small part of the mesh lying over the
-   hole's surface) added, so that what is cut out has one outline per hole loop;
+   hole's surface; at the reference's rim, a notch another part covers) added, so that what
+   is cut out has one outline per hole loop;
 3. each outline stitched to its loop by a zipper strip (the cheapest walk along both, by
    dynamic programming), wound as the loop's fill; an outline that does not lie along one of
    the loops means the piece is not that hole's surface, and the graft gives no candidate;
 4. the strip's edges that run off the reference split onto it, as Liepa's fills are;
 5. simplified: interior vertices collapsed into a neighbour wherever no face around them
-   turns by more than `flat_deg` (flat regions and along creases), the loop never moved.
+   turns by more than `flat_deg` (flat regions and along creases), the loop never moved;
+   then, over the face budget, decimated on the reference (`fit.decimate_on`), an outline
+   left open along the reference's rim sliding along it.
 
 Two candidates: the piece less its ring along the loop, then the piece as cut.  `rebuild`:
 the target removed first and the loops it leaves grafted (a region that a fill rebuilt
@@ -400,13 +403,20 @@ def _graft(mesh, target, reference, cover, welded_ref, Vx, chains, keys, rebuild
             chains, keys = chains + [ch], keys + [k]
     if seams is not None:
         chains, keys = _joined(chains, keys)
-    # covered pieces enclosed by the chosen ones (every outline edge of theirs shared with them)
+        # the rim the piece is stitched to now runs along the other chains too
+        segs = [_segments(Vx[ids], c) for ids, c in chains]
+        A_all = np.concatenate([a for a, _ in segs])
+        B_all = np.concatenate([b for _, b in segs])
+    # covered pieces enclosed by the chosen ones (every outline edge of theirs shared with them
+    # or the reference's rim: a notch at the rim that another part of the mesh covers, as the
+    # yard a sail hangs from covers every other triangle along the sail's top edge)
     cov = np.flatnonzero(~chosen)
     if len(cov):
         clab = _pieces(adj, cov)
         sel_edges = np.sort(np.concatenate([T[near[chosen]][:, [0, 1]], T[near[chosen]][:, [1, 2]],
                                             T[near[chosen]][:, [2, 0]]]), 1)
         sel_keys = set(map(tuple, sel_edges.tolist()))
+        ref_rim = {(int(k // len(W)), int(k % len(W))) for k in rim_keys.tolist()}
         for p in np.unique(clab):
             F = T[near[cov[clab == p]]]
             cyc = triangle_outlines(F)
@@ -414,8 +424,10 @@ def _graft(mesh, target, reference, cover, welded_ref, Vx, chains, keys, rebuild
                 continue
             if (segment_distance(W[np.concatenate(cyc)], A_all, B_all) <= gap / 2).any():
                 continue                    # along the hole's rim: the mesh's own faces there
-            ring = np.concatenate([np.stack([cy, np.roll(cy, -1)], 1) for cy in cyc])
-            if all(tuple(sorted(e)) in sel_keys for e in ring.tolist()):
+            ring = [tuple(sorted(e)) for e in np.concatenate([np.stack([cy, np.roll(cy, -1)], 1) for cy in cyc]).tolist()]
+            shared = sum(e in sel_keys for e in ring)
+            on_rim = sum(e in ref_rim for e in ring)
+            if shared + on_rim == len(ring) and shared >= on_rim:   # not a part of its own
                 chosen[cov[clab == p]] = True
     # a vertex where two runs of the outline meet (two bare pieces touching at a corner):
     # the near triangles round it join them (up to 3 times)
@@ -606,12 +618,27 @@ def _stitch(mesh: PolyMesh, target: np.ndarray, reference, F: np.ndarray, W: np.
     # against a dense reference the piece has its density: decimated into the face budget,
     # each collapse kept as near the reference as the mesh's own faces there are
     room = fill_room(mesh, target, patch_area(allv, fill), not rebuild, gate)
-    if gate.graft_density > 0 and len(fill) > gate.graft_density * max(room, 1):
+    # (a sheet's piece left open along the reference's rim is decimated however dense: no
+    # loop runs round its hole for a fill to close)
+    if gate.graft_density > 0 and len(fill) > gate.graft_density * max(room, 1) and not open_rim:
         return GraftResult.refused(f"the graft has {len(fill)} triangles where it is not flat, over "
                                    f"{gate.graft_density:g} times the {room} the face budget leaves")
     decimated = len(fill) > room
     if decimated:
-        fill = decimate_on(reference, allv, fill, fixed, room, decimation_tolerance(reference, mesh, target, gap))
+        slide, rim = None, None
+        if open_rim:
+            # the outline left open may go along the reference's rim too: a sheet's rim kept
+            # vertex for vertex holds the patch at the reference's density however flat it is
+            slide = np.zeros(len(allv), bool)
+            slide[newid[np.concatenate(open_rim)]] = True
+            fixed[base:] = False
+            k = rim_keys[np.isin(rim_keys // len(W), vids)]         # the rim's edges at the piece
+            rim = (W[k // len(W)], W[k % len(W)])
+        # a sheet rebuilt with no loop round it has nothing to size it by but its area in the
+        # target's faces (one or two left of the sheet: a guess): it is decimated as far as
+        # the reference allows
+        fill = decimate_on(reference, allv, fill, fixed, room if slide is None else 1,
+                           decimation_tolerance(reference, mesh, target, gap), slide, rim)
     # a grafted vertex where a loop vertex is (the reference's corner under the mesh's) is that
     # vertex, and the strip triangles that then repeat a corner go
     d, j = cKDTree(Vx[ring]).query(allv[base:], distance_upper_bound=gate.tau_weld)

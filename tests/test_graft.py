@@ -8,7 +8,7 @@ from configs import GateConfig
 from polymesh import PolyMesh
 from polymesh.graph import boundary_edges, nonmanifold_edges, triangle_outlines
 from polymesh.sampling import sample_surface
-from polymesh.triangulate import triangle_normals
+from polymesh.triangulate import triangle_normals, triangulate
 from repair.gate import apply, check
 from repair.fill import fill_candidates
 from repair.graft import graft, graft_candidates, grafts, zipper
@@ -233,3 +233,28 @@ def test_a_sheet_lost_all_but_a_corner_is_grafted_back_up_to_its_rim(kept):
     mid = out.vertices[e].mean(1)
     assert np.all(np.isclose(np.abs(mid[:, :2]), 0.8).any(1))              # open only along the outline
     _exact(out, ref)
+
+
+@pytest.mark.parametrize("kept", [[0], [0, 5]])
+def test_a_sheet_grafted_back_at_the_border_stays_low_poly(kept):
+    """The same lost sheet with the default face budget: its outline left open slides along
+    the reference's rim as the piece is decimated (kept vertex for vertex, the dense rim
+    alone would be over the budget), and the sheet comes back flat, whole and within it."""
+    sheet, ref = grid_plane(4), grid_plane(16)
+    rn = ReferenceQueries(ref)
+    damaged = remove_faces(sheet, np.setdiff1d(np.arange(16), kept))
+    target = np.array([0])
+    cfg = GateConfig()
+    cands = graft_candidates(damaged, target, rn, cfg)
+    assert cands and cands[0].info["at_border"] and cands[0].info["decimated"]
+    res, welded = check(damaged, target, np.array([], dtype=np.int64), cands[0], rn, cfg)
+    assert res.ok, res.reason
+    assert cands[0].info["fill_faces"] <= 10 < res.face_budget      # a handful of large flat triangles, of 400
+    out = apply(damaged, [(target, welded)])
+    assert len(nonmanifold_edges(out)) == 0
+    mid = out.vertices[boundary_edges(out)].mean(1)
+    assert np.all(np.isclose(np.abs(mid[:, :2]), 0.8).any(1))              # open only along the outline
+    tri, _ = triangulate(out)
+    n = np.cross(out.vertices[tri[:, 1]] - out.vertices[tri[:, 0]], out.vertices[tri[:, 2]] - out.vertices[tri[:, 0]])
+    assert np.isclose(np.abs(out.vertices[:, 2]).max(), 0.0) and (n[:, 2] > 0).all()
+    assert np.isclose(0.5 * n[:, 2].sum(), 1.6 ** 2)                       # the whole square, once

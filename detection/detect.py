@@ -40,7 +40,7 @@ from polymesh import PolyMesh, Similarity, graph
 from polymesh.facing import SAMPLES_PER_TRIANGLE, inverted_faces
 from polymesh.graph import open_parts
 from polymesh.transform import used_vertices
-from polymesh.proximity import within_distance
+from polymesh.proximity import segment_distance, within_distance
 from polymesh.triangulate import triangle_normals, triangulate
 
 from .cluster import Cluster, cluster_points
@@ -387,6 +387,33 @@ def _shell_border(rays: _Rays, ok, loc, mesh_u: PolyMesh, ref_surface, mesh_surf
     return out
 
 
+def _offset_cover(rays: _Rays, ok, loc, tri, mesh_u: PolyMesh, mesh_normals, ref_surface,
+                  cfg: DetectConfig) -> np.ndarray:
+    """Offset-cover guard (ours, `coverage_gap`): the coverage confirmations withdrawn where
+    a closed part of the mesh has a surface facing the reference's way within coverage_gap of
+    the broken point and the mesh has no open edge within coverage_gap: the mesh has that
+    surface, offset (a dense reference's cap merged or rounded over closed parts that
+    intersect), where the pixel showed another one behind.  A hole opens its part and has its
+    open rim near, so its points are kept."""
+    out = np.zeros(len(ok), bool)
+    idx = np.flatnonzero(ok & (rays.source == COVERAGE))
+    if not len(idx):
+        return out
+    V = mesh_u.vertices
+    tris, face_of = triangulate(mesh_u)
+    closed = ~open_parts(mesh_u)[face_of]
+    if not closed.any():
+        return out
+    near = within_distance(loc[idx], V, tris[closed], cfg.coverage_gap,
+                           facing=(ref_surface.normals[tri[idx]], mesh_normals[closed]))
+    rim = graph.boundary_edges(mesh_u)
+    if len(rim) and near.any():
+        i = np.flatnonzero(near)
+        near[i] = segment_distance(loc[idx[i]], V[rim[:, 0]], V[rim[:, 1]]) > cfg.coverage_gap
+    out[idx[near]] = True
+    return out
+
+
 def _confirmed(rays: _Rays, ref_surface, mesh_surface, mesh_u, mesh_normals, cfg: DetectConfig):
     """Alg. 1, line 7: each candidate ray cast against the reference, confirmed where its first
     hit faces the camera; then the guards withdraw, in order, the confirmations that only say
@@ -399,6 +426,7 @@ def _confirmed(rays: _Rays, ref_surface, mesh_surface, mesh_u, mesh_normals, cfg
     ok &= ~_reference_near_miss(rays, ok, loc, ref_surface, mesh_normals, cfg)
     ok &= ~_sheet_in_shell(rays, ok, mesh_u, ref_surface, mesh_surface, mesh_normals, cfg)
     ok &= ~_shell_border(rays, ok, loc, mesh_u, ref_surface, mesh_surface, cfg)
+    ok &= ~_offset_cover(rays, ok, loc, tri, mesh_u, mesh_normals, ref_surface, cfg)
     return ok, loc, tri
 
 

@@ -302,3 +302,21 @@ def test_the_reference_near_miss_guard_drops_only_rays_that_grazed_past_the_refe
     out = _reference_near_miss(rays, np.ones(3, bool), loc, ref, normals, DetectConfig())
     assert out.tolist() == [True, False, False]
     assert not _reference_near_miss(rays, np.ones(3, bool), loc, ref, normals, DetectConfig(ref_near_miss_gap=0)).any()
+
+
+def test_a_reference_offset_outside_a_closed_mesh_is_no_defect_and_a_hole_still_is():
+    """A closed box against a reference 0.012 outside it everywhere (unit-sphere frame), as a
+    dense reference's cap merged or rounded over parts that intersect lies outside the mesh's:
+    seen obliquely the mesh's surface is more than coverage_gap behind along the ray, and at the
+    box's edges the pixels past the mesh see nothing.  Measured along the reference's normal,
+    and with the mesh's own surface that near and no open edge, that is no defect; a hole in
+    the box is one."""
+    from conftest import box_grid
+
+    d = 0.012 * np.sqrt(3) / 2                                  # the reference's radius is ~sqrt(3) / 2
+    mesh = box_grid((1.0, 1.0, 1.0), (8, 8, 8))
+    ref = subdivide_reference(box_grid((1 + 2 * d,) * 3, (8, 8, 8)))
+    assert detect(mesh, ref).clusters == []
+    det = detect(remove_faces(mesh, [27]), ref)
+    assert det.clusters and det.hole[np.concatenate([c.members for c in det.clusters if c.source == "raster"])].all()
+

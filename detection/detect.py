@@ -449,7 +449,12 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
     if use_ref_raster:
         rast.upload_mesh("ref", ref_u)
     cams = cameras(cfg.N_v, cfg.H, cfg.view_distance, cfg.fov_margin)
-    footprint = np.zeros(len(ref_surface.tris), dtype=np.int64)  # front-facing pixels per ref triangle
+    # the reference's rasters depend on the frame and the views only: a repair's rounds (one
+    # frame) draw them once (a 10^6-triangle reference: 4-5 s of llvmpipe per detection)
+    raster_key = (_frame_key(transform), "raster", cfg.H, cfg.eps_dot, cfg.N_v, cfg.view_distance, cfg.fov_margin)
+    held = reference_cache.get(raster_key) if reference_cache is not None and use_ref_raster else None
+    drawn = [] if held is None and reference_cache is not None and use_ref_raster else None
+    footprint = np.zeros(len(ref_surface.tris), dtype=np.int64) if held is None else held[1]
     t_setup = time.perf_counter() - t0
 
     rows = []                       # per view: (origins, dirs, sources, views, seen, faces)
@@ -459,18 +464,25 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
     for cam_index, cam in enumerate(cams):
         t = time.perf_counter()
         img = rast.render("mesh", cam, cfg.eps_dot)
-        rimg = rast.render("ref", cam, cfg.eps_dot) if use_ref_raster else None
-        t_render += time.perf_counter() - t
-        if rimg is not None:
-            if cfg.support_filter or measure_all:
-                ref_images.append(rimg)
+        rimg = None
+        if held is not None:
+            rimg = held[0][cam_index]
+        elif use_ref_raster:
+            rimg = rast.render("ref", cam, cfg.eps_dot)
             front = rimg[:, 0] > 0
             footprint += np.bincount(rimg[front, 0].astype(np.int64) - 1, minlength=len(footprint))
+            if drawn is not None:
+                drawn.append(rimg)
+        t_render += time.perf_counter() - t
+        if rimg is not None and (cfg.support_filter or measure_all):
+            ref_images.append(rimg)
         pix, d, src, cut = _view_candidates(cam, img, rimg, mesh_normals, ref_surface, cfg)
         strided += cut
         if len(pix):
             rows.append((np.broadcast_to(cam.eye, d.shape), d, src, np.full(len(pix), cam_index),
                          np.where(img[pix, 0] != 0, img[pix, 1], np.inf), np.abs(img[pix, 0]).astype(np.int64) - 1))
+    if drawn is not None:
+        reference_cache[raster_key] = (drawn, footprint)
     t = time.perf_counter()
     if rows:
         rays = _Rays(*(np.concatenate(c) for c in zip(*rows)))

@@ -320,3 +320,24 @@ def test_a_reference_offset_outside_a_closed_mesh_is_no_defect_and_a_hole_still_
     det = detect(remove_faces(mesh, [27]), ref)
     assert det.clusters and det.hole[np.concatenate([c.members for c in det.clusters if c.source == "raster"])].all()
 
+
+def test_a_repairs_detections_draw_the_reference_once(sphere, monkeypatch):
+    """With a reference_cache (a repair's rounds), the reference is rasterized in the first
+    detection only, and a later detection of another mesh in the same frame finds exactly
+    what a detection with no cache finds."""
+    from detection import raster
+
+    ref = subdivide_reference(sphere)
+    flipped = flip_faces(sphere, [3, 4])
+    fresh = detect(flipped, ref)
+    drawn = []
+    render = raster.Rasterizer.render
+    monkeypatch.setattr(raster.Rasterizer, "render", lambda self, key, cam, eps: (drawn.append(key), render(self, key, cam, eps))[1])
+    cache: dict = {}
+    detect(sphere, ref, DetectConfig(), cache)
+    assert drawn.count("ref") == DetectConfig().N_v
+    drawn.clear()
+    again = detect(flipped, ref, DetectConfig(), cache)
+    assert drawn.count("ref") == 0 and drawn.count("mesh") == DetectConfig().N_v
+    assert np.array_equal(again.points, fresh.points) and np.array_equal(again.hole, fresh.hole)
+    assert [(c.size, c.support) for c in again.clusters] == [(c.size, c.support) for c in fresh.clusters]

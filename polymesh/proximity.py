@@ -380,10 +380,12 @@ class TriangleIndex:
             return dist, near, tri
         if facing is not None:
             facing = np.broadcast_to(np.asarray(facing, dtype=np.float64), (n, 3))
-        # a point's nearest triangle is no farther than the nearest piece centroid
-        c0, _ = self.tree.query(points, k=1)
+        # a point's nearest triangle is no farther than the nearest piece centroid; a point
+        # with no centroid within max_dist + R has no triangle within max_dist (the bound
+        # also cuts the tree's search short for such points: most of a graft's strip probes)
+        c0, _ = self.tree.query(points, k=1, distance_upper_bound=max_dist + self.R)
         reach = np.minimum(c0, max_dist)
-        todo = np.arange(n)
+        todo = np.flatnonzero(np.isfinite(c0))
         while len(todo):
             radius = reach[todo] + self.R
             best = np.full(len(todo), np.inf)

@@ -340,14 +340,24 @@ def _misoriented_rule(m: _Merge, res: GateResult) -> str:
 
 def _off_reference_rule(m: _Merge, res: GateResult) -> str:
     """At most max_off_reference of the patch's points farther than reference_gap from the
-    reference (ours)."""
+    reference (ours), or, where the region's own faces lie farther off than that (a dense
+    reference that rounds a low-poly mesh's sharp features: a marching-cubes reference of a
+    rock), farther than they do: the distance that all but max_off_reference / 2 of their
+    points are within.  A flip-back, which puts the region's faces back as they were, is no
+    farther off than they are; a patch that lifts them off further is."""
     cfg = m.cfg
     if cfg.max_off_reference >= 1 or m.reference is None:
         return ""
     res.off_reference = float((~m.reference.within(m.points, cfg.reference_gap)).mean())
-    if res.off_reference > cfg.max_off_reference:
-        return f"{100 * res.off_reference:.0f}% of the patch is off the reference"
-    return ""
+    if res.off_reference <= cfg.max_off_reference:
+        return ""
+    pts, _ = sample_surface(PolyMesh(m.mesh.vertices, m.mesh.faces[m.target]), cfg.n_points, np.random.default_rng(0))
+    if len(pts):
+        far = 4 * cfg.reference_gap
+        gap = float(np.quantile(np.minimum(m.reference.distance(pts, far), far), 1 - cfg.max_off_reference / 2))
+        if gap > cfg.reference_gap and (~m.reference.within(m.points, gap)).mean() <= cfg.max_off_reference:
+            return ""
+    return f"{100 * res.off_reference:.0f}% of the patch is off the reference"
 
 
 def _inverted_rule(m: _Merge, res: GateResult) -> str:

@@ -31,3 +31,29 @@ def test_flip_back_never_reverses_a_detector_face_into_one_turned_away(ref, norm
     assert p.info["flipped"] == 2                            # 100 and 101; 50 is right as it is
     cycles = lambda f: {tuple(np.roll(x, -int(np.argmin(x))).tolist()) for x in f}
     assert cycles(p.faces) == cycles(ref.faces)
+
+
+def test_a_flip_back_is_no_farther_off_a_rounding_reference_than_the_region_was(ref):
+    """A reference 0.012 inside every face (a dense reference that rounds the mesh: more than
+    the gate's reference_gap): the flip-back puts the region's faces back as they were, no
+    farther off than they are, and passes; a patch 0.05 farther off still fails."""
+    from polymesh import PolyMesh
+    from polymesh.graph import region_boundary_vertices
+    from repair.gate import Patch
+    from repair.reference import ReferenceQueries
+
+    rounded = ReferenceQueries(PolyMesh(ref.vertices * 0.988, ref.faces))
+    bad = flip_faces(ref, [20, 21])
+    t, c = region(bad, seed=20, rings=2)
+    p = flip_back(bad, t, rounded, 0.03)
+    assert p is not None and p.info["flipped"] == 2
+    res, _ = check(bad, t, c, p, rounded, GateConfig())
+    assert res.ok, res.reason
+    assert res.off_reference > GateConfig().max_off_reference                  # all of it off, as the region is
+    rows = p.faces.copy()
+    inner = np.setdiff1d(np.unique(rows[rows >= 0]), region_boundary_vertices(bad, t))
+    moved = np.arange(bad.n_vertices)
+    moved[inner] = bad.n_vertices + np.arange(len(inner))       # the inner vertices 5% farther out
+    lifted = Patch(bad.vertices[inner] * 1.05, np.where(rows >= 0, moved[np.maximum(rows, 0)], -1), "x")
+    res, _ = check(bad, t, c, lifted, rounded, GateConfig())
+    assert not res.ok and "off the reference" in res.reason, res.reason

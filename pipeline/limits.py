@@ -7,8 +7,11 @@ the next mesh.
 
 - Time: an interval timer (SIGALRM) raises `MeshTimeout` in the main thread, between two Python
   steps.  The exception derives from BaseException so that no `except Exception` on the way
-  swallows it.  A single numpy call that runs long delays it; the driver's hard limit (it kills
-  the worker process) covers that.
+  swallows it; past the limit the alarm repeats every RETRY seconds, since Python reports and
+  drops an exception that surfaces inside a finalizer or a callback from native code (on the
+  first mesh of a process, with its imports and the renderer's first objects, a limit of 0.05 s
+  went unnoticed that way).  A single numpy call that runs long delays it; the driver's hard
+  limit (it kills the worker process) covers that.
 - Memory: a watchdog thread reads the process's resident memory every few milliseconds and,
   once it has grown by more than the limit since the mesh began, raises `MeshMemory` in the
   main thread the same way (SIGUSR1).  A MemoryError on the way (an allocation the system
@@ -46,6 +49,7 @@ def resident_bytes() -> int:
 
 PAGE = resource.getpagesize()
 WATCH_EVERY = 0.02       # seconds between two looks at the resident memory
+RETRY = 0.1              # seconds between two signals once a limit is past (one may be dropped)
 
 
 @contextlib.contextmanager
@@ -64,7 +68,7 @@ def mesh_limits(seconds: float | None, memory_bytes: int | None):
             if armed[0]:
                 raise MeshTimeout(f"timeout: still running after {seconds:g} s (BatchConfig.mesh_seconds)")
         old_alarm = signal.signal(signal.SIGALRM, _expired)
-        signal.setitimer(signal.ITIMER_REAL, float(seconds))
+        signal.setitimer(signal.ITIMER_REAL, float(seconds), RETRY)
     if watch:
         message = (f"memory: needed more than {memory_bytes / 2 ** 30:.3g} GiB "
                    f"(BatchConfig.mesh_memory_gb)")
@@ -79,7 +83,9 @@ def mesh_limits(seconds: float | None, memory_bytes: int | None):
         def _watch():
             while not stop.wait(WATCH_EVERY):
                 if resident_bytes() - base > memory_bytes and not stop.is_set():
-                    signal.pthread_kill(main_id, signal.SIGUSR1)
+                    while not stop.is_set():          # again, until the body has stopped
+                        signal.pthread_kill(main_id, signal.SIGUSR1)
+                        stop.wait(RETRY)
                     return
         watcher = threading.Thread(target=_watch, name="meshfim-memory-watch", daemon=True)
         watcher.start()

@@ -681,7 +681,7 @@ def test_resume_redoes_a_mesh_whose_output_is_gone_or_whose_settings_changed(tmp
 
 def test_a_mesh_past_its_time_or_memory_limit_is_an_error_with_its_input_copied(tmp_path):
     meshes, refs = _tree(tmp_path)
-    for setting, error in (("batch.mesh_seconds=0.3", "timeout: still running after 0.3 s"),
+    for setting, error in (("batch.mesh_seconds=0.05", "timeout: still running after 0.05 s"),
                            ("batch.mesh_memory_gb=0.02", "memory: needed more than 0.02 GiB")):
         out = tmp_path / setting
         p = run_cli(meshes, "--ref-dir", refs, "--out", out, "--workers", "0", "--set", setting, *FAST)

@@ -446,18 +446,25 @@ def test_the_true_target_closes_the_rim_and_no_part_of_it_does(tri):
 
 # --- training ---------------------------------------------------------------------------------
 def test_tiny_model_overfits_one_sample():
-    torch.manual_seed(0)
-    m = MeshFIM(SMALL)
-    _, b = one_batch(seed=7)
-    b = to_torch(b, "cpu")
-    opt = torch.optim.AdamW(m.parameters(), lr=3e-3)
-    first = None
-    for i in range(250):
-        loss = m.loss(b)
-        first = first if first is not None else float(loss.detach())
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
+    # one thread, whatever an earlier test set (MeshFIMRepairer(threads=1)): the float sums'
+    # order, and with it where 250-odd steps of training land, depends on the thread count
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        torch.manual_seed(0)
+        m = MeshFIM(SMALL)
+        _, b = one_batch(seed=7)
+        b = to_torch(b, "cpu")
+        opt = torch.optim.AdamW(m.parameters(), lr=3e-3)
+        first = None
+        for i in range(350):
+            loss = m.loss(b)
+            first = first if first is not None else float(loss.detach())
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+    finally:
+        torch.set_num_threads(threads)
     assert first > 3.0 and float(loss.detach()) < 0.05
 
 

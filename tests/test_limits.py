@@ -45,3 +45,24 @@ def test_an_allocation_the_system_refuses_is_mesh_memory():
     with pytest.raises(MeshMemory, match="refused"):
         with mesh_limits(None, 2 ** 30):
             np.empty(2 ** 62, dtype=np.uint8)     # more than any machine: refused at once
+
+
+def test_a_timeout_dropped_where_it_surfaced_is_raised_again():
+    """The first MeshTimeout swallowed (as Python drops one that surfaces in a finalizer or a
+    callback from native code): the alarm repeats, and the next one stops the body."""
+    from pipeline.limits import RETRY
+
+    dropped = []
+    t0 = time.perf_counter()
+    with pytest.raises(MeshTimeout):
+        with mesh_limits(0.05, None):
+            while True:
+                try:
+                    while True:
+                        sum(range(100))
+                except MeshTimeout:
+                    if dropped:
+                        raise
+                    dropped.append(time.perf_counter() - t0)
+    assert len(dropped) == 1 and 0.05 <= dropped[0] < 0.05 + RETRY
+    assert time.perf_counter() - t0 < 0.05 + 3 * RETRY

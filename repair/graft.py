@@ -417,10 +417,15 @@ def _graft(mesh, target, reference, cover, welded_ref, Vx, chains, keys, rebuild
                                             T[near[chosen]][:, [2, 0]]]), 1)
         sel_keys = set(map(tuple, sel_edges.tolist()))
         ref_rim = {(int(k // len(W)), int(k % len(W))) for k in rim_keys.tolist()}
-        for p in np.unique(clab):
-            F = T[near[cov[clab == p]]]
+        order = np.argsort(clab, kind="stable")         # each piece's triangles in index order
+        labels, starts, counts = np.unique(clab[order], return_index=True, return_counts=True)
+        for p, a, k in zip(labels, starts, counts):
+            members = cov[order[a:a + k]]
+            if k > chosen.sum():
+                continue
+            F = T[near[members]]
             cyc = triangle_outlines(F)
-            if not cyc or len(F) > chosen.sum():
+            if not cyc:
                 continue
             if (segment_distance(W[np.concatenate(cyc)], A_all, B_all) <= gap / 2).any():
                 continue                    # along the hole's rim: the mesh's own faces there
@@ -428,7 +433,7 @@ def _graft(mesh, target, reference, cover, welded_ref, Vx, chains, keys, rebuild
             shared = sum(e in sel_keys for e in ring)
             on_rim = sum(e in ref_rim for e in ring)
             if shared + on_rim == len(ring) and shared >= on_rim:   # not a part of its own
-                chosen[cov[clab == p]] = True
+                chosen[members] = True
     # a vertex where two runs of the outline meet (two bare pieces touching at a corner):
     # the near triangles round it join them (up to 3 times)
     for _ in range(3):

@@ -140,13 +140,10 @@ def decimate(V: np.ndarray, tris: np.ndarray, fixed: np.ndarray, budget: int, ac
     e = np.sort(np.concatenate([T[:, [0, 1]], T[:, [1, 2]], T[:, [2, 0]]]), 1)
     uniq, count = unique_pairs(e, return_counts=True)
     fixed = np.array(fixed, dtype=bool)
-    outline = np.zeros(len(V), bool)
-    outline[uniq[count == 1].ravel()] = True
-    if slide is not None and along is not None:
-        outline &= ~(np.asarray(slide, dtype=bool) & ~fixed)   # the outline vertices that may slide along it
-    fixed[outline] = True                              # the rest of the outline stays where it is
     on_outline = np.zeros(len(V), bool)
     on_outline[uniq[count == 1].ravel()] = True
+    slides = np.asarray(slide, dtype=bool) if slide is not None and along is not None else np.zeros(len(V), bool)
+    fixed |= on_outline & ~slides                      # the outline stays where it is, but where it slides
     Q = _plane_quadrics(V, T)
     alive = [True] * len(tris)
     around: dict = {}

@@ -337,6 +337,12 @@ def _chain_edges(ids: np.ndarray, closed: bool) -> np.ndarray:
     return np.stack([ids, np.roll(ids, -1, 0)], 1) if closed else np.stack([ids[:-1], ids[1:]], 1)
 
 
+def _chain_segments(Vx: np.ndarray, chains: list) -> tuple[np.ndarray, np.ndarray]:
+    """(starts, ends) of every chain's segments, all chains together."""
+    segs = [_segments(Vx[ids], c) for ids, c in chains]
+    return np.concatenate([a for a, _ in segs]), np.concatenate([b for _, b in segs])
+
+
 def _segments(P: np.ndarray, closed: bool):
     """A chain's segments (starts, ends), P its positions."""
     e = _chain_edges(P, closed)
@@ -370,9 +376,7 @@ def _graft(mesh, target, reference, cover, welded_ref, Vx, chains, keys, rebuild
     W, T, rim_keys = welded_ref
     gap = gate.reference_gap
     cen = reference.mesh.cached("graft_centres", lambda: W[T].mean(1))
-    segs = [_segments(Vx[ids], c) for ids, c in chains]
-    A_all = np.concatenate([a for a, _ in segs])
-    B_all = np.concatenate([b for _, b in segs])
+    A_all, B_all = _chain_segments(Vx, chains)
     edge = float(np.mean(np.linalg.norm(A_all - B_all, axis=1)))
     c = A_all.mean(0)
     reach = float(np.linalg.norm(A_all - c, axis=1).max()) * 4 + 5 * gap
@@ -403,10 +407,7 @@ def _graft(mesh, target, reference, cover, welded_ref, Vx, chains, keys, rebuild
             chains, keys = chains + [ch], keys + [k]
     if seams is not None:
         chains, keys = _joined(chains, keys)
-        # the rim the piece is stitched to now runs along the other chains too
-        segs = [_segments(Vx[ids], c) for ids, c in chains]
-        A_all = np.concatenate([a for a, _ in segs])
-        B_all = np.concatenate([b for _, b in segs])
+        A_all, B_all = _chain_segments(Vx, chains)   # the piece is stitched to the other chains too
     # covered pieces enclosed by the chosen ones (every outline edge of theirs shared with them
     # or the reference's rim: a notch at the rim that another part of the mesh covers, as the
     # yard a sail hangs from covers every other triangle along the sail's top edge)
@@ -415,8 +416,7 @@ def _graft(mesh, target, reference, cover, welded_ref, Vx, chains, keys, rebuild
         clab = _pieces(adj, cov)
         sel_edges = np.sort(np.concatenate([T[near[chosen]][:, [0, 1]], T[near[chosen]][:, [1, 2]],
                                             T[near[chosen]][:, [2, 0]]]), 1)
-        sel_keys = set(map(tuple, sel_edges.tolist()))
-        ref_rim = {(int(k // len(W)), int(k % len(W))) for k in rim_keys.tolist()}
+        sel_keys = np.unique(sel_edges[:, 0] * len(W) + sel_edges[:, 1])   # keys as rim_keys: a*len(W)+b, a < b
         order = np.argsort(clab, kind="stable")         # each piece's triangles in index order
         labels, starts, counts = np.unique(clab[order], return_index=True, return_counts=True)
         for p, a, k in zip(labels, starts, counts):
@@ -429,9 +429,10 @@ def _graft(mesh, target, reference, cover, welded_ref, Vx, chains, keys, rebuild
                 continue
             if (segment_distance(W[np.concatenate(cyc)], A_all, B_all) <= gap / 2).any():
                 continue                    # along the hole's rim: the mesh's own faces there
-            ring = [tuple(sorted(e)) for e in np.concatenate([np.stack([cy, np.roll(cy, -1)], 1) for cy in cyc]).tolist()]
-            shared = sum(e in sel_keys for e in ring)
-            on_rim = sum(e in ref_rim for e in ring)
+            e0, e1 = np.concatenate(cyc), np.concatenate([np.roll(cy, -1) for cy in cyc])
+            ring = np.minimum(e0, e1) * len(W) + np.maximum(e0, e1)
+            shared = int(np.isin(ring, sel_keys).sum())
+            on_rim = int(np.isin(ring, rim_keys).sum())
             if shared + on_rim == len(ring) and shared >= on_rim:   # not a part of its own
                 chosen[members] = True
     # a vertex where two runs of the outline meet (two bare pieces touching at a corner):

@@ -26,6 +26,9 @@ def half_edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The half-edges (E, 2) as (from, to) in winding order of a padded face array (-1 for
     missing corners), and the face of each."""
     f = np.asarray(faces, dtype=np.int64)
+    if f.ndim == 2 and f.shape[1] == 3 and (len(f) == 0 or f.min() >= 0):
+        # all triangles (a dense reference): the same rows without the padding's masks
+        return np.stack([f.reshape(-1), f[:, [1, 2, 0]].reshape(-1)], axis=1), np.repeat(np.arange(len(f)), 3)
     valid = f >= 0
     nxt = np.take_along_axis(f, _next_corner_index(f), axis=1)
     return np.stack([f[valid], nxt[valid]], axis=1), np.nonzero(valid)[0]
@@ -178,10 +181,27 @@ def shortest_path(mesh: PolyMesh, sources, targets) -> np.ndarray | None:
 def open_half_edges(mesh: PolyMesh) -> tuple[np.ndarray, np.ndarray]:
     """Half-edges (from, to) whose undirected edge is used by exactly one face, in the
     winding of that face, and that face."""
-    he, face_of = directed_edges(mesh)
-    _, inv, counts = edge_groups(mesh)
-    single = counts[inv] == 1
-    return he[single], face_of[single]
+
+    def build():
+        he, face_of = directed_edges(mesh)
+        if "edge_groups" in mesh._cache or len(he) == 0:
+            _, inv, counts = edge_groups(mesh)
+            single = counts[inv] == 1
+        else:
+            # one sort of the edge keys, no inverse map: a dense reference's open edges (most
+            # often none) without edge_groups' argsort of millions of half-edges
+            lo, hi = np.minimum(he[:, 0], he[:, 1]), np.maximum(he[:, 0], he[:, 1])
+            key = lo * np.int64(int(hi.max()) + 1) + hi
+            s = np.sort(key)
+            alone = np.ones(len(s), dtype=bool)
+            same = s[1:] == s[:-1]
+            alone[1:] &= ~same
+            alone[:-1] &= ~same
+            lone = s[alone]
+            single = np.isin(key, lone) if len(lone) else np.zeros(len(key), dtype=bool)
+        return he[single], face_of[single]
+
+    return mesh.cached("open_half_edges", build)
 
 
 def key_lookup(keys: np.ndarray):

@@ -34,4 +34,7 @@ class Similarity:
 
 
 def used_vertices(mesh: PolyMesh) -> np.ndarray:
-    return mesh.vertices[np.unique(mesh.faces[mesh.faces >= 0])]
+    # a mask, not np.unique: the same sorted vertices without sorting a dense mesh's corners
+    used = np.zeros(len(mesh.vertices), dtype=bool)
+    used[mesh.faces[mesh.faces >= 0]] = True
+    return mesh.vertices[used]

@@ -654,3 +654,31 @@ def test_inside_out_parts_are_the_closed_parts_with_negative_volume():
     assert sorted(bad.tolist()) == list(range(6, 12))
     # an open box turned inside out has no volume to judge: not counted
     assert inside_out_parts(PolyMesh(v, quads[:5, ::-1])) == []
+
+
+def test_open_half_edges_by_one_sort_match_the_edge_groups():
+    """The dense-reference path of open_half_edges (one sort of the edge keys, no edge_groups)
+    gives the same half-edges, in the same order, with the same faces, as counting through
+    edge_groups: on triangles with open, doubled and three-face edges, and on polygons."""
+    rng = np.random.default_rng(3)
+    tris = rng.integers(0, 40, size=(300, 3))
+    tris = tris[(tris[:, 0] != tris[:, 1]) & (tris[:, 1] != tris[:, 2]) & (tris[:, 0] != tris[:, 2])]
+    quads = np.concatenate([tris[:50], np.full((50, 1), -1)], axis=1)
+    quads[:25, 3] = (quads[:25, 0] + 1) % 40 + 40      # half of them quads with a vertex of their own
+    for faces, n in ((tris, 40), (quads, 80)):
+        V = rng.normal(size=(n, 3))
+        fast = graph.open_half_edges(PolyMesh(V, faces))
+        counted = PolyMesh(V, faces)
+        _, inv, counts = graph.edge_groups(counted)
+        he, face_of = graph.directed_edges(counted)
+        single = counts[inv] == 1
+        assert 0 < single.sum() < len(he) and (counts > 2).any()
+        assert np.array_equal(fast[0], he[single]) and np.array_equal(fast[1], face_of[single])
+        assert np.array_equal(graph.open_half_edges(counted)[0], he[single])
+
+
+def test_used_vertices_are_the_sorted_vertices_of_some_face():
+    from polymesh.transform import used_vertices
+    V = np.arange(30, dtype=float).reshape(10, 3)
+    m = PolyMesh(V, np.array([[7, 2, 5, -1], [2, 9, 0, 5]]))
+    assert np.array_equal(used_vertices(m), V[[0, 2, 5, 7, 9]])

@@ -113,6 +113,15 @@ class DetectConfig(Overridable):
     # Cast rays only for candidates where the reference's raster (or a neighbouring pixel)
     # shows a camera-facing reference surface; Embree still decides each one.
     raster_prefilter: bool = True
+    # Raster proxy (ours; 0 disables): a reference with more triangles than raster_proxy_above
+    # times a view's pixels (H x H) is drawn into the views through a copy clustered on a grid
+    # of raster_cell pixels (polymesh/clustering.py; a pixel's side at the unit sphere's
+    # center): its own triangles are smaller than a pixel, and llvmpipe draws each one in each
+    # of the N_v views.  The rasters only choose candidates: Embree still confirms each
+    # against the reference itself, and a coverage candidate stays only where the reference's
+    # hit is nearer than the mesh by coverage_gap.
+    raster_proxy_above: float = 1.0
+    raster_cell: float = 2.0
     dedupe_voxel: float = 0.005  # voxel size for the weighted DBSCAN dedupe
     # Rays cast per view at most (ours): a view with more candidates keeps an evenly strided
     # share of them.  A mesh that matches its reference has a few thousand candidates over all

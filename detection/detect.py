@@ -37,6 +37,7 @@ from scipy.spatial import cKDTree
 
 from configs import DetectConfig
 from polymesh import PolyMesh, Similarity, graph
+from polymesh.clustering import cluster_vertices
 from polymesh.facing import SAMPLES_PER_TRIANGLE, inverted_faces
 from polymesh.graph import open_parts
 from polymesh.transform import used_vertices
@@ -108,14 +109,14 @@ def _voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
     return (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]
 
 
-def _local_support(clusters, points, ref_tri, ref_images, cams, ref_surface, cfg) -> None:
+def _local_support(clusters, points, ref_tri, ref_images, cams, drawn: "RasterSurface", cfg) -> None:
     """Each cluster's local support (ours): of all the pixels, over every view, in which the
     reference is seen facing the camera inside the cluster's own voxels (side local_voxel),
     the share that confirmed a broken point.  A real defect is confirmed wherever it shows;
     the disagreement of a mesh that is not exactly its reference shows as a thin band in a
     few views, inside voxels that every other view sees unbroken.  `ref_images`: the
     reference's raster of each view, kept from the candidates' pass (rendering a dense
-    reference is detection's largest cost)."""
+    reference is detection's largest cost); `drawn`: what those rasters drew of it."""
     keys, owner = [], []
     for i, c in enumerate(clusters):
         k = np.unique(_voxel_keys(points[c.members], cfg.local_voxel))
@@ -124,8 +125,9 @@ def _local_support(clusters, points, ref_tri, ref_images, cams, ref_surface, cfg
     keys, owner = np.concatenate(keys), np.concatenate(owner)
     order = np.argsort(keys, kind="stable")
     keys, owner = keys[order], owner[order]
-    under = np.zeros(len(ref_surface.tris) + 1, dtype=bool)  # by raster id (triangle + 1)
-    under[np.unique(ref_tri[np.concatenate([c.members for c in clusters])]) + 1] = True
+    under = np.zeros(len(drawn.normals) + 1, dtype=bool)  # by raster id (triangle + 1)
+    under[np.unique(drawn.of(ref_tri[np.concatenate([c.members for c in clusters])])) + 1] = True
+    under[0] = False
     seen = np.zeros(len(clusters), dtype=np.int64)
     for cam, rimg in zip(cams, ref_images):
         rid = rimg[:, 0].astype(np.int64)
@@ -133,7 +135,7 @@ def _local_support(clusters, points, ref_tri, ref_images, cams, ref_surface, cfg
         if len(pix) == 0:
             continue
         d = cam.pixel_rays(pix)
-        facing = np.einsum("ij,ij->i", ref_surface.normals[rid[pix] - 1], d) < -cfg.ref_facing
+        facing = np.einsum("ij,ij->i", drawn.normals[rid[pix] - 1], d) < -cfg.ref_facing
         pix, d = pix[facing], d[facing]
         k = _voxel_keys(cam.eye + d * rimg[pix, 1, None].astype(np.float64), cfg.local_voxel)
         at = np.minimum(np.searchsorted(keys, k), len(keys) - 1)
@@ -215,8 +217,35 @@ def _reference_scene(reference: PolyMesh, transform: Similarity, cache: dict | N
     return out
 
 
+@dataclass
+class RasterSurface:
+    """What the views' rasters draw of the reference: the reference itself (`of_ref` None),
+    or its clustered proxy (DetectConfig.raster_proxy_above), `of_ref` mapping each reference
+    triangle to the proxy's (-1: none).  Raster ids and `normals` are the drawn triangles'."""
+    mesh: PolyMesh
+    normals: np.ndarray
+    of_ref: np.ndarray | None = None
+
+    def of(self, ref_tri: np.ndarray) -> np.ndarray:
+        """The drawn triangles of reference triangles."""
+        return ref_tri if self.of_ref is None else self.of_ref[ref_tri]
+
+
+def raster_surface(ref_u: PolyMesh, ref_surface: ReferenceSurface, cfg: DetectConfig) -> RasterSurface:
+    """The reference as the rasters draw it (unit-sphere frame): through a proxy clustered on
+    a grid of raster_cell pixels when it has more than raster_proxy_above x H^2 triangles."""
+    if cfg.raster_proxy_above <= 0 or len(ref_surface.tris) <= cfg.raster_proxy_above * cfg.H ** 2:
+        return RasterSurface(ref_u, ref_surface.normals)
+    # a pixel's side at the unit sphere's center
+    tan_half = np.tan(np.arcsin(min(1.0, cfg.fov_margin / cfg.view_distance)))
+    pixel = 2 * cfg.view_distance * tan_half / cfg.H
+    V, T, of_ref = cluster_vertices(ref_u.vertices, ref_surface.tris, cfg.raster_cell * pixel)
+    proxy = PolyMesh(V, T)
+    return RasterSurface(proxy, triangle_normals(proxy), of_ref)
+
+
 def _view_candidates(cam, img: np.ndarray, rimg: np.ndarray | None, mesh_normals: np.ndarray,
-                     ref_surface: ReferenceSurface, cfg: DetectConfig):
+                     drawn: "RasterSurface | None", cfg: DetectConfig):
     """One view's candidate pixels, their rays and sources: the paper's back faces (less
     those the reference's raster shows no front face near, `raster_prefilter`, and those
     seen almost edge-on, `back_facing`), and the coverage candidates (`coverage`)."""
@@ -235,7 +264,7 @@ def _view_candidates(cam, img: np.ndarray, rimg: np.ndarray | None, mesh_normals
         upix = np.flatnonzero(uncovered)
         if len(upix):
             tri = rimg[upix, 0].astype(np.int64) - 1
-            nd = np.einsum("ij,ij->i", ref_surface.normals[tri], cam.pixel_rays(upix))
+            nd = np.einsum("ij,ij->i", drawn.normals[tri], cam.pixel_rays(upix))
             uncovered[upix[nd >= -cfg.coverage_facing]] = False
         uncovered = _erode(uncovered, cfg.H, cfg.coverage_erode) & ~cand
         src[uncovered] = COVERAGE
@@ -446,15 +475,19 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
     mesh_normals = triangle_normals(mesh_u)
     mesh_surface = functools.cache(lambda: ReferenceSurface(mesh_u))  # only if a sheet guard needs it
     use_ref_raster = cfg.coverage or cfg.raster_prefilter
-    if use_ref_raster:
-        rast.upload_mesh("ref", ref_u)
     cams = cameras(cfg.N_v, cfg.H, cfg.view_distance, cfg.fov_margin)
     # the reference's rasters depend on the frame and the views only: a repair's rounds (one
     # frame) draw them once (a 10^6-triangle reference: 4-5 s of llvmpipe per detection)
-    raster_key = (_frame_key(transform), "raster", cfg.H, cfg.eps_dot, cfg.N_v, cfg.view_distance, cfg.fov_margin)
+    raster_key = (_frame_key(transform), "raster", cfg.H, cfg.eps_dot, cfg.N_v, cfg.view_distance, cfg.fov_margin,
+                  cfg.raster_proxy_above, cfg.raster_cell)
     held = reference_cache.get(raster_key) if reference_cache is not None and use_ref_raster else None
-    drawn = [] if held is None and reference_cache is not None and use_ref_raster else None
-    footprint = np.zeros(len(ref_surface.tris), dtype=np.int64) if held is None else held[1]
+    keep = [] if held is None and reference_cache is not None and use_ref_raster else None
+    drawn = None
+    if use_ref_raster:
+        drawn = held[2] if held is not None else raster_surface(ref_u, ref_surface, cfg)
+        if held is None:
+            rast.upload_mesh("ref", drawn.mesh)
+    footprint = np.zeros(len(drawn.normals) if drawn else 0, dtype=np.int64) if held is None else held[1]
     t_setup = time.perf_counter() - t0
 
     rows = []                       # per view: (origins, dirs, sources, views, seen, faces)
@@ -471,23 +504,29 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
             rimg = rast.render("ref", cam, cfg.eps_dot)
             front = rimg[:, 0] > 0
             footprint += np.bincount(rimg[front, 0].astype(np.int64) - 1, minlength=len(footprint))
-            if drawn is not None:
-                drawn.append(rimg)
+            if keep is not None:
+                keep.append(rimg)
         t_render += time.perf_counter() - t
         if rimg is not None and (cfg.support_filter or measure_all):
             ref_images.append(rimg)
-        pix, d, src, cut = _view_candidates(cam, img, rimg, mesh_normals, ref_surface, cfg)
+        pix, d, src, cut = _view_candidates(cam, img, rimg, mesh_normals, drawn, cfg)
         strided += cut
         if len(pix):
             rows.append((np.broadcast_to(cam.eye, d.shape), d, src, np.full(len(pix), cam_index),
                          np.where(img[pix, 0] != 0, img[pix, 1], np.inf), np.abs(img[pix, 0]).astype(np.int64) - 1))
-    if drawn is not None:
-        reference_cache[raster_key] = (drawn, footprint)
+    if keep is not None:
+        reference_cache[raster_key] = (keep, footprint, drawn)
     t = time.perf_counter()
     if rows:
         rays = _Rays(*(np.concatenate(c) for c in zip(*rows)))
         rays.origin = np.ascontiguousarray(rays.origin)
         ok, loc, tri = _confirmed(rays, ref_surface, mesh_surface, mesh_u, mesh_normals, cfg)
+        if drawn is not None and drawn.of_ref is not None:
+            # a proxy's depth is the reference's to within a cell: the coverage test again at
+            # the reference's own hit
+            cov = np.flatnonzero(ok & (rays.source == COVERAGE))
+            near = np.linalg.norm(loc[cov] - rays.origin[cov], axis=1) + cfg.coverage_gap
+            ok[cov[~(rays.seen[cov] > near)]] = False
         points, source, view, ref_tri = loc[ok], rays.source[ok], rays.view[ok], tri[ok]
         normal = ref_surface.normals[ref_tri]
         # Where the mesh shows a surface at the reference's depth, the mesh is there but faces
@@ -504,12 +543,13 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
         # support: the share of the pixels in which the reference triangles under the cluster
         # are seen facing the camera that confirmed a broken point (a defect is confirmed
         # wherever it shows; a seam in a thin band of it)
-        seen = footprint[np.unique(ref_tri[c.members])].sum()
+        under = np.unique(drawn.of(ref_tri[c.members])) if drawn is not None else np.zeros(0, dtype=np.int64)
+        seen = footprint[under[under >= 0]].sum()
         c.support = float(c.size / seen) if seen else 1.0
     unfiltered = clusters
     weak = [c for c in clusters if c.size < cfg.big_cluster and c.support < cfg.min_support]
     if cfg.support_filter and use_ref_raster and weak:
-        _local_support(weak, points, ref_tri, ref_images, cams, ref_surface, cfg)
+        _local_support(weak, points, ref_tri, ref_images, cams, drawn, cfg)
     if cfg.support_filter:
         clusters = [c for c in clusters if supported(c, cfg)]
     if cfg.facing:
@@ -527,6 +567,6 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
         done = {id(c) for c in weak} if cfg.support_filter else set()
         rest = [c for c in unfiltered if id(c) not in done and c.source == "raster"]
         if rest:
-            _local_support(rest, points, ref_tri, ref_images, cams, ref_surface, cfg)
+            _local_support(rest, points, ref_tri, ref_images, cams, drawn, cfg)
     return Detection(transform, mesh_u, points, source, view, normal, hole, clusters, n_cand, timings,
                      unfiltered, strided)

@@ -341,3 +341,41 @@ def test_a_repairs_detections_draw_the_reference_once(sphere, monkeypatch):
     assert drawn.count("ref") == 0 and drawn.count("mesh") == DetectConfig().N_v
     assert np.array_equal(again.points, fresh.points) and np.array_equal(again.hole, fresh.hole)
     assert [(c.size, c.support) for c in again.clusters] == [(c.size, c.support) for c in fresh.clusters]
+
+
+def test_a_dense_reference_drawn_through_its_proxy_finds_the_same_defects(sphere, monkeypatch):
+    """With the raster proxy on (a threshold low enough for a 27k-triangle reference, cells
+    wide enough to merge its triangles), the rasters draw under half the reference's
+    triangles, and a flip and a hole give the same damage regions as drawing the reference
+    itself; a jittered clean copy stays clean."""
+    from detection import raster
+
+    ref = subdivide_reference(subdivide_reference(subdivide_reference(sphere)))
+    proxy = DetectConfig().override(raster_proxy_above=0.01, raster_cell=20.0)
+    assert ref.n_faces > proxy.raster_proxy_above * proxy.H ** 2
+    drawn = {}
+    upload = raster.Rasterizer.upload
+    monkeypatch.setattr(raster.Rasterizer, "upload",
+                        lambda self, key, v, t: (drawn.__setitem__(key, len(t)), upload(self, key, v, t))[1])
+    for bad in (flip_faces(sphere, [3, 4]), remove_faces(sphere, [40])):
+        plain = detect(bad, ref)
+        assert drawn["ref"] == ref.n_faces
+        through = detect(bad, ref, proxy)
+        assert drawn["ref"] < 0.5 * ref.n_faces
+        assert sorted(c.source for c in through.clusters) == sorted(c.source for c in plain.clusters)
+        assert [sorted(g.target) for g in groups_of(through)] == [sorted(g.target) for g in groups_of(plain)]
+    assert detect(jitter(sphere, 1e-3, np.random.default_rng(0)), ref, proxy).clusters == []
+
+
+def test_a_hole_in_an_open_sheet_is_covered_through_the_proxy(plane):
+    """The coverage test through the raster proxy (the only test that sees a hole in an open
+    sheet): the same points, all coverage, at the hole, as drawing the dense reference itself."""
+    ref = subdivide_reference(subdivide_reference(subdivide_reference(plane)))
+    holed = remove_faces(plane, [27, 28])
+    cfg = DetectConfig(open_rims=False)
+    plain = detect(holed, ref, cfg)
+    through = detect(holed, ref, cfg.override(raster_proxy_above=0.01, raster_cell=20.0))
+    assert len(through.clusters) == 1 and np.all(through.source == COVERAGE)
+    assert abs(len(through.points) - len(plain.points)) < 0.02 * len(plain.points)
+    center = through.transform.invert(through.clusters[0].center)
+    assert np.linalg.norm(center - plane.face_centroids()[[27, 28]].mean(0)) < 0.05

@@ -682,3 +682,41 @@ def test_used_vertices_are_the_sorted_vertices_of_some_face():
     V = np.arange(30, dtype=float).reshape(10, 3)
     m = PolyMesh(V, np.array([[7, 2, 5, -1], [2, 9, 0, 5]]))
     assert np.array_equal(used_vertices(m), V[[0, 2, 5, 7, 9]])
+
+
+def _closest_distance(points, V, T):
+    """Exact distance from each point to a triangle mesh (through the reference's index)."""
+    from polymesh.proximity import TriangleIndex
+    return TriangleIndex(V, T).closest(points)[0]
+
+
+def test_vertex_clustering_keeps_a_dense_shell_near_itself_and_both_sides_apart():
+    """A dense sphere and, inside it, a thin shell (two sides 0.08 cells apart, as a
+    marching-cubes reference wraps a sheet): the clustered copy has far fewer triangles, every
+    vertex of it within a tenth of a cell of the input surface, no triangle wound against the
+    input triangles it stands for, and each input triangle maps to a copy triangle of its own
+    side (the sides do not merge)."""
+    from polymesh.clustering import cluster_vertices
+    from conftest import cube_sphere
+    outer = cube_sphere(40, 1.0)
+    T0, _ = triangulate(outer)
+    plate = grid_plane(60)
+    Tp, _ = triangulate(plate)
+    cell = 0.1
+    top = plate.vertices * [0.6, 0.6, 0] + [0, 0, 0.004]
+    bottom = plate.vertices * [0.6, 0.6, 0] - [0, 0, 0.004]
+    V = np.concatenate([outer.vertices, top, bottom])
+    n0, n1 = len(outer.vertices), len(plate.vertices)
+    T = np.concatenate([T0, Tp + n0, Tp[:, ::-1] + n0 + n1])      # the shell's sides face outwards
+    Vc, Tc, of = cluster_vertices(V, T, cell)
+    assert len(Tc) < 0.5 * len(T)
+    assert _closest_distance(Vc, V, T).max() < 0.1 * cell
+    nin = np.cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]])
+    nout = np.cross(Vc[Tc[:, 1]] - Vc[Tc[:, 0]], Vc[Tc[:, 2]] - Vc[Tc[:, 0]])
+    assert (of >= 0).all() and of.max() < len(Tc)
+    agree = np.einsum("ij,ij->i", nin / np.linalg.norm(nin, axis=1, keepdims=True),
+                      nout[of] / np.linalg.norm(nout[of], axis=1, keepdims=True))
+    assert np.percentile(agree, 1) > 0.5 and agree.min() > -0.2
+    shell = np.arange(len(T0), len(T))
+    side = np.sign(Vc[Tc[of[shell]]].mean(axis=1)[:, 2])
+    assert np.array_equal(side, np.where(shell < len(T0) + len(Tp), 1.0, -1.0))

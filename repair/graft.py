@@ -120,13 +120,26 @@ def zipper(A: np.ndarray, PA: np.ndarray, B: np.ndarray, PB: np.ndarray, referen
     apart = max(np.linalg.norm(PA[:, None] - PB[None], axis=2).min(1).max(),
                 np.linalg.norm(PB[:, None] - PA[None], axis=2).min(1).max())
     judged = np.zeros(len(tri), bool)
+    measure = distance or (lambda q: reference.distance(q, 0.05))
+    # each triangle is probed at its centre and its edges' midpoints; an edge is shared by up
+    # to four triangles of the grid (a loop's or the outline's edge by every triangle on it),
+    # so each midpoint is measured once: the edges (a_i, b_j), then A's, then B's
+    mid = np.concatenate([((PA[:, None] + PB[None]) / 2).reshape(-1, 3), (PA[:-1] + PA[1:]) / 2,
+                          (PB[:-1] + PB[1:]) / 2])
+    at = np.full(len(mid), np.nan)
+    diag = lambda i, j: i * (m + 1) + j  # noqa: E731
+    a_edge, b_edge = (n + 1) * (m + 1), (n + 1) * (m + 1) + n
+    ia, ja, ib, jb = ii.ravel(), jj.ravel(), ii2.ravel(), jj2.ravel()
+    mids = np.concatenate([np.stack([a_edge + ia, diag(ia + 1, ja), diag(ia, ja)], 1),
+                           np.stack([diag(ib, jb + 1), b_edge + jb, diag(ib, jb)], 1)])
     for todo in (span <= 1.5 * (apart + longest), np.ones(len(tri), bool)):
         new = todo & ~judged
         if reference is not None and new.any():
             t3 = tri[new]
-            probe = np.stack([t3.mean(1), (t3[:, 0] + t3[:, 1]) / 2, (t3[:, 1] + t3[:, 2]) / 2,
-                              (t3[:, 2] + t3[:, 0]) / 2], 1)
-            d = (distance or (lambda q: reference.distance(q, 0.05)))(probe.reshape(-1, 3)).reshape(-1, 4).max(1)
+            want = np.unique(mids[new])
+            want = want[np.isnan(at[want])]
+            at[want] = measure(mid[want])
+            d = np.maximum(measure(t3.mean(1)), at[mids[new]].max(1))
             flat = PolyMesh(tri[new].reshape(-1, 3), np.arange(3 * int(new.sum())).reshape(-1, 3))
             # a sliver thinner than `thin` (the jitter between a loop vertex and the
             # reference's corner under it, which _stitch snaps into one) faces by noise

@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from bench.inject import subdivide_reference
 from configs import GateConfig
 from polymesh import PolyMesh
 from polymesh.graph import boundary_edges, nonmanifold_edges, triangle_outlines
@@ -178,6 +179,30 @@ def test_zipper_joins_two_loops_with_one_strip():
     assert len(nonmanifold_edges(both)) == 0
     assert set(map(tuple, np.sort(boundary_edges(both), 1).tolist())) == \
         set(map(tuple, np.sort(np.stack([A, np.roll(A, -1)], 1), 1).tolist()))
+
+
+def test_the_zipper_measures_each_probe_of_its_strip_triangles_once():
+    """Against a reference, each of the zipper's candidate triangles is judged at its centre
+    and its edges' midpoints; a midpoint is shared by up to four of them (a loop's edge by
+    every triangle on it) and is measured once, and the walk is still the n + m triangle ring, facing up."""
+    n, m = 12, 20
+    ta, tb = np.linspace(0, 2 * np.pi, n, endpoint=False), np.linspace(0, 2 * np.pi, m, endpoint=False) + 0.1
+    PA = np.stack([np.cos(ta), np.sin(ta), np.zeros(n)], 1)
+    PB = np.stack([0.8 * np.cos(tb), 0.8 * np.sin(tb), np.zeros(m)], 1)
+    ref = subdivide_reference(PolyMesh(np.array([[-2, -2, 0], [2, -2, 0], [2, 2, 0], [-2, 2, 0.0]]), np.array([[0, 1, 2, 3]])))
+    rn = ReferenceQueries(ref)
+    asked = []
+    strip = zipper(np.arange(n), PA, n + np.arange(m), PB, rn,
+                   lambda q: (asked.append(np.array(q)), rn.distance(q, 0.05))[1],
+                   thin=0.0, facing_radius=GateConfig().facing_radius)
+    points = np.concatenate(asked)
+    # (the closed loops' first vertices come again at their ends: the seam's midpoints twice)
+    assert len(points) - len(np.unique(points, axis=0)) <= n + m + 1
+    triangles = n * (m + 1) + (n + 1) * m    # the grid's (a_i, a_i+1, b_j) and (a_i, b_j+1, b_j)
+    assert len(points) < triangles + (n + 1) * (m + 1) + 2 * (n + m)
+    assert len(strip) == n + m
+    V = np.concatenate([PA, PB])
+    assert (np.cross(V[strip[:, 1]] - V[strip[:, 0]], V[strip[:, 2]] - V[strip[:, 0]])[:, 2] > 0).all()
 
 
 def test_the_batch_grafts_a_lost_beam_end(beam):

@@ -52,6 +52,7 @@ from .liepa import triangulate_loop
 
 FLAT_DEG = 2.0     # a collapse may turn no face by more than this (degrees)
 SMALL_HOLE = 8     # a second outline along a loop is closed only up to this many vertices
+STRIP_REACH = 0.05  # a strip triangle's distance from the reference counts up to this (unit frame)
 
 
 @dataclass
@@ -120,7 +121,7 @@ def zipper(A: np.ndarray, PA: np.ndarray, B: np.ndarray, PB: np.ndarray, referen
     apart = max(np.linalg.norm(PA[:, None] - PB[None], axis=2).min(1).max(),
                 np.linalg.norm(PB[:, None] - PA[None], axis=2).min(1).max())
     judged = np.zeros(len(tri), bool)
-    measure = distance or (lambda q: reference.distance(q, 0.05))
+    measure = distance or (lambda q: reference.distance(q, STRIP_REACH))
     # each triangle is probed at its centre and its edges' midpoints; an edge is shared by up
     # to four triangles of the grid (a loop's or the outline's edge by every triangle on it),
     # so each midpoint is measured once: the edges (a_i, b_j), then A's, then B's
@@ -139,11 +140,15 @@ def zipper(A: np.ndarray, PA: np.ndarray, B: np.ndarray, PB: np.ndarray, referen
             want = np.unique(mids[new])
             want = want[np.isnan(at[want])]
             at[want] = measure(mid[want])
-            d = np.maximum(measure(t3.mean(1)), at[mids[new]].max(1))
+            d = at[mids[new]].max(1)
+            # the cost counts the distance up to STRIP_REACH: past it at a midpoint, the
+            # centre cannot change it
+            short = np.flatnonzero(d < STRIP_REACH)
+            d[short] = np.maximum(measure(t3[short].mean(1)), d[short])
             flat = PolyMesh(tri[new].reshape(-1, 3), np.arange(3 * int(new.sum())).reshape(-1, 3))
             # a sliver thinner than `thin` (the jitter between a loop vertex and the
             # reference's corner under it, which _stitch snaps into one) faces by noise
-            cost[new] += np.floor(np.minimum(d, 0.05) / FIT_TOLERANCE) + \
+            cost[new] += np.floor(np.minimum(d, STRIP_REACH) / FIT_TOLERANCE) + \
                 100.0 * inverted_faces(flat, reference, facing_radius, thin)
         judged |= todo
         step = _walk(np.where(judged, cost, np.inf), n, m, tb0)
@@ -463,7 +468,7 @@ def _graft(mesh, target, reference, cover, welded_ref, Vx, chains, keys, rebuild
     inside = chosen & ~corner[T[near]].any(1)
     # the strips' distance from the reference, over its triangles near the loops only
     near_index = TriangleIndex(reference.mesh.vertices, reference.tris[near])
-    distance = lambda q: near_index.distance(q, 0.05)  # noqa: E731
+    distance = lambda q: near_index.distance(q, STRIP_REACH)  # noqa: E731
     out, why = [], None
     for piece in ([inside, chosen] if inside.any() and inside.sum() < chosen.sum() else [chosen]):
         p = _stitch(mesh, target, reference, T[near[piece]], W, Vx, chains, keys, rebuild, flat_deg, gate,

@@ -34,9 +34,7 @@ class RayScene:
         self.normals = triangle_normals(mesh)
 
         def build():
-            # trimesh places hits on the triangles' planes: it is handed their normals rather
-            # than computing them again (a third of a second at 10^6 triangles)
-            tm = trimesh.Trimesh(mesh.vertices, self.tris, face_normals=self.normals, process=False, validate=False)
+            tm = trimesh.Trimesh(mesh.vertices, self.tris, process=False, validate=False)
             return tm, RayMeshIntersector(tm, scale_to_box=False)
 
         # one BVH per mesh object, whichever scenes ask for it (a repair's queries and its

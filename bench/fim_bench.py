@@ -11,9 +11,10 @@ its seconds per region (MeshFIM's target: the region's faces along the hole and
 both pass: where MeshFIM's patch is nearer the reference with no more faces.
 
     .venv/bin/python -m bench.fim_bench --set bench_out/repair/set [--meshes N]
-                                        [--compare LABEL=CKPT ...] [--out regions.jsonl]
+                                        [--compare LABEL=CKPT[@name=value,...] ...] [--out regions.jsonl]
 
-Without --compare the one MeshFIM row is the shipped weights.
+Without --compare the one MeshFIM row is the shipped weights; `@name=value` sets that row's
+SamplingConfig (e.g. `front=ckpt.pt@close_in_budget=true`), the same weights once per row.
 """
 from __future__ import annotations
 
@@ -24,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from configs import DetectConfig, GateConfig, RegionConfig, RoundsConfig
+from configs import DetectConfig, GateConfig, RegionConfig, RoundsConfig, SamplingConfig
 from detection.detect import detect
 from detection.regions import extract_regions
 from pipeline.rounds import hole_faces, propose
@@ -64,7 +65,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--set", type=Path, required=True)
     ap.add_argument("--meshes", type=int, default=0, help="the first N hole meshes (0: all)")
-    ap.add_argument("--compare", action="append", default=[], metavar="LABEL=CKPT")
+    ap.add_argument("--compare", action="append", default=[], metavar="LABEL=CKPT[@name=value,...]",
+                    help="a MeshFIM row: a checkpoint, and SamplingConfig settings for it "
+                         "(e.g. front=ckpt.pt@close_in_budget=true)")
     ap.add_argument("--out", type=Path, default=None, help="one JSON line per region and repairer")
     ap.add_argument("--hole-rings", type=int, default=RoundsConfig().fim_hole_rings,
                     help="MeshFIM's target at a hole: the faces along it and this many rings (-1: the region)")
@@ -74,7 +77,9 @@ def main(argv=None) -> int:
     rows = {}
     for item in args.compare or [f"shipped={DEFAULT_WEIGHTS}"]:
         label, _, ckpt = item.partition("=")
-        rows[f"meshfim {label}"] = MeshFIMRepairer(ckpt)
+        ckpt, _, opts = ckpt.partition("@")      # CKPT@name=value,...: SamplingConfig settings
+        kw = {k: json.loads(v) for k, v in (o.split("=", 1) for o in opts.split(",") if o)}
+        rows[f"meshfim {label}"] = MeshFIMRepairer(ckpt, sampling=SamplingConfig().override(**kw))
     det_cfg, reg_cfg, gate_cfg = DetectConfig(), RegionConfig(), GateConfig()
     cfg = RoundsConfig(fim_hole_rings=args.hole_rings)
     truth = json.loads((args.set / "truth.json").read_text())

@@ -707,3 +707,50 @@ def test_onto_surface_moves_only_points_within_one_cell_and_lands_them_on_it():
     q = onto_surface(p, ref, 0.01)
     assert np.allclose(q[:2], p[:2] * [1, 1, 0], atol=1e-12)
     assert np.array_equal(q[2:], p[2:])
+
+
+def _budget_breaches(blocks, ex, budget, pad, eos) -> int:
+    """Replaying a front-order candidate: the faces that took new vertices when the faces left
+    after them could no longer close the front (a front of L edges needs up to L - 2 faces)."""
+    from repair.fim.sample import _block_dedges
+
+    front = {(tuple(e[:3]), tuple(e[3:])) for e in ex.front.reshape(-1, 6).tolist()}
+    known = {tuple(t) for t in ex.cand.tolist()}
+    breaches = 0
+    for i, blk in enumerate(blocks.tolist()):
+        if blk[6] == eos:                   # a border block: its edge leaves the front
+            front.discard((tuple(blk[0:3]), tuple(blk[3:6])))
+            continue
+        corners = [tuple(blk[3 * v:3 * v + 3]) for v in range(4) if blk[3 * v] != pad]
+        new = [t for t in corners if t not in known]
+        breaches += bool(new) and budget - i - 1 < len(front) + len(new) - 2
+        known.update(corners)
+        for a, b in _block_dedges(blk, pad):
+            if (a, b) in front:
+                front.discard((a, b))
+            else:
+                front.add((b, a))
+    return breaches
+
+
+def test_front_order_takes_no_new_vertex_past_the_face_budget_when_asked():
+    """Front order, an untrained model drawing at temperature 1, a budget of the rim's length:
+    with `close_in_budget` no face takes a new vertex once the faces left after it could not
+    close the front any more (they must name front vertices); without it, faces do."""
+    torch.manual_seed(5)
+    m = MeshFIM(SMALL).eval()
+    with torch.no_grad():
+        m.ptr_q.weight.mul_(30)
+    pad, eos = special_tokens(128)
+    breaches = {True: 0, False: 0}
+    for seed in (11, 12, 13):
+        items, _ = one_batch(seed=seed, n=1, order="front")
+        ex = items[0][0]
+        bt = to_torch(collate(items, 128, with_labels=False), "cpu")
+        budget = len(ex.front.reshape(-1, 6))
+        for rule in (True, False):
+            for r in Sampler(m, order="front", close_in_budget=rule).generate(bt, k=4, temperature=1.0,
+                                                                              max_faces=budget, seed=3):
+                assert len(r["blocks"]) <= budget
+                breaches[rule] += _budget_breaches(r["blocks"], ex, budget, pad, eos)
+    assert breaches[True] == 0 and breaches[False] > 0

@@ -108,6 +108,7 @@ class _Decoding:
     ctx_edges: tuple | None
     front: frozenset = frozenset()      # front order: the rim as the patch traverses it
     slot_of: dict = field(default_factory=dict)     # context triple -> its pointer slot
+    max_faces: int = 0                  # the faces a candidate may have (the face budget)
 
 
 def _block_edges(blk, pad: int, boundary=None) -> list:
@@ -152,7 +153,7 @@ def _lex_ge(a, b, strict=False) -> bool:
 class Sampler:
     def __init__(self, model: MeshFIM, cover_boundary: bool = False, strict_order: bool = True,
                  stop_when_closed: bool = False, face_retries: int = 0, face_on_share: float = 0.75, retry_temperature: float = 0.8,
-                 manifold: bool = False, order: str = "sorted"):
+                 manifold: bool = False, order: str = "sorted", close_in_budget: bool = False):
         if order not in ("sorted", "front"):
             raise ValueError(f"unknown face order {order!r} (sorted, front)")
         if order == "front" and not model.cfg.pointer:
@@ -165,6 +166,7 @@ class Sampler:
         # at least)
         self.face_retries, self.face_on_share, self.retry_temperature = face_retries, face_on_share, retry_temperature
         self.stop_when_closed = stop_when_closed
+        self.close_in_budget = close_in_budget and self.front
         self.m = model.eval()
         self.cfg = model.cfg
         self.L = model.cfg.levels
@@ -177,7 +179,7 @@ class Sampler:
         return cls(model, cover_boundary=sc.cover_boundary, strict_order=sc.strict_order,
                    stop_when_closed=sc.stop_when_closed, face_retries=sc.face_retries,
                    face_on_share=sc.face_on_share, retry_temperature=sc.temperature, manifold=sc.manifold,
-                   order=order)
+                   order=order, close_in_budget=sc.close_in_budget)
 
     # --- caches -------------------------------------------------------------------------
     @staticmethod
@@ -322,6 +324,8 @@ class Sampler:
                     coords[t[2]] = False
         if surface is not None:
             coords &= surface.allowed(part)
+        if k == 0 and self.close_in_budget and not self._room_for_new(c, st, face_verts):
+            coords[:] = False               # the face takes front vertices only: the front closes in budget
         ok[:L] = coords
         if s == 6:                          # no face on this edge: a border of the patch, never on
             ok[EOS] = (face_verts[0], face_verts[1]) not in st.front     # the rim (a context face is there)
@@ -336,6 +340,16 @@ class Sampler:
                     continue
                 ok[L + 2 + a] = True
         return ok
+
+    @staticmethod
+    def _room_for_new(c: _Cand, st: "_Decoding", face_verts: list) -> bool:
+        """Front order with `close_in_budget`: may the face being drawn take one more new
+        vertex and the front still close within the face budget?  A front of L edges closes in
+        L - 2 faces of front vertices at most (each such face brings the faces a closing still
+        needs down by one); a face with n new vertices lengthens it by n."""
+        new = sum(1 for t in face_verts if t not in st.slot_of and t not in c.new)
+        left = st.max_faces - len(c.blocks) - 1          # faces after this one
+        return left >= len(c.front) + new + 1 - 2
 
     @staticmethod
     def _slots(c: _Cand, st: "_Decoding") -> dict:
@@ -446,7 +460,7 @@ class Sampler:
             keys[:, :n_ctx] = ctx_keys[0, :n_ctx]
         slot_of = {tuple(int(x) for x in t): i for i, t in enumerate(all_tok[:n_ctx].tolist())}
         return _Decoding(dev, dtype, Fc, fc, tc, fvalid, tvalid, tpos, zk, h_last, keys, all_tok[:n_ctx], n_ctx,
-                         n_slots, bdry, rim, ctx_edges, front, slot_of)
+                         n_slots, bdry, rim, ctx_edges, front, slot_of, max_faces)
 
     def _draw_face(self, st: "_Decoding", up, cands: list, kept: list, logs: list, temp: float, top_p: float,
                    gen, surface, record: bool) -> list:

@@ -44,6 +44,17 @@ class Scored:
         return (-self.matched, self.overflows, self.chamfer, self.overflow)
 
 
+def own_border(mesh: PolyMesh, target: np.ndarray, reference: PolyMesh, gap: float) -> bool:
+    """Has the target an open edge of the mesh along the reference's rim (within `gap`): a
+    border the surface has of its own (a sheet's edge), not a hole's?"""
+    from polymesh import graph
+    from polymesh.rays import RayScene
+
+    he, face = graph.open_half_edges(mesh)
+    he = he[np.isin(face, target)]
+    return bool(len(he)) and bool(RayScene(reference).along_rim(mesh.vertices, he, gap).any())
+
+
 class MeshFIMRepairer:
     """Loads the model once (a Ray actor holds one); `candidates` gives ranked patches."""
 
@@ -123,11 +134,13 @@ class MeshFIMRepairer:
                         face_budget(len(target), gate_cfg))
         r_tris, _ = triangulate(reference)
         surface = self._surface(mesh, target, ctx, reference, r_tris, ex) if sc.on_reference else None
+        borders = not sc.borders_on_rim or own_border(mesh, target, reference, gate_cfg.reference_gap)
         torch.manual_seed(seed)
-        runs = self.sampler.generate(b, k=1, temperature=0.0, max_faces=max_faces, seed=seed, surface=surface)
+        runs = self.sampler.generate(b, k=1, temperature=0.0, max_faces=max_faces, seed=seed, surface=surface,
+                                     borders=borders)
         if k > 1:
             runs += self.sampler.generate(b, k=k - 1, temperature=sc.temperature, top_p=sc.top_p,
-                                          max_faces=max_faces, seed=seed + 1, surface=surface)
+                                          max_faces=max_faces, seed=seed + 1, surface=surface, borders=borders)
         bd = region_boundary_vertices(mesh, target)
         rest = np.ones(mesh.n_faces, bool)
         rest[target] = False

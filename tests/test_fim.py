@@ -19,7 +19,7 @@ from repair.fim.tokenizer import (Example, Frame, apply_patch, decode, encode, p
                                   special_tokens, split_faces)
 from repair.fim.train import to_torch, train
 
-from conftest import cube_sphere, grid_plane, synthetic_corpus
+from conftest import cube_sphere, grid_plane, remove_faces, synthetic_corpus
 
 SMALL = ModelConfig(d=64, d_tok=32, d_enc=32, n_head=2, n_face_layers=2, n_token_layers=1,
                     n_enc_layers=1, n_queries=16, max_ctx_faces=160, max_tgt_faces=64, levels=128)
@@ -754,3 +754,35 @@ def test_front_order_takes_no_new_vertex_past_the_face_budget_when_asked():
                 assert len(r["blocks"]) <= budget
                 breaches[rule] += _budget_breaches(r["blocks"], ex, budget, pad, eos)
     assert breaches[True] == 0 and breaches[False] > 0
+
+
+def test_front_order_without_borders_lays_no_border_block():
+    """With `borders=False` the front grammar never offers [eos] in a third corner's place: an
+    untrained model that lays border blocks at temperature 1 lays none."""
+    torch.manual_seed(5)
+    m = MeshFIM(SMALL).eval()
+    items, _ = one_batch(seed=11, n=1, order="front")
+    bt = to_torch(collate(items, 128, with_labels=False), "cpu")
+    _, eos = special_tokens(128)
+    count = {}
+    for borders in (True, False):
+        out = Sampler(m, order="front").generate(bt, k=4, temperature=1.0, max_faces=12, seed=3, borders=borders)
+        count[borders] = sum(int((r["blocks"][:, 6] == eos).sum()) for r in out if len(r["blocks"]))
+    assert count[True] > 0 and count[False] == 0
+
+
+def test_own_border_tells_a_sheets_edge_from_a_holes():
+    """A target along a sheet's own edge (the reference has its rim there) has a border of its
+    own; a target round a hole punched in the sheet, or in a closed sphere, has none."""
+    from repair.infill import own_border
+
+    plane = grid_plane(8)
+    edge_faces = np.arange(8)                                  # the first column: on the sheet's edge
+    assert own_border(plane, edge_faces, plane, 0.01)
+    holed = remove_faces(plane, [27])
+    ring = np.unique(np.concatenate([np.flatnonzero((holed.faces == v).any(1)) for v in plane.faces[27]]))
+    assert not own_border(holed, ring, plane, 0.01)
+    sphere = cube_sphere(6)
+    holed = remove_faces(sphere, [40])
+    ring = np.unique(np.concatenate([np.flatnonzero((holed.faces == v).any(1)) for v in sphere.faces[40]]))
+    assert not own_border(holed, ring, sphere, 0.01)

@@ -109,6 +109,7 @@ class _Decoding:
     front: frozenset = frozenset()      # front order: the rim as the patch traverses it
     slot_of: dict = field(default_factory=dict)     # context triple -> its pointer slot
     max_faces: int = 0                  # the faces a candidate may have (the face budget)
+    borders: bool = True                # front order: border blocks allowed (off the rim)
 
 
 def _block_edges(blk, pad: int, boundary=None) -> list:
@@ -328,7 +329,7 @@ class Sampler:
             coords[:] = False               # the face takes front vertices only: the front closes in budget
         ok[:L] = coords
         if s == 6:                          # no face on this edge: a border of the patch, never on
-            ok[EOS] = (face_verts[0], face_verts[1]) not in st.front     # the rim (a context face is there)
+            ok[EOS] = st.borders and (face_verts[0], face_verts[1]) not in st.front   # the rim (a context face is there)
         if s == 9:                          # a triangle: its closing edge back to the first corner
             ok[PAD] = edge_ok(face_verts[2], face_verts[0])
         if k == 0:
@@ -364,12 +365,14 @@ class Sampler:
     # --- decoding -----------------------------------------------------------------------
     @torch.no_grad()
     def generate(self, b: dict, k: int = 1, temperature: float = 0.0, top_p: float = 1.0,
-                 max_faces: int | None = None, seed: int = 0, record: bool = False, surface=None):
+                 max_faces: int | None = None, seed: int = 0, record: bool = False, surface=None,
+                 borders: bool = True):
         """b: a collated batch of ONE example (no labels).  Returns a list of k dicts with
         'blocks' (n, 12) int tokens, 'ended' (reached [eos]) and 'stuck' (stopped at a slot where
         the grammar allowed nothing, the partial face dropped); with record=True also the
         logits at every step (for the cached-vs-full test); `surface`: SurfaceCells that new
-        vertices are held to (None: anywhere).
+        vertices are held to (None: anywhere); `borders`: front order, whether a border block
+        may leave a front edge without a face (False: the patch closes every edge it opens).
 
         The context is encoded once (`_prefill`); then, face by face, the token level draws
         the face's 12 slots for every candidate (`_draw_face`), a face off the reference is
@@ -377,6 +380,7 @@ class Sampler:
         gen = torch.Generator(device="cpu").manual_seed(seed)
         max_faces = min(max_faces or self.cfg.max_tgt_faces, self.cfg.max_tgt_faces)
         st = self._prefill(b, k, max_faces)
+        st.borders = borders
         cands = [_Cand(front=set(st.front)) for _ in range(k)]
         logs = [[] for _ in range(k)]
         retries = self.face_retries if surface is not None else 0     # redraws need the cells

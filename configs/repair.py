@@ -98,7 +98,7 @@ class SamplingConfig(Overridable):
     min_face_budget: int = 8      # ... and never fewer than this (capped by the model's max_tgt_faces)
     manifold: bool = True         # no edge used by more than two faces or twice the same way (context included)
     close_in_budget: bool = False  # front order: a new vertex only while the front can still close in the face budget
-    borders_on_rim: bool = False  # front order: border blocks only where the target has an open edge along the
+    borders_on_rim: bool = True   # front order: border blocks only where the target has an open edge along the
                                   # reference's rim (a sheet's own border); else the patch closes every edge it opens
     orient: bool = True           # each candidate's faces wound coherently with the rim (polymesh/orient.py)
     fit_iterations: int = 4       # new vertices then fitted to the reference (repair/fit.py); 0: not

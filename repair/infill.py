@@ -134,7 +134,8 @@ class MeshFIMRepairer:
                         face_budget(len(target), gate_cfg))
         r_tris, _ = triangulate(reference)
         surface = self._surface(mesh, target, ctx, reference, r_tris, ex) if sc.on_reference else None
-        borders = not sc.borders_on_rim or own_border(mesh, target, reference, gate_cfg.reference_gap)
+        borders = not (sc.borders_on_rim and self.sampler.front) or own_border(mesh, target, reference,
+                                                                               gate_cfg.reference_gap)
         torch.manual_seed(seed)
         runs = self.sampler.generate(b, k=1, temperature=0.0, max_faces=max_faces, seed=seed, surface=surface,
                                      borders=borders)

@@ -55,6 +55,28 @@ def own_border(mesh: PolyMesh, target: np.ndarray, reference: PolyMesh, gap: flo
     return bool(len(he)) and bool(RayScene(reference).along_rim(mesh.vertices, he, gap).any())
 
 
+def rim_borders(mesh: PolyMesh, ex, reference: PolyMesh, gap: float):
+    """For the front grammar: is the edge between two vertex triples of the example `ex` (a
+    context vertex's, or a new vertex's cell centre) along the reference's rim within `gap`?
+    A patch's border block then follows the border the surface has of its own."""
+    from polymesh.rays import RayScene
+
+    scene = RayScene(reference)
+    cand = {tuple(int(x) for x in t): int(v) for t, v in zip(ex.cand.tolist(), ex.ctx_vid.tolist())}
+    seen: dict = {}
+
+    def at(t) -> np.ndarray:
+        v = cand.get(tuple(t))
+        return mesh.vertices[v] if v is not None else ex.frame.dequantize(np.asarray(t))
+
+    def along(a, b) -> bool:
+        if (a, b) not in seen:
+            seen[(a, b)] = bool(scene.along_rim(np.stack([at(a), at(b)]), np.array([[0, 1]]), gap)[0])
+        return seen[(a, b)]
+
+    return along
+
+
 class MeshFIMRepairer:
     """Loads the model once (a Ray actor holds one); `candidates` gives ranked patches."""
 
@@ -134,8 +156,10 @@ class MeshFIMRepairer:
                         face_budget(len(target), gate_cfg))
         r_tris, _ = triangulate(reference)
         surface = self._surface(mesh, target, ctx, reference, r_tris, ex) if sc.on_reference else None
-        borders = not (sc.borders_on_rim and self.sampler.front) or own_border(mesh, target, reference,
-                                                                               gate_cfg.reference_gap)
+        borders = True
+        if sc.borders_on_rim and self.sampler.front:
+            borders = own_border(mesh, target, reference, gate_cfg.reference_gap) and \
+                rim_borders(mesh, ex, reference, gate_cfg.reference_gap)
         torch.manual_seed(seed)
         runs = self.sampler.generate(b, k=1, temperature=0.0, max_faces=max_faces, seed=seed, surface=surface,
                                      borders=borders)

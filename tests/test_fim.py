@@ -786,3 +786,25 @@ def test_own_border_tells_a_sheets_edge_from_a_holes():
     holed = remove_faces(sphere, [40])
     ring = np.unique(np.concatenate([np.flatnonzero((holed.faces == v).any(1)) for v in sphere.faces[40]]))
     assert not own_border(holed, ring, sphere, 0.01)
+
+
+def test_rim_borders_allow_a_border_block_only_along_the_references_rim():
+    """The front grammar's border test (`infill.rim_borders`): an edge between two context
+    vertices on the sheet's edge, or from one of them to a new vertex's cell on that edge, is
+    along the reference's rim; an edge across the sheet's inside is not."""
+    from types import SimpleNamespace
+
+    from repair.fim.tokenizer import Frame
+    from repair.infill import rim_borders
+
+    plane = grid_plane(8)                      # x, y in [-0.8, 0.8]; vertex i * 9 + j at (xs[i], xs[j])
+    frame = Frame(np.zeros(3), 1.0, 256)
+    tok = lambda p: tuple(int(x) for x in np.floor((np.asarray(p)[[1, 0, 2]] + 1) / 2 * 256))  # noqa: E731
+    corner, next_on_edge, inner = 0, 1, 40     # (-0.8, -0.8), (-0.8, -0.6), (0, 0)
+    ex = SimpleNamespace(cand=np.array([tok(plane.vertices[v]) for v in (corner, next_on_edge, inner)]),
+                         ctx_vid=np.array([corner, next_on_edge, inner]), frame=frame)
+    ok = rim_borders(plane, ex, plane, 0.01)
+    a, b, c = (tuple(t) for t in ex.cand.tolist())
+    on_edge = tok([-0.8, -0.2, 0.0])           # a new vertex's cell on the sheet's edge x = -0.8
+    assert ok(a, b) and ok(b, on_edge)
+    assert not ok(a, c) and not ok(c, on_edge)

@@ -109,7 +109,7 @@ class _Decoding:
     front: frozenset = frozenset()      # front order: the rim as the patch traverses it
     slot_of: dict = field(default_factory=dict)     # context triple -> its pointer slot
     max_faces: int = 0                  # the faces a candidate may have (the face budget)
-    borders: bool = True                # front order: border blocks allowed (off the rim)
+    borders: object = True              # front order: border blocks allowed (off the rim), or on which edges
 
 
 def _block_edges(blk, pad: int, boundary=None) -> list:
@@ -329,7 +329,8 @@ class Sampler:
             coords[:] = False               # the face takes front vertices only: the front closes in budget
         ok[:L] = coords
         if s == 6:                          # no face on this edge: a border of the patch, never on
-            ok[EOS] = st.borders and (face_verts[0], face_verts[1]) not in st.front   # the rim (a context face is there)
+            edge = (face_verts[0], face_verts[1])      # never on the rim (a context face is there)
+            ok[EOS] = edge not in st.front and (st.borders(*edge) if callable(st.borders) else bool(st.borders))
         if s == 9:                          # a triangle: its closing edge back to the first corner
             ok[PAD] = edge_ok(face_verts[2], face_verts[0])
         if k == 0:
@@ -366,13 +367,14 @@ class Sampler:
     @torch.no_grad()
     def generate(self, b: dict, k: int = 1, temperature: float = 0.0, top_p: float = 1.0,
                  max_faces: int | None = None, seed: int = 0, record: bool = False, surface=None,
-                 borders: bool = True):
+                 borders=True):
         """b: a collated batch of ONE example (no labels).  Returns a list of k dicts with
         'blocks' (n, 12) int tokens, 'ended' (reached [eos]) and 'stuck' (stopped at a slot where
         the grammar allowed nothing, the partial face dropped); with record=True also the
         logits at every step (for the cached-vs-full test); `surface`: SurfaceCells that new
         vertices are held to (None: anywhere); `borders`: front order, whether a border block
-        may leave a front edge without a face (False: the patch closes every edge it opens).
+        may leave a front edge without a face (False: the patch closes every edge it opens), or
+        a function of the edge's two vertex triples that says so edge by edge.
 
         The context is encoded once (`_prefill`); then, face by face, the token level draws
         the face's 12 slots for every candidate (`_draw_face`), a face off the reference is

@@ -56,18 +56,20 @@ def collapse_flat(V: np.ndarray, tris: np.ndarray, fixed: np.ndarray, flat_deg: 
             fu = [f for f in around[u] if alive[f]]
             ring = {v for f in fu for v in tris[f]} - {u}
             pu = P[u]
+            # a face that was degenerate (a strip triangle along a loop edge the outline runs
+            # on) is judged against the mean of the others round u
+            known = [first[f] for f in fu if first[f] is not None]
+            mean = (sum(k[0] for k in known), sum(k[1] for k in known), sum(k[2] for k in known)) if known else None
             for v in sorted(ring, key=lambda w: _dot(_sub(P[w], pu), _sub(P[w], pu))):
                 shared = [f for f in fu if v in tris[f]]
+                if len(shared) != 2:
+                    continue
                 rest = [f for f in fu if v not in tris[f]]
                 # link condition: the vertices next to both u and v are the shared faces' third ones
                 nv = {w for f in around[v] if alive[f] for w in tris[f]} - {v}
                 third = {w for f in shared for w in tris[f]} - {u, v}
-                if len(shared) != 2 or (ring & nv) != third:
+                if (ring & nv) != third:
                     continue
-                # a face that was degenerate (a strip triangle along a loop edge the outline
-                # runs on) is judged against the mean of the others round u
-                known = [first[f] for f in fu if first[f] is not None]
-                mean = (sum(k[0] for k in known), sum(k[1] for k in known), sum(k[2] for k in known)) if known else None
                 ok = True
                 for f in rest:
                     t = [v if w == u else w for w in tris[f]]

@@ -231,14 +231,14 @@ class RasterSurface:
         return ref_tri if self.of_ref is None else self.of_ref[ref_tri]
 
 
-def raster_surface(ref_u: PolyMesh, ref_surface: ReferenceSurface, cfg: DetectConfig) -> RasterSurface:
+def raster_surface(ref_u: PolyMesh, ref_surface: ReferenceSurface, cam, cfg: DetectConfig) -> RasterSurface:
     """The reference as the rasters draw it (unit-sphere frame): through a proxy clustered on
-    a grid of raster_cell pixels when it has more than raster_proxy_above x H^2 triangles."""
+    a grid of raster_cell pixels (of `cam`, one of the views) when it has more than
+    raster_proxy_above x H^2 triangles."""
     if cfg.raster_proxy_above <= 0 or len(ref_surface.tris) <= cfg.raster_proxy_above * cfg.H ** 2:
         return RasterSurface(ref_u, ref_surface.normals)
     # a pixel's side at the unit sphere's center
-    tan_half = np.tan(np.arcsin(min(1.0, cfg.fov_margin / cfg.view_distance)))
-    pixel = 2 * cfg.view_distance * tan_half / cfg.H
+    pixel = 2 * cfg.view_distance * cam.tan_half / cfg.H
     V, T, of_ref = cluster_vertices(ref_u.vertices, ref_surface.tris, cfg.raster_cell * pixel)
     proxy = PolyMesh(V, T)
     return RasterSurface(proxy, triangle_normals(proxy), of_ref)
@@ -443,7 +443,20 @@ def _offset_cover(rays: _Rays, ok, loc, tri, mesh_u: PolyMesh, mesh_normals, ref
     return out
 
 
-def _confirmed(rays: _Rays, ref_surface, mesh_surface, mesh_u, mesh_normals, cfg: DetectConfig):
+def _proxy_depth(rays: _Rays, ok, loc, drawn: "RasterSurface | None", cfg: DetectConfig) -> np.ndarray:
+    """Raster proxy guard (`raster_proxy_above`): the coverage confirmations withdrawn where the
+    reference's own hit is not nearer than the mesh surface seen by coverage_gap (a proxy's
+    depth is the reference's only to within a cell)."""
+    out = np.zeros(len(ok), bool)
+    if drawn is None or drawn.of_ref is None:
+        return out
+    cov = np.flatnonzero(ok & (rays.source == COVERAGE))
+    near = np.linalg.norm(loc[cov] - rays.origin[cov], axis=1) + cfg.coverage_gap
+    out[cov[~(rays.seen[cov] > near)]] = True
+    return out
+
+
+def _confirmed(rays: _Rays, ref_surface, mesh_surface, mesh_u, mesh_normals, drawn, cfg: DetectConfig):
     """Alg. 1, line 7: each candidate ray cast against the reference, confirmed where its first
     hit faces the camera; then the guards withdraw, in order, the confirmations that only say
     the mesh is not exactly its reference.  Returns (confirmed mask, hit points, hit triangles)."""
@@ -456,6 +469,7 @@ def _confirmed(rays: _Rays, ref_surface, mesh_surface, mesh_u, mesh_normals, cfg
     ok &= ~_sheet_in_shell(rays, ok, mesh_u, ref_surface, mesh_surface, mesh_normals, cfg)
     ok &= ~_shell_border(rays, ok, loc, mesh_u, ref_surface, mesh_surface, cfg)
     ok &= ~_offset_cover(rays, ok, loc, tri, mesh_u, mesh_normals, ref_surface, cfg)
+    ok &= ~_proxy_depth(rays, ok, loc, drawn, cfg)
     return ok, loc, tri
 
 
@@ -484,7 +498,7 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
     keep = [] if held is None and reference_cache is not None and use_ref_raster else None
     drawn = None
     if use_ref_raster:
-        drawn = held[2] if held is not None else raster_surface(ref_u, ref_surface, cfg)
+        drawn = held[2] if held is not None else raster_surface(ref_u, ref_surface, cams[0], cfg)
         if held is None:
             rast.upload_mesh("ref", drawn.mesh)
     footprint = np.zeros(len(drawn.normals) if drawn else 0, dtype=np.int64) if held is None else held[1]
@@ -520,13 +534,7 @@ def detect(mesh: PolyMesh, reference: PolyMesh, cfg: DetectConfig = DetectConfig
     if rows:
         rays = _Rays(*(np.concatenate(c) for c in zip(*rows)))
         rays.origin = np.ascontiguousarray(rays.origin)
-        ok, loc, tri = _confirmed(rays, ref_surface, mesh_surface, mesh_u, mesh_normals, cfg)
-        if drawn is not None and drawn.of_ref is not None:
-            # a proxy's depth is the reference's to within a cell: the coverage test again at
-            # the reference's own hit
-            cov = np.flatnonzero(ok & (rays.source == COVERAGE))
-            near = np.linalg.norm(loc[cov] - rays.origin[cov], axis=1) + cfg.coverage_gap
-            ok[cov[~(rays.seen[cov] > near)]] = False
+        ok, loc, tri = _confirmed(rays, ref_surface, mesh_surface, mesh_u, mesh_normals, drawn, cfg)
         points, source, view, ref_tri = loc[ok], rays.source[ok], rays.view[ok], tri[ok]
         normal = ref_surface.normals[ref_tri]
         # Where the mesh shows a surface at the reference's depth, the mesh is there but faces

@@ -184,7 +184,7 @@ def open_half_edges(mesh: PolyMesh) -> tuple[np.ndarray, np.ndarray]:
 
     def build():
         he, face_of = directed_edges(mesh)
-        if "edge_groups" in mesh._cache or len(he) == 0:
+        if mesh.is_cached("edge_groups") or len(he) == 0:
             _, inv, counts = edge_groups(mesh)
             single = counts[inv] == 1
         else:

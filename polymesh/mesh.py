@@ -67,6 +67,10 @@ class PolyMesh:
             self._cache[key] = fn()
         return self._cache[key]
 
+    def is_cached(self, key) -> bool:
+        """Is the derived quantity `key` already held (so asking for it costs nothing)?"""
+        return key in self._cache
+
     def validate(self) -> "PolyMesh":
         """Raise MeshError (one line) when the mesh cannot be processed at all."""
         if self.n_faces == 0 or self.n_vertices == 0:
